@@ -1,0 +1,75 @@
+//! `autointervene`: the command line of AutoIntervene (SPEC.md section 9).
+//!
+//! This binary parses arguments and wires the library crates together; every algorithm lives
+//! in `engine`, `policy_adapters` or `robot`. Each command group has its own module.
+
+mod engine_cmds;
+mod piper;
+mod policy;
+
+use clap::{Parser, Subcommand};
+
+/// Deploy action-chunking robot policies safely: retrieval-based support monitoring with
+/// calibrated, bidirectional policy/operator handoff.
+#[derive(Debug, Parser)]
+#[command(name = "autointervene", version, about, long_about = None)]
+struct Cli {
+    /// Log verbosity (error, warn, info, debug, trace), or a tracing filter such as
+    /// `engine=debug`. Logs go to stderr; RUST_LOG overrides this.
+    #[arg(long, global = true, default_value = "info")]
+    log: String,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Build, extend and inspect visual-action memory files.
+    #[command(subcommand)]
+    Memory(engine_cmds::MemoryCmd),
+    /// Compute per-mode thresholds from held-out calibration trajectories (SPEC section 7).
+    Calibrate(engine_cmds::CalibrateArgs),
+    /// Replay recorded trajectories through the monitor, one JSON line per evaluation.
+    Replay(engine_cmds::ReplayArgs),
+    /// Benchmark retrieval and scoring on synthetic memories; prints a table.
+    Bench(engine_cmds::BenchArgs),
+    /// Run and benchmark deployed policies (ACT, Diffusion Policy, Flow Matching heads).
+    #[command(subcommand)]
+    Policy(policy::PolicyCmd),
+    /// Decode, encode and inspect AgileX PiPER CAN traffic.
+    #[command(subcommand)]
+    Piper(piper::PiperCmd),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    init_logging(&cli.log);
+    let result = match cli.command {
+        Command::Memory(cmd) => engine_cmds::memory(cmd),
+        Command::Calibrate(args) => engine_cmds::calibrate(args),
+        Command::Replay(args) => engine_cmds::replay(args),
+        Command::Bench(args) => engine_cmds::bench(args),
+        Command::Policy(cmd) => policy::run(cmd),
+        Command::Piper(cmd) => piper::run(cmd),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging(level: &str) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env()
+        .or_else(|_| EnvFilter::try_new(level))
+        .unwrap_or_else(|_| EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+}

@@ -1,0 +1,1 @@
+//! Robot IO for AgileX PiPER arms. See issue 5 and `ARCHITECTURE.md`.

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The one command that runs every test of the project on a fresh Debian machine.
+# It installs what the tests need (Debian packages, a Python venv with the PyPI wheels that the
+# conformance tests drive), then runs format, lint and the whole test suite.
+#
+#   scripts/test.sh            everything (what CI runs)
+#   SKIP_INSTALL=1 scripts/test.sh   reuse an environment installed by an earlier run
+set -euo pipefail
+cd "$(dirname "$0")/.."
+root=$(pwd)
+
+if [ "${SKIP_INSTALL:-0}" != 1 ]; then
+  scripts/setup-test-env.sh
+fi
+# shellcheck source=/dev/null
+source scripts/test-env.sh
+
+echo "== cargo fmt --check"
+cargo fmt --all -- --check
+echo "== cargo clippy"
+cargo clippy --workspace --all-targets --all-features -- -D warnings
+echo "== cargo test"
+cargo test --workspace --all-features --no-fail-fast
+echo "== all tests passed"
