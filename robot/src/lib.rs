@@ -1,1 +1,16 @@
-//! Robot IO for AgileX PiPER arms. See issue 5 and `ARCHITECTURE.md`.
+//! Robot IO for AgileX PiPER arms (issue 5): the CAN protocol as typed messages, transports
+//! behind one trait, an arm driver, the bimanual leader-follower rig with authority transfer,
+//! and the safety layer every motion command passes through.
+//!
+//! Layers, lowest first: [`frame`] (a CAN frame), [`protocol`] (PiPER messages, encode/decode),
+//! [`transport`] ([`transport::CanTransport`]: SocketCAN, in-process bus, candump logs),
+//! [`sim_arm`] (simulated arms that answer like the firmware), [`driver`] (one arm),
+//! [`safety`] (limits, watchdog), [`rig`] ([`rig::Rig`]: the four-arm bimanual rig).
+//! Nothing here knows of `engine` or `policy_adapters`: plain data crosses (the 28-dim state,
+//! `[14]` f32 commands).
+
+pub mod clock;
+pub mod frame;
+pub mod protocol;
+
+pub use frame::{CanFrame, FrameError, TimedFrame};
