@@ -1,0 +1,9 @@
+//! Integration tests of the `robot` crate: one binary, shared helpers in `fixtures`.
+
+mod robot {
+    pub mod candump_replay;
+    pub mod conformance;
+    pub mod fixtures;
+    pub mod protocol_props;
+    pub mod rig;
+}
