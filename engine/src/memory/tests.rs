@@ -1,0 +1,348 @@
+use super::*;
+use crate::synthetic::{self, Spec};
+use crate::trajectory::Source;
+
+fn traj(
+    name: &str,
+    steps: usize,
+    views: usize,
+    dim: usize,
+    emb: Vec<f32>,
+    actions: Vec<f32>,
+) -> Trajectory {
+    let a = actions.len() / steps;
+    Trajectory::from_parts(
+        name,
+        TrajectoryMeta::default(),
+        steps,
+        views,
+        dim,
+        a,
+        emb,
+        Some(actions),
+        None,
+    )
+    .unwrap()
+}
+
+fn opts(h: usize, dtype: Dtype) -> BuildOptions {
+    BuildOptions {
+        chunk_steps: h,
+        dtype,
+        shard_entries: None,
+    }
+}
+
+/// Two trajectories (T = 4 and 3) plus one too short for H_r = 2; C = 1, D = 2, A = 2.
+fn hand_memory(dtype: Dtype) -> Memory {
+    let t0 = traj(
+        "t0",
+        4,
+        1,
+        2,
+        vec![3.0, 4.0, 0.0, 2.0, -1.0, 0.0, 1.0, 1.0],
+        vec![0.0, 1.0, 1.0, 1.0, 2.0, 1.0, 3.0, 1.0],
+    );
+    let short = traj("short", 1, 1, 2, vec![1.0, 0.0], vec![100.0, 100.0]);
+    let t1 = traj(
+        "t1",
+        3,
+        1,
+        2,
+        vec![0.0, -5.0, 6.0, 8.0, 1.0, 0.0],
+        vec![4.0, 1.0, 5.0, 1.0, 6.0, 1.0],
+    );
+    Memory::build(&[t0, short, t1], opts(2, dtype)).unwrap()
+}
+
+#[test]
+fn entries_actions_and_sigma_by_hand() {
+    let m = hand_memory(Dtype::F32);
+    // t0: u = 0, 1, 2; t1: u = 0, 1; the short trajectory contributes nothing.
+    assert_eq!(m.len(), 5);
+    assert_eq!(m.trajectories().len(), 2);
+    assert_eq!(m.trajectories()[1].name, "t1");
+    assert_eq!(m.trajectories()[0].last(), 2);
+    assert_eq!(m.locate(0), (0, 0));
+    assert_eq!(m.locate(2), (0, 2));
+    assert_eq!(m.locate(3), (1, 0));
+    assert_eq!(m.locate(4), (1, 1));
+    assert_eq!(m.entry_actions(2), &[2.0, 1.0, 3.0, 1.0]);
+    assert_eq!(m.entry_actions(4), &[5.0, 1.0, 6.0, 1.0]);
+    let ViewRows::F32(rows) = m.block(0, 0) else {
+        panic!()
+    };
+    // Step embeddings of entries, normalised: (3,4)/5, (0,2)/2, (-1,0), (0,-5)/5, (6,8)/10.
+    assert_eq!(rows, &[0.6, 0.8, 0.0, 1.0, -1.0, 0.0, 0.0, -1.0, 0.6, 0.8]);
+    // Dimension 0 over the 7 contributing steps: 0,1,2,3,4,5,6 -> mean 3, population var 4.
+    // Dimension 1 is constant -> std 0 < 1e-6 -> 1.0. The short trajectory's 100s are excluded.
+    assert_eq!(m.sigma(), &[2.0, 1.0]);
+    let s = m.summary();
+    assert_eq!(
+        (
+            s.entries,
+            s.trajectories,
+            s.views,
+            s.dim,
+            s.chunk_steps,
+            s.action_dim
+        ),
+        (5, 2, 1, 2, 2, 2)
+    );
+}
+
+#[test]
+fn f16_storage_rounds_the_normalised_vectors() {
+    let m = hand_memory(Dtype::F16);
+    let ViewRows::F16(rows) = m.block(0, 0) else {
+        panic!()
+    };
+    let want: Vec<f16> = [0.6f64, 0.8, 0.0, 1.0, -1.0, 0.0, 0.0, -1.0, 0.6, 0.8]
+        .iter()
+        .map(|x| f16::from_f64(*x))
+        .collect();
+    assert_eq!(rows, want.as_slice());
+    let mut row = [0f64; 2];
+    m.embedding_f64(4, 0, &mut row);
+    assert_eq!(
+        row,
+        [f16::from_f64(0.6).to_f64(), f16::from_f64(0.8).to_f64()]
+    );
+}
+
+#[test]
+fn save_open_round_trip_and_file_build_agree() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = Spec {
+        trajectories: 5,
+        steps: 40,
+        jitter: 9,
+        dim: 20,
+        ..Spec::default()
+    };
+    let mut ts = synthetic::trajectories(&spec);
+    ts[2].meta = TrajectoryMeta {
+        task: Some("towel".into()),
+        source: Some(Source::Intervention),
+        success: Some(true),
+    };
+    for dtype in [Dtype::F32, Dtype::F16] {
+        let o = BuildOptions {
+            chunk_steps: 7,
+            dtype,
+            shard_entries: Some(33),
+        };
+        let heap = Memory::build(&ts, o).unwrap();
+        let p = dir.path().join(format!("heap-{dtype}.aimem"));
+        heap.save(&p).unwrap();
+        let loaded = Memory::open(&p).unwrap();
+        assert_eq!(loaded.storage.bytes(), heap.storage.bytes());
+        assert_eq!(loaded.trajectories(), heap.trajectories());
+        assert_eq!(loaded.trajectories()[2].meta.task.as_deref(), Some("towel"));
+        assert_eq!(
+            loaded.task_ranges("towel"),
+            vec![heap.trajectories()[2].entry_range()]
+        );
+        // The file build, from files, writes the same bytes.
+        let mut files = Vec::new();
+        for t in &ts {
+            let f = dir.path().join(format!("{}.safetensors", t.name));
+            t.save(&f, false).unwrap();
+            files.push(f);
+        }
+        let out = dir.path().join(format!("file-{dtype}.aimem"));
+        let mut calls = 0;
+        let summary = Memory::build_file(&files, o, &out, &mut |_| calls += 1).unwrap();
+        assert_eq!(calls, files.len());
+        assert_eq!(summary.entries, heap.len() as u64);
+        assert_eq!(std::fs::read(&out).unwrap(), heap.storage.bytes());
+    }
+}
+
+#[test]
+fn append_equals_a_full_build_byte_for_byte() {
+    let spec = Spec {
+        trajectories: 7,
+        steps: 30,
+        jitter: 12,
+        dim: 16,
+        ..Spec::default()
+    };
+    let ts = synthetic::trajectories(&spec);
+    for dtype in [Dtype::F32, Dtype::F16] {
+        let o = BuildOptions {
+            chunk_steps: 4,
+            dtype,
+            shard_entries: Some(37),
+        };
+        let full = Memory::build(&ts, o).unwrap();
+        let first = Memory::build(&ts[..3], o).unwrap();
+        let grown = first.append(&ts[3..]).unwrap();
+        assert_eq!(grown.storage.bytes(), full.storage.bytes(), "{dtype}");
+        // And through files, replacing the memory's own file.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.aimem");
+        first.save(&p).unwrap();
+        let mut files = Vec::new();
+        for t in &ts[3..] {
+            let f = dir.path().join(format!("{}.safetensors", t.name));
+            t.save(&f, false).unwrap();
+            files.push(f);
+        }
+        let opened = Memory::open(&p).unwrap();
+        opened.append_file(&files, &p, &mut |_| {}).unwrap();
+        drop(opened);
+        assert_eq!(std::fs::read(&p).unwrap(), full.storage.bytes());
+    }
+}
+
+fn corrupt_and_open(bytes: &[u8], edit: impl FnOnce(&mut Vec<u8>)) -> MemoryError {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("c.aimem");
+    let mut b = bytes.to_vec();
+    edit(&mut b);
+    std::fs::write(&p, &b).unwrap();
+    Memory::open(&p).unwrap_err()
+}
+
+#[test]
+fn truncated_or_corrupted_files_are_refused() {
+    let ts = synthetic::trajectories(&Spec {
+        trajectories: 3,
+        steps: 50,
+        dim: 24,
+        ..Spec::default()
+    });
+    let m = Memory::build(
+        &ts,
+        BuildOptions {
+            chunk_steps: 5,
+            dtype: Dtype::F32,
+            shard_entries: Some(64),
+        },
+    )
+    .unwrap();
+    let bytes = m.storage.bytes().to_vec();
+    let l = m.layout.clone();
+    let e = corrupt_and_open(&bytes, |b| b.truncate(b.len() - 1));
+    assert!(matches!(e, MemoryError::Truncated { .. }), "{e}");
+    assert!(e.to_string().contains("c.aimem"), "{e}");
+    let e = corrupt_and_open(&bytes, |b| b.truncate(100));
+    assert!(matches!(e, MemoryError::Truncated { .. }), "{e}");
+    let e = corrupt_and_open(&bytes, |b| b.push(0));
+    assert!(matches!(e, MemoryError::Truncated { .. }), "{e}");
+    let e = corrupt_and_open(&bytes, |b| b[0] = b'X');
+    assert!(matches!(e, MemoryError::BadMagic { .. }), "{e}");
+    let e = corrupt_and_open(&bytes, |b| b[8] = 9);
+    assert!(
+        matches!(e, MemoryError::UnsupportedVersion { found: 9, .. }),
+        "{e}"
+    );
+    let e = corrupt_and_open(&bytes, |b| b[40] ^= 1);
+    assert!(
+        matches!(&e, MemoryError::Checksum { section, .. } if section == "header"),
+        "{e}"
+    );
+    let meta_at = l.data_end as usize + 10;
+    let e = corrupt_and_open(&bytes, |b| b[meta_at] ^= 1);
+    assert!(
+        matches!(&e, MemoryError::Checksum { section, .. } if section == "metadata"),
+        "{e}"
+    );
+    let sigma_at = l.sigma_offset as usize + 3;
+    let e = corrupt_and_open(&bytes, |b| b[sigma_at] ^= 1);
+    assert!(
+        matches!(&e, MemoryError::Checksum { section, .. } if section == "sigma"),
+        "{e}"
+    );
+    let act_at = l.actions_offset as usize + 17;
+    let e = corrupt_and_open(&bytes, |b| b[act_at] ^= 1);
+    assert!(
+        matches!(&e, MemoryError::Checksum { section, .. } if section == "actions"),
+        "{e}"
+    );
+    // A flipped bit in the last shard's second view.
+    let blk = l.blocks.len() - 2;
+    let emb_at = l.blocks[blk].0 as usize + 5;
+    let e = corrupt_and_open(&bytes, |b| b[emb_at] ^= 0x10);
+    let want = format!("embeddings block (shard {}, view 1)", blk / 3);
+    assert!(
+        matches!(&e, MemoryError::Checksum { section, .. } if *section == want),
+        "{e}"
+    );
+    let e = Memory::open(Path::new("/nonexistent/m.aimem")).unwrap_err();
+    assert!(matches!(e, MemoryError::Io { .. }));
+}
+
+#[test]
+fn disagreeing_inputs_are_refused_and_nothing_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = synthetic::trajectory(
+        &Spec {
+            dim: 8,
+            ..Spec::default()
+        },
+        0,
+    );
+    let b = synthetic::trajectory(
+        &Spec {
+            dim: 9,
+            ..Spec::default()
+        },
+        1,
+    );
+    let c = synthetic::trajectory(
+        &Spec {
+            action_dim: 3,
+            dim: 8,
+            ..Spec::default()
+        },
+        2,
+    );
+    let mut files = Vec::new();
+    for (t, n) in [(&a, "a"), (&b, "b"), (&c, "c")] {
+        let f = dir.path().join(format!("{n}.safetensors"));
+        t.save(&f, false).unwrap();
+        files.push(f);
+    }
+    let out = dir.path().join("out.aimem");
+    let e = Memory::build_file(&files[..2], opts(3, Dtype::F32), &out, &mut |_| {}).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("b.safetensors") && msg.contains("D = 9") && msg.contains("a.safetensors"),
+        "{msg}"
+    );
+    let e = Memory::build_file(
+        &[files[0].clone(), files[2].clone()],
+        opts(3, Dtype::F32),
+        &out,
+        &mut |_| {},
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("A = 3"), "{e}");
+    // Nothing at all contributes.
+    let e = Memory::build_file(&files[..1], opts(1000, Dtype::F32), &out, &mut |_| {}).unwrap_err();
+    assert!(e.to_string().contains("no entries"), "{e}");
+    // A bad value found only when the data is read (after the layout was planned).
+    let bad = dir.path().join("nan.safetensors");
+    let mut t = a.clone();
+    t.embeddings[5] = f32::NAN;
+    t.save(&bad, false).unwrap();
+    let e = Memory::build_file(
+        &[files[0].clone(), bad],
+        opts(3, Dtype::F32),
+        &out,
+        &mut |_| {},
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string().contains("nan.safetensors") && e.to_string().contains("non-finite"),
+        "{e}"
+    );
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| !n.ends_with(".safetensors"))
+        .collect();
+    assert!(left.is_empty(), "files left behind: {left:?}");
+}

@@ -1,0 +1,438 @@
+//! The conformance suite every [`RetrievalBackend`] must pass.
+//!
+//! Each case builds a memory, asks the backend under test, and checks its answer against the
+//! plain definition ([`naive_top_k`], every entry scored in f64). Backend f32 scores must be
+//! within [`F32_SCORE_TOLERANCE`] of the exact ones, the raw ranking may differ only among
+//! entries whose exact scores lie that close, and after [`rescore`] of the
+//! [`candidates_for`]`(k)` candidates the answer must equal the definition exactly.
+//!
+//! The CPU backend runs it for every instruction set in its unit tests; the GPU backend runs
+//! it on lavapipe in CI.
+
+use std::ops::Range;
+use std::sync::Arc;
+
+use super::{candidates_for, naive_top_k, rescore, Hit, Neighbour, RetrievalBackend, Scope};
+use crate::memory::{BuildOptions, Dtype, Memory};
+use crate::synthetic::{self, Spec};
+
+/// Largest allowed difference between a backend's f32 score and the exact score.
+pub const F32_SCORE_TOLERANCE: f64 = 1e-5;
+
+/// Makes the backend under test for a memory.
+pub type Factory<'a> = dyn FnMut(Arc<Memory>) -> Box<dyn RetrievalBackend> + 'a;
+
+/// One memory configuration of the suite.
+#[derive(Debug, Clone)]
+pub struct Case {
+    /// A label for failure messages.
+    pub name: String,
+    /// The trajectories.
+    pub spec: Spec,
+    /// Storage.
+    pub dtype: Dtype,
+    /// Shard size (small values exercise shard boundaries).
+    pub shard_entries: Option<u32>,
+}
+
+/// The standard cases: f32 and f16, odd widths, small shards, duplicated steps (exact ties).
+pub fn standard_cases() -> Vec<Case> {
+    let mut cases = Vec::new();
+    for dtype in [Dtype::F32, Dtype::F16] {
+        cases.push(Case {
+            name: format!("{dtype} d=64 one shard"),
+            spec: Spec {
+                trajectories: 6,
+                steps: 80,
+                jitter: 20,
+                dim: 64,
+                seed: 7,
+                ..Spec::default()
+            },
+            dtype,
+            shard_entries: None,
+        });
+        cases.push(Case {
+            name: format!("{dtype} d=37 shards of 50"),
+            spec: Spec {
+                trajectories: 5,
+                steps: 70,
+                jitter: 10,
+                dim: 37,
+                views: 2,
+                seed: 11,
+                ..Spec::default()
+            },
+            dtype,
+            shard_entries: Some(50),
+        });
+        cases.push(Case {
+            name: format!("{dtype} duplicated steps (ties), shards of 64"),
+            spec: Spec {
+                trajectories: 4,
+                steps: 30,
+                dim: 48,
+                repeat: 3,
+                noise: 0.05,
+                seed: 13,
+                ..Spec::default()
+            },
+            dtype,
+            shard_entries: Some(64),
+        });
+        cases.push(Case {
+            name: format!("{dtype} d=1024 c=3 large scan"),
+            spec: Spec {
+                trajectories: 4,
+                steps: 5200,
+                dim: 1024,
+                views: 3,
+                seed: 17,
+                ..Spec::default()
+            },
+            dtype,
+            shard_entries: Some(8192),
+        });
+    }
+    cases
+}
+
+/// Builds the memory of a case (`H_r = 5`).
+pub fn build(case: &Case) -> Arc<Memory> {
+    let trajectories = synthetic::trajectories(&case.spec);
+    Arc::new(
+        Memory::build(
+            &trajectories,
+            BuildOptions {
+                chunk_steps: 5,
+                dtype: case.dtype,
+                shard_entries: case.shard_entries,
+            },
+        )
+        .expect("case memory builds"),
+    )
+}
+
+/// Queries near the memory: steps of trajectories generated like the memory's but not in it,
+/// plus exact copies of stored steps (so the best score is a tie among duplicates, or 1).
+pub fn queries(case: &Case, memory: &Memory, n: usize) -> (Vec<f32>, Vec<f64>) {
+    let (c, d) = (memory.views(), memory.dim());
+    let mut q32 = Vec::with_capacity(n * c * d);
+    let mut q64 = Vec::with_capacity(n * c * d);
+    let mut row = vec![0f64; d];
+    for j in 0..n {
+        if j % 3 == 2 {
+            // A stored entry, exactly.
+            let e = ((j as u64 * 7919) % memory.len() as u64) as u32;
+            for v in 0..c {
+                memory.embedding_f64(e, v, &mut row);
+                let norm = row.iter().map(|x| x * x).sum::<f64>().sqrt();
+                for x in &row {
+                    q64.push(x / norm);
+                    q32.push((x / norm) as f32);
+                }
+            }
+        } else {
+            let t = synthetic::trajectory(&case.spec, 10_000 + j);
+            let step = (j * 13) % t.steps;
+            for v in 0..c {
+                let x = &t.embeddings[(step * c + v) * d..(step * c + v + 1) * d];
+                let norm = x.iter().map(|y| (*y as f64).powi(2)).sum::<f64>().sqrt();
+                for y in x {
+                    q64.push(*y as f64 / norm);
+                    q32.push((*y as f64 / norm) as f32);
+                }
+            }
+        }
+    }
+    (q32, q64)
+}
+
+/// Checks one backend answer against the definition. Panics with a description on failure.
+///
+/// `want` is [`naive_top_k`] of the same query and scope with `candidates_for(k)` entries.
+pub fn check_answer(
+    memory: &Memory,
+    query64: &[f64],
+    scope: Scope<'_>,
+    k: usize,
+    raw: &[Hit],
+    want: &[Neighbour],
+    what: &str,
+) {
+    let expected_len = scope.count(memory.len()).min(candidates_for(k));
+    assert_eq!(
+        raw.len(),
+        expected_len,
+        "{what}: backend returned {} hits, expected {expected_len}",
+        raw.len()
+    );
+    // Sorted, in scope, scores accurate.
+    let (c, d) = (memory.views(), memory.dim());
+    let mut row = vec![0f64; d];
+    for w in raw.windows(2) {
+        assert!(
+            !w[1].better_than(&w[0]),
+            "{what}: hits out of order: {:?}",
+            &w
+        );
+    }
+    for h in raw {
+        let inside = match scope {
+            Scope::All => (h.entry as usize) < memory.len(),
+            Scope::Ranges(r) => r.iter().any(|r| r.contains(&h.entry)),
+        };
+        assert!(inside, "{what}: entry {} is outside the scope", h.entry);
+        let exact = super::exact_score(memory, query64, h.entry, c, d, &mut row);
+        assert!(
+            (h.score as f64 - exact).abs() <= F32_SCORE_TOLERANCE,
+            "{what}: entry {} score {} vs exact {exact}",
+            h.entry,
+            h.score
+        );
+    }
+    // The raw ranking may differ from the exact one only among near-ties.
+    if let Some(last) = raw.last() {
+        for w in want.iter().take(raw.len()) {
+            if !raw.iter().any(|h| h.entry == w.entry) {
+                assert!(
+                    (w.score - last.score as f64).abs() <= 2.0 * F32_SCORE_TOLERANCE,
+                    "{what}: exact top entry {} (score {}) missing, last returned score {}",
+                    w.entry,
+                    w.score,
+                    last.score
+                );
+            }
+        }
+    }
+    // After exact rescoring the answer is the definition's.
+    let mut refined: Vec<Neighbour> = Vec::new();
+    let mut buf = Vec::new();
+    rescore(memory, query64, raw, k, &mut buf, &mut refined);
+    let want_k: Vec<Neighbour> = want.iter().take(k).copied().collect();
+    let got: Vec<u32> = refined.iter().map(|n| n.entry).collect();
+    let exp: Vec<u32> = want_k.iter().map(|n| n.entry).collect();
+    assert_eq!(
+        got, exp,
+        "{what}: rescored top-{k} differs from the definition"
+    );
+}
+
+/// Scopes used per case: windows inside trajectories, ranges across shard boundaries, a tiny
+/// scope smaller than `k`.
+pub fn scopes(memory: &Memory) -> Vec<(String, Vec<Range<u32>>)> {
+    let n = memory.len() as u32;
+    let t = memory.trajectories();
+    let mut out = vec![
+        ("first trajectory".to_string(), vec![t[0].entry_range()]),
+        (
+            "windows".to_string(),
+            t.iter()
+                .map(|t| {
+                    let r = t.entry_range();
+                    let s = r.start + (r.end - r.start) / 3;
+                    s..(s + 40).min(r.end)
+                })
+                .collect(),
+        ),
+        ("tiny".to_string(), vec![n / 2..n / 2 + 3]),
+        ("straddling".to_string(), vec![1..n / 3, n / 2..n - 1]),
+    ];
+    for (_, r) in &mut out {
+        super::normalize_ranges(r);
+    }
+    out
+}
+
+/// Runs every standard case against backends made by `factory`.
+pub fn run_all(factory: &mut Factory<'_>) {
+    for case in standard_cases() {
+        run_case(&case, factory);
+    }
+}
+
+/// Runs the standard cases below `max_dim` (the fast ones) against backends made by `factory`.
+pub fn run_small(factory: &mut Factory<'_>, max_dim: usize) {
+    for case in standard_cases()
+        .into_iter()
+        .filter(|c| c.spec.dim <= max_dim)
+    {
+        run_case(&case, factory);
+    }
+}
+
+/// Runs one case: single queries over all entries and over subsets, a batch (small and large
+/// enough for a GEMM path), per-segment selection, and `sync` to an appended memory.
+pub fn run_case(case: &Case, factory: &mut Factory<'_>) {
+    let memory = build(case);
+    let mut backend = factory(memory.clone());
+    let (c, d) = (memory.views(), memory.dim());
+    let n_queries = if d >= 1024 { 4 } else { 9 };
+    let (q32, q64) = queries(case, &memory, n_queries);
+    let mut out = Vec::new();
+    // The definition's answers, computed once per (memory, query, scope, k).
+    let mut memo: std::collections::HashMap<(usize, usize, String, usize), Vec<Neighbour>> =
+        Default::default();
+    let mut want =
+        |m: &Memory, j: usize, label: &str, scope: Scope<'_>, k: usize| -> Vec<Neighbour> {
+            memo.entry((m.len(), j, label.to_string(), k))
+                .or_insert_with(|| {
+                    naive_top_k(
+                        m,
+                        &q64[j * c * d..(j + 1) * c * d],
+                        scope,
+                        candidates_for(k),
+                    )
+                })
+                .clone()
+        };
+    for k in [1usize, 16] {
+        let kc = candidates_for(k);
+        for j in 0..n_queries {
+            let (qa, qb) = (
+                &q32[j * c * d..(j + 1) * c * d],
+                &q64[j * c * d..(j + 1) * c * d],
+            );
+            backend.top_k(qa, Scope::All, kc, &mut out).expect("top_k");
+            let w = want(&memory, j, "all", Scope::All, k);
+            check_answer(
+                &memory,
+                qb,
+                Scope::All,
+                k,
+                &out[0],
+                &w,
+                &format!("{} k={k} q{j} all", case.name),
+            );
+            for (label, ranges) in scopes(&memory) {
+                let scope = Scope::Ranges(&ranges);
+                backend
+                    .top_k(qa, scope, kc, &mut out)
+                    .expect("top_k subset");
+                let w = want(&memory, j, &label, scope, k);
+                check_answer(
+                    &memory,
+                    qb,
+                    scope,
+                    k,
+                    &out[0],
+                    &w,
+                    &format!("{} k={k} q{j} {label}", case.name),
+                );
+            }
+        }
+        // Batches: small (scan path) and large (GEMM path where a backend has one).
+        for &nb in &[3usize, 70] {
+            let reps: Vec<usize> = (0..nb).map(|i| i % n_queries).collect();
+            let batch32: Vec<f32> = reps
+                .iter()
+                .flat_map(|&j| q32[j * c * d..(j + 1) * c * d].iter().copied())
+                .collect();
+            for (label, ranges) in [
+                ("all", None),
+                ("straddling", Some(scopes(&memory)[3].1.clone())),
+            ] {
+                let scope = match &ranges {
+                    None => Scope::All,
+                    Some(r) => Scope::Ranges(r),
+                };
+                backend
+                    .top_k(&batch32, scope, kc, &mut out)
+                    .expect("batched top_k");
+                assert_eq!(out.len(), nb, "{}: batch result count", case.name);
+                for (i, &j) in reps.iter().enumerate() {
+                    let w = want(&memory, j, label, scope, k);
+                    check_answer(
+                        &memory,
+                        &q64[j * c * d..(j + 1) * c * d],
+                        scope,
+                        k,
+                        &out[i],
+                        &w,
+                        &format!("{} k={k} batch {nb} {label} #{i}", case.name),
+                    );
+                }
+            }
+        }
+        // Per-segment selection over every trajectory.
+        let segments: Vec<Range<u32>> = memory
+            .trajectories()
+            .iter()
+            .map(|t| t.entry_range())
+            .collect();
+        for j in 0..n_queries.min(3) {
+            backend
+                .top_k_per_segment(&q32[j * c * d..(j + 1) * c * d], &segments, kc, &mut out)
+                .expect("per segment");
+            assert_eq!(out.len(), segments.len());
+            for (s, seg) in segments.iter().enumerate() {
+                let ranges = [seg.clone()];
+                let w = want(
+                    &memory,
+                    j,
+                    &format!("segment {s}"),
+                    Scope::Ranges(&ranges),
+                    k,
+                );
+                check_answer(
+                    &memory,
+                    &q64[j * c * d..(j + 1) * c * d],
+                    Scope::Ranges(&ranges),
+                    k,
+                    &out[s],
+                    &w,
+                    &format!("{} k={k} segment {s} q{j}", case.name),
+                );
+            }
+        }
+    }
+    // Appended memory: the backend follows with `sync` and sees the new entries.
+    let extra = synthetic::trajectories(&Spec {
+        trajectories: 2,
+        seed: case.spec.seed + 100,
+        ..case.spec.clone()
+    });
+    let grown = Arc::new(memory.append(&extra).expect("append"));
+    backend.sync(grown.clone()).expect("sync");
+    let tail = [memory.len() as u32..grown.len() as u32];
+    for j in 0..2 {
+        let (qa, qb) = (
+            &q32[j * c * d..(j + 1) * c * d],
+            &q64[j * c * d..(j + 1) * c * d],
+        );
+        backend
+            .top_k(qa, Scope::All, candidates_for(16), &mut out)
+            .expect("top_k after sync");
+        let w = want(&grown, j, "all", Scope::All, 16);
+        check_answer(
+            &grown,
+            qb,
+            Scope::All,
+            16,
+            &out[0],
+            &w,
+            &format!("{} after sync, all", case.name),
+        );
+        backend
+            .top_k(qa, Scope::Ranges(&tail), candidates_for(16), &mut out)
+            .expect("tail");
+        let w = want(&grown, j, "tail", Scope::Ranges(&tail), 16);
+        check_answer(
+            &grown,
+            qb,
+            Scope::Ranges(&tail),
+            16,
+            &out[0],
+            &w,
+            &format!("{} after sync, new entries", case.name),
+        );
+    }
+    // Bad input is an error, not a panic.
+    assert!(backend
+        .top_k(&q32[..c * d - 1], Scope::All, 4, &mut out)
+        .is_err());
+    let past = [0..grown.len() as u32 + 1];
+    assert!(backend
+        .top_k(&q32[..c * d], Scope::Ranges(&past), 4, &mut out)
+        .is_err());
+}

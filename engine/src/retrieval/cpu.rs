@@ -1,0 +1,512 @@
+//! The CPU retrieval backend.
+//!
+//! Single queries (and small batches): the scope is cut into tasks of at most
+//! [`TASK_ENTRIES`] entries inside one shard; rayon runs the tasks on the backend's own thread
+//! pool; each task scores blocks of [`SUB_ENTRIES`] rows view by view with SIMD kernels
+//! (f32 and f16 storage, runtime CPU-feature dispatch) and keeps a bounded top-K per query;
+//! the per-task selections are merged at the end. Buffers live in the backend and are reused,
+//! so a query allocates nothing once the backend is warm.
+//!
+//! Large batches (calibration): per view a faer matrix product `Q_v X_v^T` over entry tiles,
+//! then the elementwise minimum over views and a top-K per query.
+
+use std::ops::Range;
+use std::sync::Arc;
+
+use faer::{Accum, MatMut, MatRef, Par};
+use half::f16;
+use rayon::prelude::*;
+
+use super::simd::{score_rows_f16, score_rows_f32, Combine, Isa};
+use super::{Hit, RetrievalBackend, RetrievalError, Scope, TopK};
+use crate::memory::{Memory, ViewRows};
+
+/// Entries per parallel task.
+pub const TASK_ENTRIES: u32 = 4096;
+/// Rows scored per view before their minimum is offered to the selection.
+pub const SUB_ENTRIES: usize = 64;
+/// Below this many entries a search runs on the calling thread (pool wake-up costs more).
+const PARALLEL_MIN_ENTRIES: usize = 16 * 1024;
+/// Entries per GEMM tile.
+const GEMM_TILE: u32 = 2048;
+/// Queries per GEMM tile.
+const GEMM_QUERY_TILE: usize = 512;
+
+/// Options of the CPU backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CpuOptions {
+    /// Worker threads; 0 means one per available core.
+    pub threads: usize,
+    /// Force an instruction set (tests, benchmarks); `None` picks the best available.
+    pub isa: Option<Isa>,
+    /// Batches of at least this many queries use the GEMM path.
+    pub gemm_min_queries: usize,
+}
+
+impl Default for CpuOptions {
+    fn default() -> Self {
+        Self {
+            threads: 0,
+            isa: None,
+            gemm_min_queries: 64,
+        }
+    }
+}
+
+/// A contiguous run of entries inside one shard, and the selection it feeds.
+#[derive(Debug, Clone, Copy)]
+struct Task {
+    shard: u32,
+    start: u32,
+    end: u32,
+    group: u32,
+}
+
+/// Exact-scan CPU backend (see the module docs).
+pub struct CpuBackend {
+    memory: Arc<Memory>,
+    isa: Isa,
+    threads: usize,
+    pool: Option<rayon::ThreadPool>,
+    gemm_min_queries: usize,
+    tasks: Vec<Task>,
+    partial: Vec<TopK>,
+    merged: TopK,
+}
+
+impl CpuBackend {
+    /// A backend over `memory`.
+    pub fn new(memory: Arc<Memory>, options: CpuOptions) -> Result<Self, RetrievalError> {
+        let isa = match options.isa {
+            Some(isa) if !isa.available() => {
+                return Err(RetrievalError::Backend {
+                    backend: "cpu".into(),
+                    message: format!("this CPU does not support {isa}"),
+                })
+            }
+            Some(isa) => isa,
+            None => Isa::detect(),
+        };
+        let threads = if options.threads == 0 {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        } else {
+            options.threads
+        };
+        let pool = if threads > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("retrieval-{i}"))
+                    .build()
+                    .map_err(|e| RetrievalError::Backend {
+                        backend: "cpu".into(),
+                        message: format!("cannot start {threads} threads: {e}"),
+                    })?,
+            )
+        } else {
+            None
+        };
+        Ok(Self {
+            memory,
+            isa,
+            threads,
+            pool,
+            gemm_min_queries: options.gemm_min_queries.max(1),
+            tasks: Vec::new(),
+            partial: Vec::new(),
+            merged: TopK::new(0),
+        })
+    }
+
+    /// The instruction set in use.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Worker threads.
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    fn check(&self, queries: &[f32], ranges: &[Range<u32>]) -> Result<usize, RetrievalError> {
+        let cd = self.memory.views() * self.memory.dim();
+        if queries.is_empty() || queries.len() % cd != 0 {
+            return Err(RetrievalError::QueryShape {
+                found: queries.len(),
+                expected: cd,
+            });
+        }
+        let len = self.memory.len();
+        if let Some(r) = ranges
+            .iter()
+            .find(|r| r.end as usize > len || r.start > r.end)
+        {
+            return Err(RetrievalError::ScopeOutOfBounds {
+                start: r.start,
+                end: r.end,
+                len,
+            });
+        }
+        Ok(queries.len() / cd)
+    }
+
+    /// Cuts `ranges` (each tagged with a group) into tasks inside shards.
+    fn plan(&mut self, ranges: impl Iterator<Item = (u32, Range<u32>)>, max: u32) {
+        let shard = self.memory.shard_entries() as u32;
+        self.tasks.clear();
+        for (group, r) in ranges {
+            let mut start = r.start;
+            while start < r.end {
+                let s = start / shard;
+                let shard_end = (s + 1).saturating_mul(shard);
+                let end = r.end.min(shard_end).min(start.saturating_add(max));
+                self.tasks.push(Task {
+                    shard: s,
+                    start,
+                    end,
+                    group,
+                });
+                start = end;
+            }
+        }
+    }
+
+    /// Runs the planned tasks for `nq` queries; `partial[t * nq + q]` receives task `t`'s
+    /// selection for query `q`.
+    fn scan(&mut self, queries: &[f32], nq: usize, k: usize) {
+        let n_tasks = self.tasks.len();
+        if self.partial.len() < n_tasks * nq {
+            self.partial.resize_with(n_tasks * nq, TopK::default);
+        }
+        for t in &mut self.partial[..n_tasks * nq] {
+            t.reset(k);
+        }
+        let memory = &*self.memory;
+        let isa = self.isa;
+        let tasks = &self.tasks;
+        let partial = &mut self.partial[..n_tasks * nq];
+        let entries: usize = tasks.iter().map(|t| (t.end - t.start) as usize).sum();
+        let run = |(task, tops): (&Task, &mut [TopK])| scan_task(memory, isa, queries, task, tops);
+        match &self.pool {
+            Some(pool) if entries >= PARALLEL_MIN_ENTRIES && n_tasks > 1 => pool.install(|| {
+                tasks
+                    .par_iter()
+                    .zip(partial.par_chunks_mut(nq))
+                    .for_each(run)
+            }),
+            _ => tasks.iter().zip(partial.chunks_mut(nq)).for_each(run),
+        }
+    }
+
+    /// Merges the partial selections of every task of `group` for query `q` into `out`.
+    fn merge_into(&mut self, group: u32, q: usize, nq: usize, k: usize, out: &mut Vec<Hit>) {
+        self.merged.reset(k);
+        for (t, task) in self.tasks.iter().enumerate() {
+            if task.group == group {
+                self.merged.merge(&self.partial[t * nq + q]);
+            }
+        }
+        out.clear();
+        out.extend_from_slice(self.merged.hits());
+    }
+
+    fn top_k_gemm(&mut self, queries: &[f32], nq: usize, k: usize, out: &mut [Vec<Hit>]) {
+        let memory = &*self.memory;
+        let (c, d) = (memory.views(), memory.dim());
+        let tasks = &self.tasks;
+        let work = |acc: Option<GemmWorker>, task: &Task| {
+            let mut w = acc.unwrap_or_else(|| GemmWorker::new(nq, k));
+            w.process(memory, queries, nq, c, d, task);
+            Some(w)
+        };
+        let reduce = |a: Option<GemmWorker>, b: Option<GemmWorker>| match (a, b) {
+            (Some(mut a), Some(b)) => {
+                for (x, y) in a.tops.iter_mut().zip(&b.tops) {
+                    x.merge(y);
+                }
+                Some(a)
+            }
+            (a, None) => a,
+            (None, b) => b,
+        };
+        let result = match &self.pool {
+            Some(pool) => {
+                pool.install(|| tasks.par_iter().fold(|| None, work).reduce(|| None, reduce))
+            }
+            None => tasks.iter().fold(None, work),
+        };
+        for (q, o) in out.iter_mut().enumerate() {
+            o.clear();
+            if let Some(w) = &result {
+                o.extend_from_slice(w.tops[q].hits());
+            }
+        }
+    }
+}
+
+/// Scores one task for every query.
+fn scan_task(memory: &Memory, isa: Isa, queries: &[f32], task: &Task, tops: &mut [TopK]) {
+    let (c, d) = (memory.views(), memory.dim());
+    let shard = task.shard as usize;
+    let base = memory.shard_range(shard).start;
+    let mut scores = [0f32; SUB_ENTRIES];
+    let mut start = task.start;
+    while start < task.end {
+        let n = ((task.end - start) as usize).min(SUB_ENTRIES);
+        let row0 = (start - base) as usize;
+        for (qi, top) in tops.iter_mut().enumerate() {
+            let q = &queries[qi * c * d..(qi + 1) * c * d];
+            for v in 0..c {
+                let combine = if v == 0 { Combine::Set } else { Combine::Min };
+                let qv = &q[v * d..(v + 1) * d];
+                let out = &mut scores[..n];
+                match memory.block(shard, v) {
+                    ViewRows::F32(rows) => {
+                        score_rows_f32(isa, qv, &rows[row0 * d..(row0 + n) * d], out, combine)
+                    }
+                    ViewRows::F16(rows) => {
+                        score_rows_f16(isa, qv, &rows[row0 * d..(row0 + n) * d], out, combine)
+                    }
+                }
+            }
+            let mut threshold = top.threshold();
+            for (r, &s) in scores[..n].iter().enumerate() {
+                if s >= threshold {
+                    top.push(start + r as u32, s);
+                    threshold = top.threshold();
+                }
+            }
+        }
+        start += n as u32;
+    }
+}
+
+/// Per-thread state of the GEMM path.
+struct GemmWorker {
+    tops: Vec<TopK>,
+    widened: Vec<f32>,
+    product: Vec<f32>,
+    minimum: Vec<f32>,
+}
+
+impl GemmWorker {
+    fn new(nq: usize, k: usize) -> Self {
+        Self {
+            tops: (0..nq).map(|_| TopK::new(k)).collect(),
+            widened: Vec::new(),
+            product: Vec::new(),
+            minimum: Vec::new(),
+        }
+    }
+
+    fn process(
+        &mut self,
+        memory: &Memory,
+        queries: &[f32],
+        nq: usize,
+        c: usize,
+        d: usize,
+        task: &Task,
+    ) {
+        let shard = task.shard as usize;
+        let base = memory.shard_range(shard).start;
+        let n = (task.end - task.start) as usize;
+        let row0 = (task.start - base) as usize;
+        // Rows of every view as f32 (f16 storage is widened once per tile, not per query tile).
+        let f16_storage = matches!(memory.block(shard, 0), ViewRows::F16(_));
+        if f16_storage {
+            use half::slice::HalfFloatSliceExt as _;
+            self.widened.resize(c * n * d, 0.0);
+            for v in 0..c {
+                if let ViewRows::F16(rows) = memory.block(shard, v) {
+                    let src: &[f16] = &rows[row0 * d..(row0 + n) * d];
+                    src.convert_to_f32_slice(&mut self.widened[v * n * d..(v + 1) * n * d]);
+                }
+            }
+        }
+        let mut q0 = 0;
+        while q0 < nq {
+            let nqt = (nq - q0).min(GEMM_QUERY_TILE);
+            self.product.resize(nqt * n, 0.0);
+            self.minimum.resize(nqt * n, 0.0);
+            for v in 0..c {
+                let x: &[f32] = if f16_storage {
+                    &self.widened[v * n * d..(v + 1) * n * d]
+                } else {
+                    match memory.block(shard, v) {
+                        ViewRows::F32(rows) => &rows[row0 * d..(row0 + n) * d],
+                        ViewRows::F16(_) => unreachable!("dtype is uniform"),
+                    }
+                };
+                let lhs = MatRef::from_row_major_slice_with_stride(
+                    &queries[q0 * c * d + v * d..],
+                    nqt,
+                    d,
+                    c * d,
+                );
+                let rhs = MatRef::from_row_major_slice(x, n, d).transpose();
+                let dst = if v == 0 {
+                    &mut self.minimum
+                } else {
+                    &mut self.product
+                };
+                let dst = MatMut::from_row_major_slice_mut(&mut dst[..nqt * n], nqt, n);
+                faer::linalg::matmul::matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, Par::Seq);
+                if v > 0 {
+                    for (m, p) in self.minimum.iter_mut().zip(&self.product) {
+                        *m = m.min(*p);
+                    }
+                }
+            }
+            for qi in 0..nqt {
+                let top = &mut self.tops[q0 + qi];
+                let mut threshold = top.threshold();
+                for (r, &s) in self.minimum[qi * n..(qi + 1) * n].iter().enumerate() {
+                    if s >= threshold {
+                        top.push(task.start + r as u32, s);
+                        threshold = top.threshold();
+                    }
+                }
+            }
+            q0 += nqt;
+        }
+    }
+}
+
+impl RetrievalBackend for CpuBackend {
+    fn name(&self) -> String {
+        format!("cpu-{}x{}", self.isa, self.threads)
+    }
+
+    fn memory(&self) -> &Arc<Memory> {
+        &self.memory
+    }
+
+    fn top_k(
+        &mut self,
+        queries: &[f32],
+        scope: Scope<'_>,
+        k: usize,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), RetrievalError> {
+        let ranges: &[Range<u32>] = match scope {
+            Scope::All => &[],
+            Scope::Ranges(r) => r,
+        };
+        let nq = self.check(queries, ranges)?;
+        out.resize_with(nq, Vec::new);
+        let all = 0..self.memory.len() as u32;
+        let gemm = nq >= self.gemm_min_queries;
+        let max = if gemm { GEMM_TILE } else { TASK_ENTRIES };
+        match scope {
+            Scope::All => self.plan(std::iter::once((0, all)), max),
+            Scope::Ranges(r) => self.plan(r.iter().map(|r| (0, r.clone())), max),
+        }
+        if gemm {
+            self.top_k_gemm(queries, nq, k, out);
+            return Ok(());
+        }
+        self.scan(queries, nq, k);
+        for (q, o) in out.iter_mut().enumerate() {
+            self.merge_into(0, q, nq, k, o);
+        }
+        Ok(())
+    }
+
+    fn top_k_per_segment(
+        &mut self,
+        query: &[f32],
+        segments: &[Range<u32>],
+        k: usize,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), RetrievalError> {
+        let nq = self.check(query, segments)?;
+        if nq != 1 {
+            return Err(RetrievalError::QueryShape {
+                found: query.len(),
+                expected: self.memory.views() * self.memory.dim(),
+            });
+        }
+        self.plan(
+            segments
+                .iter()
+                .enumerate()
+                .map(|(g, r)| (g as u32, r.clone())),
+            TASK_ENTRIES,
+        );
+        self.scan(query, 1, k);
+        out.resize_with(segments.len(), Vec::new);
+        // Tasks of one segment are consecutive: merge runs in one pass.
+        for o in out.iter_mut() {
+            o.clear();
+        }
+        let mut t = 0;
+        while t < self.tasks.len() {
+            let g = self.tasks[t].group;
+            self.merged.reset(k);
+            while t < self.tasks.len() && self.tasks[t].group == g {
+                self.merged.merge(&self.partial[t]);
+                t += 1;
+            }
+            out[g as usize].extend_from_slice(self.merged.hits());
+        }
+        Ok(())
+    }
+
+    fn sync(&mut self, memory: Arc<Memory>) -> Result<(), RetrievalError> {
+        if memory.views() != self.memory.views() || memory.dim() != self.memory.dim() {
+            return Err(RetrievalError::Backend {
+                backend: "cpu".into(),
+                message: "sync needs a memory with the same C and D".into(),
+            });
+        }
+        self.memory = memory;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::retrieval::conformance;
+
+    #[test]
+    fn conformance_every_isa_single_thread() {
+        for isa in Isa::all_available() {
+            conformance::run_small(
+                &mut |m| {
+                    Box::new(
+                        CpuBackend::new(
+                            m,
+                            CpuOptions {
+                                threads: 1,
+                                isa: Some(isa),
+                                ..CpuOptions::default()
+                            },
+                        )
+                        .unwrap(),
+                    )
+                },
+                64,
+            );
+        }
+    }
+
+    #[test]
+    fn conformance_multi_thread() {
+        conformance::run_all(&mut |m| {
+            Box::new(
+                CpuBackend::new(
+                    m,
+                    CpuOptions {
+                        threads: 2,
+                        ..CpuOptions::default()
+                    },
+                )
+                .unwrap(),
+            )
+        });
+    }
+}

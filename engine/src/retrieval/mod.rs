@@ -1,0 +1,232 @@
+//! Visual-neighbour retrieval (SPEC.md section 3, steps 1-2).
+//!
+//! `s_t(m) = min_c dot(e_t^(c), e^(c))` over L2-normalised views; the `K` entries with the
+//! largest `s_t`, ties by entry order.
+//!
+//! Retrieval runs in two stages so that every backend gives the same answer:
+//!
+//! 1. A [`RetrievalBackend`] scans the memory in f32 (CPU SIMD, wgpu, ...) and returns a
+//!    candidate list somewhat larger than needed ([`candidates_for`]).
+//! 2. [`rescore`] recomputes the candidates' scores in f64 from the stored vectors and ranks
+//!    them exactly by (score descending, entry ascending).
+//!
+//! f32 accumulation errs by ~1e-6 on unit vectors; the extra candidates absorb that, so the
+//! final ranking matches a float64 evaluation of the SPEC even among near-ties, and a CPU and a
+//! GPU backend (whose f32 sums differ in rounding) agree exactly.
+
+pub mod conformance;
+pub mod cpu;
+mod simd;
+mod topk;
+
+use std::ops::Range;
+use std::sync::Arc;
+
+pub use cpu::{CpuBackend, CpuOptions};
+pub use simd::Isa;
+pub use topk::TopK;
+
+use crate::memory::Memory;
+
+/// One retrieved entry with its f32 scan score.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hit {
+    /// Entry index in the memory.
+    pub entry: u32,
+    /// `s_t(m)` as the backend computed it (f32).
+    pub score: f32,
+}
+
+impl Hit {
+    /// Ordering of the SPEC: larger score first, ties to the smaller entry index.
+    #[inline]
+    pub fn better_than(&self, other: &Hit) -> bool {
+        self.score > other.score || (self.score == other.score && self.entry < other.entry)
+    }
+}
+
+/// One neighbour after exact rescoring.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Neighbour {
+    /// Entry index.
+    pub entry: u32,
+    /// `s_t(m)` in f64 from the stored vectors.
+    pub score: f64,
+}
+
+/// Which entries a search covers: all, or sorted, disjoint entry ranges.
+#[derive(Debug, Clone, Copy)]
+pub enum Scope<'a> {
+    /// Every entry of the memory.
+    All,
+    /// The union of these ranges (sorted by start, disjoint).
+    Ranges(&'a [Range<u32>]),
+}
+
+impl Scope<'_> {
+    /// Number of entries covered in a memory of `len` entries.
+    pub fn count(&self, len: usize) -> usize {
+        match self {
+            Scope::All => len,
+            Scope::Ranges(r) => r.iter().map(|r| (r.end - r.start) as usize).sum(),
+        }
+    }
+}
+
+/// Sorts and merges ranges into the canonical form of [`Scope::Ranges`].
+pub fn normalize_ranges(ranges: &mut Vec<Range<u32>>) {
+    ranges.retain(|r| r.start < r.end);
+    ranges.sort_by_key(|r| r.start);
+    let mut out: Vec<Range<u32>> = Vec::with_capacity(ranges.len());
+    for r in ranges.drain(..) {
+        match out.last_mut() {
+            Some(last) if r.start <= last.end => last.end = last.end.max(r.end),
+            _ => out.push(r),
+        }
+    }
+    *ranges = out;
+}
+
+/// Errors of a retrieval backend.
+#[derive(Debug, thiserror::Error)]
+pub enum RetrievalError {
+    /// A query of the wrong size.
+    #[error("query holds {found} values, expected {expected} (C x D)")]
+    QueryShape {
+        /// Values found.
+        found: usize,
+        /// `C * D`.
+        expected: usize,
+    },
+    /// A scope range past the end of the memory.
+    #[error("scope range {start}..{end} exceeds the memory's {len} entries")]
+    ScopeOutOfBounds {
+        /// Range start.
+        start: u32,
+        /// Range end.
+        end: u32,
+        /// Entries in the memory.
+        len: usize,
+    },
+    /// A backend-specific failure (device lost, out of memory, ...).
+    #[error("{backend} backend: {message}")]
+    Backend {
+        /// Which backend.
+        backend: String,
+        /// What failed.
+        message: String,
+    },
+}
+
+/// A retrieval backend: top-K by f32 minimum cross-view cosine over all entries or a subset,
+/// for one query or a batch.
+///
+/// Queries are L2-normalised, laid out `[n][C][D]` f32. Results are best first by
+/// (score descending, entry ascending). A backend owns whatever it needs of the memory (the
+/// CPU backend reads the mapped file; a GPU backend keeps the blocks resident on the device).
+///
+/// To add a backend, implement this trait in one file and run
+/// [`conformance::run_all`] against it.
+pub trait RetrievalBackend: Send {
+    /// A short name for logs and benchmark tables (`cpu-avx512`, `gpu-...`).
+    fn name(&self) -> String;
+
+    /// The memory this backend searches.
+    fn memory(&self) -> &Arc<Memory>;
+
+    /// For each of the `n` queries, the `k` best entries of `scope` into `out[i]` (best first;
+    /// fewer when the scope is smaller). `out` is resized to `n`; its vectors are reused.
+    fn top_k(
+        &mut self,
+        queries: &[f32],
+        scope: Scope<'_>,
+        k: usize,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), RetrievalError>;
+
+    /// For one query and each segment (entry range), the `k` best entries of that segment into
+    /// `out[j]` (best first). Used to find each trajectory's best match when phase-local
+    /// windows are (re)initialised.
+    fn top_k_per_segment(
+        &mut self,
+        query: &[f32],
+        segments: &[Range<u32>],
+        k: usize,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), RetrievalError>;
+
+    /// Switches to a memory that extends the current one (appended trajectories): the first
+    /// `memory().len()` entries are unchanged, so a device-resident backend uploads only the rest.
+    fn sync(&mut self, memory: Arc<Memory>) -> Result<(), RetrievalError>;
+}
+
+/// How many f32 candidates to request so that f64 rescoring can rank `k` exactly: `2k`, at
+/// least `k + 16`.
+pub fn candidates_for(k: usize) -> usize {
+    (2 * k).max(k + 16)
+}
+
+/// Recomputes `s_t` of each candidate in f64 from the stored vectors and keeps the `k` best by
+/// (score descending, entry ascending). `query` is `[C][D]` f64, L2-normalised.
+pub fn rescore(
+    memory: &Memory,
+    query: &[f64],
+    hits: &[Hit],
+    k: usize,
+    row: &mut Vec<f64>,
+    out: &mut Vec<Neighbour>,
+) {
+    let (c, d) = (memory.views(), memory.dim());
+    row.resize(d, 0.0);
+    out.clear();
+    for h in hits {
+        out.push(Neighbour {
+            entry: h.entry,
+            score: exact_score(memory, query, h.entry, c, d, row),
+        });
+    }
+    out.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.entry.cmp(&b.entry)));
+    out.truncate(k);
+}
+
+/// `s_t(m)` in f64 for one entry.
+pub fn exact_score(
+    memory: &Memory,
+    query: &[f64],
+    entry: u32,
+    c: usize,
+    d: usize,
+    row: &mut [f64],
+) -> f64 {
+    let mut s = f64::INFINITY;
+    for v in 0..c {
+        memory.embedding_f64(entry, v, row);
+        let dot: f64 = row
+            .iter()
+            .zip(&query[v * d..(v + 1) * d])
+            .map(|(a, b)| a * b)
+            .sum();
+        s = s.min(dot);
+    }
+    s
+}
+
+/// The plain definition, for tests: every entry of `scope` scored in f64, sorted, first `k`.
+pub fn naive_top_k(memory: &Memory, query: &[f64], scope: Scope<'_>, k: usize) -> Vec<Neighbour> {
+    let (c, d) = (memory.views(), memory.dim());
+    let mut row = vec![0f64; d];
+    let entries: Vec<u32> = match scope {
+        Scope::All => (0..memory.len() as u32).collect(),
+        Scope::Ranges(r) => r.iter().flat_map(|r| r.clone()).collect(),
+    };
+    let mut all: Vec<Neighbour> = entries
+        .into_iter()
+        .map(|e| Neighbour {
+            entry: e,
+            score: exact_score(memory, query, e, c, d, &mut row),
+        })
+        .collect();
+    all.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.entry.cmp(&b.entry)));
+    all.truncate(k);
+    all
+}
