@@ -16,6 +16,7 @@
 
 pub mod conformance;
 pub mod cpu;
+pub mod select;
 mod simd;
 mod topk;
 
@@ -23,6 +24,7 @@ use std::ops::Range;
 use std::sync::Arc;
 
 pub use cpu::{CpuBackend, CpuOptions};
+pub use select::{open_backend, BackendChoice, Selected};
 pub use simd::Isa;
 pub use topk::TopK;
 
