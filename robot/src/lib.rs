@@ -14,3 +14,4 @@ pub mod frame;
 pub mod protocol;
 
 pub use frame::{CanFrame, FrameError, TimedFrame};
+pub mod transport;

@@ -247,10 +247,16 @@ fn encoder_matches_piper_sdk_byte_for_byte_and_decodes_its_frames() {
                 // Quantised: within one code of the input, and re-encodes to the same bytes.
                 let q = |span: f64, bits: u32| span / ((1u32 << bits) - 1) as f64;
                 assert!((got.pos_rad - want.pos_rad).abs() <= q(25.0, 16), "{ctx} p");
-                assert!((got.vel_rad_s - want.vel_rad_s).abs() <= q(90.0, 12), "{ctx} v");
+                assert!(
+                    (got.vel_rad_s - want.vel_rad_s).abs() <= q(90.0, 12),
+                    "{ctx} v"
+                );
                 assert!((got.kp - want.kp).abs() <= q(500.0, 12), "{ctx} kp");
                 assert!((got.kd - want.kd).abs() <= q(10.0, 12), "{ctx} kd");
-                assert!((got.torque_nm - want.torque_nm).abs() <= q(16.0, 8), "{ctx} t");
+                assert!(
+                    (got.torque_nm - want.torque_nm).abs() <= q(16.0, 8),
+                    "{ctx} t"
+                );
                 let again = encode(&back.message, Bank::Base, MitFormat::Legacy).unwrap();
                 assert_eq!(again.data(), data.as_slice(), "{ctx}: MIT re-encode");
             } else {
@@ -363,7 +369,10 @@ fn decoder_reads_every_field_piper_sdk_reads() {
         let id = case["id"].as_u64().unwrap() as u32;
         let data = hex(case["data"].as_str().unwrap());
         let f = &case["fields"];
-        assert!(case["decoded"].as_bool().unwrap(), "piper_sdk decodes 0x{id:X}");
+        assert!(
+            case["decoded"].as_bool().unwrap(),
+            "piper_sdk decodes 0x{id:X}"
+        );
         let frame = CanFrame::new(id, &data).unwrap();
         let d = decode(&frame, MitFormat::Legacy)
             .unwrap_or_else(|e| panic!("0x{id:X} {data:02X?}: {e}"));

@@ -182,7 +182,10 @@ fn bad_frames_are_named_errors() {
     assert!(decode(&f, MitFormat::V188).is_ok());
     // The error text names the id and what is wrong.
     let e = decode(&CanFrame::new(0x2A8, &[0; 7]).unwrap(), MitFormat::Legacy).unwrap_err();
-    assert_eq!(e.to_string(), "id 0x2A8 has 7 data bytes; PiPER frames have 8");
+    assert_eq!(
+        e.to_string(),
+        "id 0x2A8 has 7 data bytes; PiPER frames have 8"
+    );
 }
 
 #[test]
@@ -215,8 +218,12 @@ fn encoder_refuses_out_of_range_and_non_finite_values() {
     ));
     let mode = |c: u8, m: u8, s: u8| {
         encode(
-            &Message::ModeCtrl(ModeCtrl::can(MoveMode::from_u8(m), s, MitFlag::PositionVelocity))
-                .with_ctrl(c),
+            &Message::ModeCtrl(ModeCtrl::can(
+                MoveMode::from_u8(m),
+                s,
+                MitFlag::PositionVelocity,
+            ))
+            .with_ctrl(c),
             Bank::Base,
             MitFormat::Legacy,
         )
