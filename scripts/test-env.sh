@@ -3,3 +3,19 @@
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 export AUTOINTERVENE_PYTHON="$root/.venv/bin/python"
 export PATH="$root/.venv/bin:$PATH"
+# policy_adapters: ONNX Runtime from the onnxruntime wheel (ort, load-dynamic) and libtorch from
+# the torch wheel (tch, LIBTORCH_USE_PYTORCH); libtorch_cpu needs the wheel's CUDA runtime libs
+# on the loader path even on a machine without a GPU.
+_pa_site=$(ls -d "$root"/.venv/lib/python3*/site-packages 2>/dev/null | head -n 1)
+if [ -n "$_pa_site" ]; then
+  _pa_ort=$(ls "$_pa_site"/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | head -n 1)
+  [ -n "$_pa_ort" ] && export ORT_DYLIB_PATH="$_pa_ort"
+  export LIBTORCH_USE_PYTORCH=1
+  _pa_ld="$_pa_site/torch/lib"
+  for _pa_d in "$_pa_site"/nvidia/*/lib "$_pa_site"/nvidia/*/*/lib; do
+    [ -d "$_pa_d" ] && _pa_ld="$_pa_ld:$_pa_d"
+  done
+  export LD_LIBRARY_PATH="$_pa_ld${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+  unset _pa_ort _pa_ld _pa_d
+fi
+unset _pa_site

@@ -1,0 +1,328 @@
+//! The adapter a deployed policy presents to the intervention loop: an observation in, per-view
+//! embeddings and an action chunk out, every control cycle; `reset` on every return of control.
+
+use crate::error::{PolicyError, Result};
+use crate::heads::{self, Head, HeadInput, HeadOutput};
+use crate::io::ObservationBuf;
+use crate::network::{Device, RuntimeKind, RuntimeOptions};
+use crate::package::PackageConfig;
+use crate::preprocess::{ImagePreprocessor, Normalization, Pixels, Resize};
+use crate::STATE_DIM;
+
+/// One observation: `C` camera images and the 28-dim state (14 joint-and-gripper positions,
+/// then 14 measured torques).
+#[derive(Clone, Copy, Debug)]
+pub struct Observation<'a> {
+    /// Number of cameras `C`, in the package's camera order.
+    pub cameras: usize,
+    /// Image height in pixels.
+    pub height: usize,
+    /// Image width in pixels.
+    pub width: usize,
+    /// `[C, 3, H, W]` RGB pixels, row-major.
+    pub pixels: Pixels<'a>,
+    /// The 28-dim state.
+    pub state: &'a [f32],
+}
+
+/// A proposal: the per-view embeddings the monitor compares against memory, and the action
+/// chunk the policy would execute. Owned by the adapter and overwritten by the next call.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Proposal {
+    views: usize,
+    embedding_dim: usize,
+    horizon: usize,
+    action_dim: usize,
+    embeddings: Vec<f32>,
+    actions: Vec<f32>,
+}
+
+impl Proposal {
+    /// `[C, D]` embeddings, row-major.
+    pub fn embeddings(&self) -> &[f32] {
+        &self.embeddings
+    }
+
+    /// The embedding of view `v` (`D` values).
+    pub fn embedding(&self, v: usize) -> &[f32] {
+        &self.embeddings[v * self.embedding_dim..][..self.embedding_dim]
+    }
+
+    /// `[H, A]` actions in robot units, row-major.
+    pub fn actions(&self) -> &[f32] {
+        &self.actions
+    }
+
+    /// Action `h` of the chunk (`A` values).
+    pub fn action(&self, h: usize) -> &[f32] {
+        &self.actions[h * self.action_dim..][..self.action_dim]
+    }
+
+    /// Number of views `C`.
+    pub fn views(&self) -> usize {
+        self.views
+    }
+
+    /// Embedding dimension `D`.
+    pub fn embedding_dim(&self) -> usize {
+        self.embedding_dim
+    }
+
+    /// Chunk length `H` (the proposed steps).
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    /// Action dimension `A`.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+}
+
+/// What a deployed policy offers the intervention loop.
+///
+/// `propose` runs every control cycle (under policy control, and in the background under
+/// operator control); `reset` runs on every return of control to the policy. Implementations
+/// own their buffers, so the steady state does not allocate.
+pub trait PolicyAdapter: Send {
+    /// Proposes embeddings and a chunk for one observation.
+    fn propose(&mut self, observation: &Observation<'_>) -> Result<&Proposal>;
+
+    /// Forgets state carried between proposals (see [`Head::reset`]).
+    fn reset(&mut self);
+
+    /// Restarts the noise stream from `seed` (`None`: the seed the adapter was loaded with).
+    fn reseed(&mut self, seed: Option<u64>);
+}
+
+/// Overrides for loading a package (command-line flags, tests).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// Runtime instead of the package's `runtime.kind`.
+    pub runtime: Option<RuntimeKind>,
+    /// Device instead of `runtime.device`.
+    pub device: Option<Device>,
+    /// Threads instead of `runtime.threads`.
+    pub threads: Option<usize>,
+    /// Noise seed instead of `sampler.seed`.
+    pub seed: Option<u64>,
+}
+
+/// A loaded policy package: preprocessing, a head over its networks, postprocessing.
+///
+/// ```no_run
+/// use policy_adapters::{LoadOptions, Observation, Pixels, Policy, PolicyAdapter};
+/// # fn main() -> Result<(), policy_adapters::PolicyError> {
+/// let mut policy = Policy::load("packages/act".as_ref(), &LoadOptions::default())?;
+/// let pixels = vec![0u8; 3 * 3 * 480 * 640];
+/// let state = [0.0f32; 28];
+/// let obs = Observation { cameras: 3, height: 480, width: 640, pixels: Pixels::U8(&pixels), state: &state };
+/// let proposal = policy.propose(&obs)?;
+/// println!("first action {:?}", proposal.action(0));
+/// # Ok(()) }
+/// ```
+pub struct Policy {
+    config: PackageConfig,
+    runtime: RuntimeOptions,
+    head: Box<dyn Head>,
+    images: ImagePreprocessor,
+    image_buf: Vec<f32>,
+    state_buf: Vec<f32>,
+    raw: HeadOutput,
+    proposal: Proposal,
+    seed: Option<u64>,
+}
+
+impl std::fmt::Debug for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Policy")
+            .field("package", &self.config.dir)
+            .field("head", &self.head.describe())
+            .field("runtime", &self.runtime)
+            .finish()
+    }
+}
+
+impl Policy {
+    /// Loads and validates a package directory (or its `policy.toml`): parses the description,
+    /// opens every network, checks tensor names, types and shapes, and runs one probe proposal
+    /// on a neutral observation to check output shapes and finiteness.
+    pub fn load(path: &std::path::Path, options: &LoadOptions) -> Result<Policy> {
+        let config = PackageConfig::read(path)?;
+        let runtime = RuntimeOptions {
+            kind: options.runtime.unwrap_or(config.runtime),
+            device: options.device.unwrap_or(config.device),
+            threads: options.threads.unwrap_or(config.threads),
+        };
+        let head = heads::build(&config, &runtime)?;
+        let img = &config.image;
+        let images = ImagePreprocessor::new(
+            img.resize,
+            img.channel_order,
+            img.mean,
+            img.std,
+            img.height,
+            img.width,
+        );
+        let views = config.cameras.len();
+        let mut policy = Policy {
+            proposal: Proposal {
+                views,
+                embedding_dim: config.embedding_dim,
+                horizon: config.proposed_steps,
+                action_dim: config.action_dim,
+                embeddings: Vec::with_capacity(views * config.embedding_dim),
+                actions: Vec::with_capacity(config.proposed_steps * config.action_dim),
+            },
+            image_buf: vec![0.0; views * 3 * img.height * img.width],
+            state_buf: vec![0.0; config.state_indices.len()],
+            raw: HeadOutput::default(),
+            images,
+            head,
+            runtime,
+            config,
+            seed: options.seed,
+        };
+        // Probe: normalised zeros, i.e. mean images and the mean state.
+        policy.head.propose(
+            HeadInput {
+                images: &policy.image_buf,
+                state: &policy.state_buf,
+            },
+            &mut policy.raw,
+        )?;
+        policy.head.reseed(policy.seed);
+        Ok(policy)
+    }
+
+    /// The validated package description.
+    pub fn config(&self) -> &PackageConfig {
+        &self.config
+    }
+
+    /// The runtime settings in force.
+    pub fn runtime(&self) -> &RuntimeOptions {
+        &self.runtime
+    }
+
+    /// A deterministic observation for benchmarks: pseudo-random u8 images at the network's
+    /// input size, and the state at the centre of the package's normalisation (in
+    /// distribution for the state input).
+    pub fn synthetic_observation(&self) -> ObservationBuf {
+        let cfg = &self.config;
+        let mut state = vec![0.0; STATE_DIM];
+        for (k, &i) in cfg.state_indices.iter().enumerate() {
+            state[i] = match &cfg.state_normalization {
+                Normalization::Identity => 0.0,
+                Normalization::MeanStd { mean, .. } => mean[k],
+                Normalization::MinMax { min, max } => 0.5 * (min[k] + max[k]),
+            };
+        }
+        ObservationBuf::synthetic(cfg.cameras.len(), cfg.image.height, cfg.image.width, state)
+    }
+
+    /// The head, described in one line (`diffusion ddim 10 steps`).
+    pub fn describe(&self) -> String {
+        self.head.describe()
+    }
+
+    fn check(&self, obs: &Observation<'_>) -> Result<()> {
+        let bad = |reason: String| Err(PolicyError::Observation { reason });
+        let c = self.config.cameras.len();
+        if obs.cameras != c {
+            return bad(format!(
+                "{} camera images given, the package expects {c} ({})",
+                obs.cameras,
+                self.config.cameras.join(", ")
+            ));
+        }
+        if obs.height == 0 || obs.width == 0 {
+            return bad(format!("images are {}x{}", obs.height, obs.width));
+        }
+        let img = &self.config.image;
+        if img.resize == Resize::None && (obs.height, obs.width) != (img.height, img.width) {
+            return bad(format!(
+                "images are {}x{} but the package has `resize = \"none\"` and the network takes {}x{}",
+                obs.height, obs.width, img.height, img.width
+            ));
+        }
+        let want = c * 3 * obs.height * obs.width;
+        let (found, nonfinite) = match obs.pixels {
+            Pixels::U8(p) => (p.len(), None),
+            Pixels::F32(p) => (p.len(), p.iter().position(|v| !v.is_finite())),
+        };
+        if found != want {
+            return bad(format!(
+                "{found} pixel values for [{c}, 3, {}, {}] images ({want} expected)",
+                obs.height, obs.width
+            ));
+        }
+        if let Some(i) = nonfinite {
+            return bad(format!("image value at flat index {i} is not finite"));
+        }
+        if obs.state.len() != STATE_DIM {
+            return bad(format!(
+                "state has {} values, expected {STATE_DIM}",
+                obs.state.len()
+            ));
+        }
+        if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
+            return bad(format!("state[{i}] = {} is not finite", obs.state[i]));
+        }
+        Ok(())
+    }
+}
+
+impl PolicyAdapter for Policy {
+    fn propose(&mut self, obs: &Observation<'_>) -> Result<&Proposal> {
+        self.check(obs)?;
+        self.images.run(
+            obs.pixels,
+            obs.cameras,
+            obs.height,
+            obs.width,
+            &mut self.image_buf,
+        );
+        for (dst, &i) in self.state_buf.iter_mut().zip(&self.config.state_indices) {
+            *dst = obs.state[i];
+        }
+        self.config
+            .state_normalization
+            .normalize(&mut self.state_buf);
+        self.head.propose(
+            HeadInput {
+                images: &self.image_buf,
+                state: &self.state_buf,
+            },
+            &mut self.raw,
+        )?;
+        let a = self.config.action_dim;
+        let p = &mut self.proposal;
+        p.embeddings.clear();
+        p.embeddings.extend_from_slice(&self.raw.embeddings);
+        p.actions.clear();
+        p.actions.extend_from_slice(
+            &self.raw.actions[self.config.action_offset * a..][..self.config.proposed_steps * a],
+        );
+        self.config
+            .action_normalization
+            .unnormalize_rows(&mut p.actions);
+        if let Some(i) = p.actions.iter().position(|v| !v.is_finite()) {
+            return Err(PolicyError::NonFiniteOutput {
+                network: "(action unnormalisation)".to_string(),
+                tensor: "actions".to_string(),
+                index: i,
+                value: p.actions[i],
+            });
+        }
+        Ok(&self.proposal)
+    }
+
+    fn reset(&mut self) {
+        self.head.reset();
+    }
+
+    fn reseed(&mut self, seed: Option<u64>) {
+        self.head.reseed(seed.or(self.seed));
+    }
+}

@@ -1,0 +1,207 @@
+//! Observation and proposal files (safetensors), as `autointervene policy propose` reads and
+//! writes them: OBS holds `images` `[C, 3, H, W]` (u8 on 0..=255, or f32 on `[0, 1]`) and
+//! `state` `[28]` f32; OUT holds `embeddings` `[C, D]` and `actions` `[H, A]`, both f32.
+
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::adapter::{Observation, Proposal};
+use crate::error::{PolicyError, Result};
+use crate::preprocess::Pixels;
+use crate::STATE_DIM;
+
+/// Owned image pixels.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PixelBuf {
+    /// 0..=255.
+    U8(Vec<u8>),
+    /// `[0, 1]`.
+    F32(Vec<f32>),
+}
+
+/// An observation read from a file (or made up for a benchmark), owning its data.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObservationBuf {
+    /// Number of cameras.
+    pub cameras: usize,
+    /// Image height.
+    pub height: usize,
+    /// Image width.
+    pub width: usize,
+    /// `[C, 3, H, W]` pixels.
+    pub pixels: PixelBuf,
+    /// 28-dim state.
+    pub state: Vec<f32>,
+}
+
+impl ObservationBuf {
+    /// Borrows it as an [`Observation`].
+    pub fn view(&self) -> Observation<'_> {
+        Observation {
+            cameras: self.cameras,
+            height: self.height,
+            width: self.width,
+            pixels: match &self.pixels {
+                PixelBuf::U8(p) => Pixels::U8(p),
+                PixelBuf::F32(p) => Pixels::F32(p),
+            },
+            state: &self.state,
+        }
+    }
+
+    /// A deterministic pseudo-random observation of the given size (for benchmarks): u8 pixels
+    /// from a linear congruential sequence, state from `state`.
+    pub fn synthetic(
+        cameras: usize,
+        height: usize,
+        width: usize,
+        state: Vec<f32>,
+    ) -> ObservationBuf {
+        let mut x: u32 = 0x9E37_79B9;
+        let pixels = (0..cameras * 3 * height * width)
+            .map(|_| {
+                x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (x >> 24) as u8
+            })
+            .collect();
+        ObservationBuf {
+            cameras,
+            height,
+            width,
+            pixels: PixelBuf::U8(pixels),
+            state,
+        }
+    }
+}
+
+fn f32s(view: &TensorView<'_>) -> Vec<f32> {
+    view.data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+/// Reads an observation file.
+pub fn read_observation(path: &Path) -> Result<ObservationBuf> {
+    let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let bad = |reason: String| PolicyError::TensorFile {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+    let names = || st.names().join(", ");
+    let images = st
+        .tensor("images")
+        .map_err(|_| bad(format!("no tensor `images` (found: {})", names())))?;
+    let state = st
+        .tensor("state")
+        .map_err(|_| bad(format!("no tensor `state` (found: {})", names())))?;
+    let shape = images.shape();
+    if shape.len() != 4 || shape[1] != 3 {
+        return Err(bad(format!(
+            "`images` has shape {shape:?}, expected [C, 3, H, W]"
+        )));
+    }
+    let pixels = match images.dtype() {
+        Dtype::U8 => PixelBuf::U8(images.data().to_vec()),
+        Dtype::F32 => PixelBuf::F32(f32s(&images)),
+        other => return Err(bad(format!("`images` is {other:?}, expected U8 or F32"))),
+    };
+    if state.dtype() != Dtype::F32 {
+        return Err(bad(format!("`state` is {:?}, expected F32", state.dtype())));
+    }
+    let n: usize = state.shape().iter().product();
+    let squeezed: Vec<usize> = state.shape().iter().copied().filter(|&d| d != 1).collect();
+    if n != STATE_DIM || squeezed.len() != 1 {
+        return Err(bad(format!(
+            "`state` has shape {:?}, expected [{STATE_DIM}]",
+            state.shape()
+        )));
+    }
+    Ok(ObservationBuf {
+        cameras: shape[0],
+        height: shape[2],
+        width: shape[3],
+        pixels,
+        state: f32s(&state),
+    })
+}
+
+fn le_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// Writes `tensors` (name, shape, f32 data) to `path` atomically: to a temporary file in the
+/// same directory, then renamed over `path`.
+pub fn write_f32_tensors(path: &Path, tensors: &[(&str, Vec<usize>, &[f32])]) -> Result<()> {
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(n, s, d)| (n.to_string(), s.clone(), le_bytes(d)))
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(n, s, b)| TensorView::new(Dtype::F32, s.clone(), b).map(|v| (n.as_str(), v)))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| PolicyError::TensorFile {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+    let data = safetensors::serialize(views, None).map_err(|e| PolicyError::TensorFile {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    write_atomic(path, &data)
+}
+
+/// Writes `data` to a temporary sibling of `path`, syncs it, and renames it over `path`, so a
+/// crash never leaves half a file.
+pub fn write_atomic(path: &Path, data: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let io = |source| PolicyError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let file_name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(data)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.map_err(io)
+}
+
+/// Writes a proposal as `embeddings` `[C, D]` and `actions` `[H, A]`.
+pub fn write_proposal(path: &Path, proposal: &Proposal) -> Result<()> {
+    write_f32_tensors(
+        path,
+        &[
+            (
+                "embeddings",
+                vec![proposal.views(), proposal.embedding_dim()],
+                proposal.embeddings(),
+            ),
+            (
+                "actions",
+                vec![proposal.horizon(), proposal.action_dim()],
+                proposal.actions(),
+            ),
+        ],
+    )
+}

@@ -1,0 +1,544 @@
+//! Conformance of every head on every runtime against an independent reference
+//! (scripts/reference.py: onnxruntime's Python API or torch.jit step by step, diffusers'
+//! DDPM/DDIM schedulers, numpy integrators), plus every validation error of package loading.
+
+mod fixtures;
+
+use std::path::Path;
+
+use fixtures::*;
+use policy_adapters::io::{read_observation, write_proposal};
+use policy_adapters::{LoadOptions, Policy, PolicyAdapter, PolicyError, RuntimeKind};
+
+fn runtimes() -> Vec<RuntimeKind> {
+    let mut r = vec![RuntimeKind::Ort];
+    if cfg!(feature = "tch") {
+        r.push(RuntimeKind::Tch);
+    }
+    r
+}
+
+fn opts(runtime: RuntimeKind) -> LoadOptions {
+    LoadOptions {
+        runtime: Some(runtime),
+        threads: Some(1),
+        ..LoadOptions::default()
+    }
+}
+
+/// One conformance case: a package text and the observation it sees.
+struct Case {
+    name: &'static str,
+    toml: String,
+    obs_hw: (usize, usize),
+    f32_pixels: bool,
+}
+
+fn cases() -> Vec<Case> {
+    let dp = |scheduler: &str, extra: &str| {
+        format!(
+            "{}{}\n[sampler]\nscheduler = \"{scheduler}\"\ncond_dim = {K}\nseed = 11\n{extra}",
+            common("diffusion", "bilinear", "rgb"),
+            iterative_networks("denoiser", "denoiser")
+        )
+    };
+    let fm = |integrator: &str, steps: usize, extra: &str| {
+        format!(
+            "{}{}\n[sampler]\nintegrator = \"{integrator}\"\nnum_steps = {steps}\ncond_dim = {K}\nseed = 5\n{extra}",
+            common("flow_matching", "bilinear", "rgb"),
+            iterative_networks("velocity", "velocity")
+        )
+    };
+    vec![
+        Case {
+            name: "act, u8 images resized bilinear, bgr",
+            toml: common("act", "bilinear", "bgr") + &act_networks("act"),
+            obs_hw: (12, 15),
+            f32_pixels: false,
+        },
+        Case {
+            name: "act, f32 images resized nearest, offset chunk",
+            toml: (common("act", "nearest", "rgb") + &act_networks("act"))
+                .replace("dim = 4\n", "dim = 4\noffset = 1\nsteps = 4\n"),
+            obs_hw: (5, 23),
+            f32_pixels: true,
+        },
+        Case {
+            name: "diffusion ddpm squaredcos_cap_v2 epsilon clipped, 100 steps",
+            toml: dp("ddpm", ""),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+        Case {
+            name: "diffusion ddpm linear sample-prediction fixed_large unclipped, 20 steps",
+            toml: dp(
+                "ddpm",
+                "beta_schedule = \"linear\"\nprediction_type = \"sample\"\nvariance_type = \"fixed_large\"\nclip_sample = false\nnum_inference_steps = 20\n",
+            ),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+        Case {
+            name: "diffusion ddpm sigmoid v-prediction trailing, 7 steps",
+            toml: dp(
+                "ddpm",
+                "beta_schedule = \"sigmoid\"\nprediction_type = \"v_prediction\"\ntimestep_spacing = \"trailing\"\nnum_inference_steps = 7\nclip_sample_range = 1.5\n",
+            ),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+        Case {
+            name: "diffusion ddim squaredcos_cap_v2 eta 0, 10 steps",
+            toml: dp("ddim", "num_inference_steps = 10\n"),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+        Case {
+            name: "diffusion ddim scaled_linear eta 0.5, alpha_bar_0 final, offset 1, 8 steps",
+            toml: dp(
+                "ddim",
+                "beta_schedule = \"scaled_linear\"\neta = 0.5\nset_alpha_to_one = false\nsteps_offset = 1\nnum_inference_steps = 8\nbeta_end = 0.012\nbeta_start = 0.00085\n",
+            ),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+        Case {
+            name: "diffusion ddim linspace, f32 timestep, 5 steps",
+            toml: dp("ddim", "timestep_spacing = \"linspace\"\ntimestep_dtype = \"f32\"\nnum_inference_steps = 5\n")
+                .replace("denoiser.onnx", "denoiser_ft.onnx")
+                .replace("denoiser.pt", "denoiser_ft.pt"),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+        Case {
+            name: "flow matching euler, 10 steps",
+            toml: fm("euler", 10, ""),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+        Case {
+            name: "flow matching midpoint, 4 steps",
+            toml: fm("midpoint", 4, ""),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+        Case {
+            name: "flow matching heun, 3 steps, time scale 1000",
+            toml: fm("heun", 3, "time_scale = 1000.0\n"),
+            obs_hw: (IMG_H, IMG_W),
+            f32_pixels: false,
+        },
+    ]
+}
+
+#[test]
+fn every_head_on_every_runtime_matches_the_independent_reference() {
+    let work = tempfile::tempdir().unwrap();
+    let mut jobs = Vec::new();
+    let mut checks = Vec::new();
+    for (ci, case) in cases().iter().enumerate() {
+        let pkg = package(&case.toml);
+        let pkg_path = work.path().join(format!("pkg{ci}"));
+        std::fs::rename(pkg.path(), &pkg_path).unwrap_or_else(|_| {
+            std::fs::create_dir_all(&pkg_path).unwrap();
+            std::fs::copy(pkg.path().join("policy.toml"), pkg_path.join("policy.toml")).unwrap();
+        });
+        let obs_path = work.path().join(format!("obs{ci}.safetensors"));
+        write_observation(
+            &obs_path,
+            case.obs_hw.0,
+            case.obs_hw.1,
+            case.f32_pixels,
+            100 + ci as u64,
+        );
+        let seed = if case.toml.contains("seed = 11") {
+            11
+        } else {
+            5
+        };
+        let noise_path = work.path().join(format!("noise{ci}.safetensors"));
+        write_noise(&noise_path, seed, 101);
+        let obs = read_observation(&obs_path).unwrap();
+        for rt in runtimes() {
+            let mut policy = Policy::load(&pkg_path, &opts(rt))
+                .unwrap_or_else(|e| panic!("{}: {rt}: load failed: {e}", case.name));
+            let proposal = policy.propose(&obs.view()).unwrap();
+            let ours = work.path().join(format!("ours{ci}_{rt}.safetensors"));
+            write_proposal(&ours, proposal).unwrap();
+            let theirs = work.path().join(format!("ref{ci}_{rt}.safetensors"));
+            jobs.push(serde_json::json!({
+                "package": pkg_path, "runtime": rt.name(), "observation": obs_path,
+                "noise": noise_path, "out": theirs,
+            }));
+            checks.push((case.name, rt, ours, theirs));
+        }
+    }
+    let jobs_path = work.path().join("jobs.json");
+    std::fs::write(&jobs_path, serde_json::to_string(&jobs).unwrap()).unwrap();
+    run_script("reference.py", &["--jobs", jobs_path.to_str().unwrap()]);
+    let mut failures = Vec::new();
+    for (name, rt, ours, theirs) in &checks {
+        for (tensor, atol, rtol) in [("embeddings", 1e-5, 1e-5), ("actions", 2e-4, 2e-4)] {
+            let (s1, a) = read_f32(ours, tensor);
+            let (s2, b) = read_f32(theirs, tensor);
+            assert_eq!(s1, s2, "{name} {rt} {tensor} shape");
+            let w = worst(&a, &b, atol, rtol);
+            let spread = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            eprintln!("{name} [{rt}] {tensor}: {w:.3} of tolerance, max |ref| {spread:.3}");
+            if w > 1.0 {
+                failures.push(format!(
+                    "{name} [{rt}] {tensor}: off by {w:.2}x tolerance\n ours {a:?}\n ref  {b:?}"
+                ));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+fn load_err(toml: &str, rt: RuntimeKind) -> PolicyError {
+    let dir = package(toml);
+    match Policy::load(dir.path(), &opts(rt)) {
+        Ok(_) => panic!("loaded a broken package:\n{toml}"),
+        Err(e) => e,
+    }
+}
+
+fn act_toml() -> String {
+    common("act", "bilinear", "rgb") + &act_networks("act")
+}
+
+fn dp_toml(extra: &str) -> String {
+    format!(
+        "{}{}\n[sampler]\nscheduler = \"ddim\"\ncond_dim = {K}\nnum_inference_steps = 4\n{extra}",
+        common("diffusion", "bilinear", "rgb"),
+        iterative_networks("denoiser", "denoiser")
+    )
+}
+
+#[test]
+fn package_description_errors_name_the_field() {
+    let rt = RuntimeKind::Ort;
+    let missing = tempfile::tempdir().unwrap();
+    let e = Policy::load(missing.path(), &opts(rt)).unwrap_err();
+    assert!(
+        matches!(&e, PolicyError::Io { path, .. } if path.ends_with("policy.toml")),
+        "{e}"
+    );
+
+    let e = load_err("format_version = 1\nhead = [", rt);
+    assert!(matches!(e, PolicyError::PackageSyntax { .. }), "{e}");
+
+    let e = load_err(
+        &act_toml().replace("[embedding]", "[embedding]\ndimm = 3"),
+        rt,
+    );
+    assert!(
+        matches!(&e, PolicyError::PackageSyntax { message, .. } if message.contains("dimm")),
+        "{e}"
+    );
+
+    let cases: Vec<(String, &str)> = vec![
+        (
+            act_toml().replace("format_version = 1", "format_version = 2"),
+            "format_version",
+        ),
+        (
+            act_toml().replace("std = [0.229, 0.224, 0.225]", "std = [0.229, 0.0, 0.225]"),
+            "observation.image.std",
+        ),
+        (
+            act_toml().replace("mean = [0.485, 0.456, 0.406]", "mean = [0.485, 0.456]"),
+            "observation.image.mean",
+        ),
+        (
+            act_toml().replace("state_indices = [0,", "state_indices = [28,"),
+            "observation.state_indices",
+        ),
+        (
+            act_toml().replace("state_indices = [0,", "state_indices = [2,"),
+            "observation.state_indices",
+        ),
+        (
+            act_toml().replace("cameras = [\"top\", \"wrist\"]", "cameras = []"),
+            "observation.cameras",
+        ),
+        (
+            act_toml().replace(
+                "mode = \"mean_std\"\nmean = [-0.5",
+                "mode = \"mean_std\"\nmean = [-0.5, 1.0",
+            ),
+            "observation.state_normalization",
+        ),
+        (
+            act_toml().replace("min = [-1.0", "min = [9.0"),
+            "action.normalization",
+        ),
+        (
+            act_toml().replace("dim = 4\n", "dim = 4\noffset = 6\n"),
+            "action.offset",
+        ),
+        (act_toml().replace("horizon = 6", "horizon = 0"), "action"),
+        (
+            act_toml().replace(
+                "[networks.policy]",
+                "[runtime]\ndevice = \"tpu\"\n\n[networks.policy]",
+            ),
+            "runtime.device",
+        ),
+        (act_toml() + "\n[sampler]\nsteps = 3\n", "sampler"),
+        (
+            act_toml().replace(
+                "outputs = { actions = \"action\" }",
+                "outputs = { action = \"action\" }",
+            ),
+            "networks.policy.outputs.action",
+        ),
+        (
+            dp_toml("num_inference_steps = 400\n").replace("num_inference_steps = 4\n", ""),
+            "sampler.num_inference_steps",
+        ),
+        (
+            dp_toml("").replace("scheduler = \"ddim\"", "scheduler = \"ddpm\"") + "eta = 0.3\n",
+            "sampler.eta",
+        ),
+        (
+            dp_toml("").replace("scheduler = \"ddim\"", "scheduler = \"dpm\""),
+            "sampler",
+        ),
+        (
+            dp_toml("steps_offset = 80\n")
+                .replace("num_inference_steps = 4", "num_inference_steps = 2"),
+            "sampler.steps_offset",
+        ),
+    ];
+    for (toml, field) in cases {
+        let e = load_err(&toml, rt);
+        match &e {
+            PolicyError::InvalidField { field: f, .. } => assert_eq!(f, field, "{e}"),
+            other => panic!("expected an error on `{field}`, got: {other}"),
+        }
+    }
+
+    let e = load_err(&act_toml().replace("head = \"act\"", "head = \"bet\""), rt);
+    assert!(
+        matches!(&e, PolicyError::UnknownHead { head, known, .. } if head == "bet" && known.contains("flow_matching")),
+        "{e}"
+    );
+}
+
+#[test]
+fn network_errors_name_the_network_and_tensor() {
+    for rt in runtimes() {
+        // A network the head needs is missing; one it does not use is present.
+        let e = load_err(
+            &act_toml().replace("[networks.policy]", "[networks.poliy]"),
+            rt,
+        );
+        assert!(
+            matches!(&e, PolicyError::NetworkSet { problem: "needs", network, .. } if network == "policy"),
+            "{e}"
+        );
+        let e = load_err(
+            &(act_toml() + &format!("\n[networks.extra]\nonnx = \"{}\"\n", model("encoder.onnx"))),
+            rt,
+        );
+        assert!(
+            matches!(&e, PolicyError::NetworkSet { problem: "does not use", network, .. } if network == "extra"),
+            "{e}"
+        );
+
+        // A model file that does not exist, or is not a model.
+        let e = load_err(
+            &act_toml()
+                .replace("act.onnx", "nope.onnx")
+                .replace("act.pt", "nope.pt"),
+            rt,
+        );
+        assert!(
+            matches!(&e, PolicyError::MissingModelFile { network, .. } if network == "policy"),
+            "{e}"
+        );
+        let e = load_err(
+            &act_toml()
+                .replace("act.onnx", "garbage.onnx")
+                .replace("act.pt", "garbage.pt"),
+            rt,
+        );
+        assert!(
+            matches!(&e, PolicyError::Runtime { network, .. } if network == "policy"),
+            "{e}"
+        );
+
+        // The package's horizon disagrees with the model's output shape.
+        let e = load_err(&act_toml().replace("horizon = 6", "horizon = 5"), rt);
+        assert!(
+            matches!(&e, PolicyError::TensorShape { network, tensor, .. } if network == "policy" && tensor == "action"),
+            "{rt}: {e}"
+        );
+
+        // NaN out of the network.
+        let e = load_err(
+            &(common("act", "bilinear", "rgb") + &act_networks("act_nan")),
+            rt,
+        );
+        assert!(
+            matches!(&e, PolicyError::NonFiniteOutput { network, tensor, .. } if network == "policy" && tensor == "action"),
+            "{rt}: {e}"
+        );
+    }
+
+    // ONNX declares names, types and shapes, so these are caught before any run.
+    let rt = RuntimeKind::Ort;
+    let e = load_err(
+        &act_toml().replace("state = \"observation.state\"", "state = \"obs.state\""),
+        rt,
+    );
+    assert!(
+        matches!(&e, PolicyError::TensorName { tensor, available, direction: "input", .. } if tensor == "obs.state" && available.contains("observation.state")),
+        "{e}"
+    );
+    let e = load_err(
+        &act_toml().replace(
+            "outputs = { actions = \"action\" }",
+            "outputs = { actions = \"actions\" }",
+        ),
+        rt,
+    );
+    assert!(
+        matches!(&e, PolicyError::TensorName { tensor, direction: "output", .. } if tensor == "actions"),
+        "{e}"
+    );
+    let e = load_err(&act_toml().replace("width = 10", "width = 11"), rt);
+    assert!(
+        matches!(&e, PolicyError::TensorShape { tensor, direction: "input", .. } if tensor == "observation.images"),
+        "{e}"
+    );
+    let e = load_err(&dp_toml("timestep_dtype = \"f32\"\n"), rt);
+    assert!(
+        matches!(&e, PolicyError::TensorType { tensor, expected, found, .. } if tensor == "timestep" && expected == "f32" && found.contains("64")),
+        "{e}"
+    );
+}
+
+#[test]
+fn observation_errors_are_reported_not_panicked() {
+    let dir = package(&act_toml());
+    let mut policy = Policy::load(dir.path(), &opts(RuntimeKind::Ort)).unwrap();
+    let px = vec![0u8; C * 3 * 9 * 9];
+    let state = [0.0f32; 28];
+    let good = policy_adapters::Observation {
+        cameras: C,
+        height: 9,
+        width: 9,
+        pixels: policy_adapters::Pixels::U8(&px),
+        state: &state,
+    };
+    policy.propose(&good).unwrap();
+    let short = [0.0f32; 14];
+    let mut nan_state = state;
+    nan_state[3] = f32::NAN;
+    let nan_px = vec![f32::NAN; C * 3 * 9 * 9];
+    for (obs, what) in [
+        (
+            policy_adapters::Observation { cameras: 3, ..good },
+            "camera",
+        ),
+        (
+            policy_adapters::Observation {
+                state: &short,
+                ..good
+            },
+            "state has 14",
+        ),
+        (
+            policy_adapters::Observation {
+                state: &nan_state,
+                ..good
+            },
+            "state[3]",
+        ),
+        (
+            policy_adapters::Observation { height: 8, ..good },
+            "pixel values",
+        ),
+        (
+            policy_adapters::Observation {
+                pixels: policy_adapters::Pixels::F32(&nan_px),
+                ..good
+            },
+            "not finite",
+        ),
+    ] {
+        match policy.propose(&obs) {
+            Err(PolicyError::Observation { reason }) => assert!(reason.contains(what), "{reason}"),
+            other => panic!("expected an observation error about {what}, got {other:?}"),
+        }
+    }
+}
+
+#[test]
+fn sampling_is_seeded_and_reseeding_replays() {
+    for toml in [
+        dp_toml(""),
+        format!(
+            "{}{}\n[sampler]\nintegrator = \"euler\"\nnum_steps = 3\ncond_dim = {K}\n",
+            common("flow_matching", "bilinear", "rgb"),
+            iterative_networks("velocity", "velocity")
+        ),
+    ] {
+        let dir = package(&toml.replace("scheduler = \"ddim\"", "scheduler = \"ddim\"\neta = 1.0"));
+        for rt in runtimes() {
+            let mut p = Policy::load(dir.path(), &opts(rt)).unwrap();
+            let obs_path = dir.path().join("obs.safetensors");
+            write_observation(&obs_path, IMG_H, IMG_W, false, 3);
+            let obs = read_observation(&obs_path).unwrap();
+            let first = p.propose(&obs.view()).unwrap().clone();
+            let second = p.propose(&obs.view()).unwrap().clone();
+            assert_ne!(
+                first.actions(),
+                second.actions(),
+                "the noise stream must advance"
+            );
+            assert_eq!(first.embeddings(), second.embeddings());
+            p.reset();
+            p.reseed(None);
+            assert_eq!(p.propose(&obs.view()).unwrap().actions(), first.actions());
+            p.reseed(Some(99));
+            assert_ne!(p.propose(&obs.view()).unwrap().actions(), first.actions());
+        }
+    }
+}
+
+#[test]
+fn proposal_files_round_trip() {
+    let dir = package(&act_toml());
+    let mut p = Policy::load(dir.path(), &opts(RuntimeKind::Ort)).unwrap();
+    let obs_path = dir.path().join("obs.safetensors");
+    write_observation(&obs_path, 16, 20, false, 1);
+    let obs = read_observation(&obs_path).unwrap();
+    let out = dir.path().join("out.safetensors");
+    let prop = p.propose(&obs.view()).unwrap().clone();
+    write_proposal(&out, &prop).unwrap();
+    assert_eq!(
+        read_f32(&out, "actions"),
+        (vec![H, A], prop.actions().to_vec())
+    );
+    assert_eq!(
+        read_f32(&out, "embeddings"),
+        (vec![C, D], prop.embeddings().to_vec())
+    );
+    assert!(std::fs::read_dir(dir.path()).unwrap().all(|e| !e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .ends_with(".tmp")));
+    std::fs::write(dir.path().join("bad.safetensors"), b"nope").unwrap();
+    assert!(matches!(
+        read_observation(&dir.path().join("bad.safetensors")),
+        Err(PolicyError::TensorFile { .. })
+    ));
+    assert!(matches!(
+        read_observation(Path::new("/nonexistent/obs.safetensors")),
+        Err(PolicyError::Io { .. })
+    ));
+}
