@@ -11,7 +11,9 @@
 
 pub mod clock;
 pub mod frame;
+pub mod kinematics;
 pub mod protocol;
+pub mod sim_arm;
 
 pub use frame::{CanFrame, FrameError, TimedFrame};
 pub mod transport;

@@ -69,18 +69,17 @@ impl FirmwareVersion {
         Ok(FirmwareVersion::new(num(major)?, num(minor)?, num(build)?))
     }
 
-    /// Find every `S-V` version in a 0x4AF reply blob, as piper_sdk does (the marker and the 5
-    /// bytes after it), and return it; two different versions in one blob are an error.
+    /// Find every `S-V` version in a 0x4AF reply blob, as piper_sdk does (the 8 bytes from the
+    /// marker on), and return it; two different versions in one blob are an error.
     pub fn from_reply(blob: &[u8]) -> Result<Self, FirmwareError> {
         let mut found: Option<FirmwareVersion> = None;
         let mut i = 0;
         while i + 3 <= blob.len() {
             if &blob[i..i + 3] == b"S-V" {
-                let end = blob[i..]
-                    .iter()
-                    .position(|&b| !(b.is_ascii_alphanumeric() || b == b'-' || b == b'.'))
-                    .map_or(blob.len(), |p| i + p);
-                let text = String::from_utf8_lossy(&blob[i..end.min(i + 12)]).into_owned();
+                // The version field is 8 bytes from the marker (piper_sdk reads 8 bytes;
+                // pyAgxArm's layout gives the field as [60:68], followed by the date).
+                let end = (i + 8).min(blob.len());
+                let text = String::from_utf8_lossy(&blob[i..end]).into_owned();
                 let v = Self::parse(&text)?;
                 match found {
                     Some(prev) if prev != v => {
