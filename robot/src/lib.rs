@@ -10,9 +10,11 @@
 //! `[14]` f32 commands).
 
 pub mod clock;
+pub mod driver;
 pub mod frame;
 pub mod kinematics;
 pub mod protocol;
+pub mod safety;
 pub mod sim_arm;
 
 pub use frame::{CanFrame, FrameError, TimedFrame};
