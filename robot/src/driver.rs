@@ -626,9 +626,14 @@ impl ArmDriver {
                 }
             }
             Phase::Enabled => {
-                if !self.enable_confirmed() && self.slots.iter().any(|s| s.fb.motors_time.is_some())
-                {
-                    // The drivers report disabled again (a reset, a power loss).
+                // The joint drivers report disabled again (a reset, a power loss). The gripper
+                // is not checked here: compliant mode disables it on purpose.
+                let dropped = self.slots.iter().any(|s| {
+                    s.spec.driver_feedback
+                        && s.fb.motors_time.is_some()
+                        && !s.fb.motors_enabled.iter().all(|&e| e)
+                });
+                if dropped {
                     let src = self.transport.name().to_string();
                     self.fault(now, src, FaultKind::EnableTimeout);
                     self.phase = Phase::Disabled;
@@ -687,7 +692,15 @@ impl ArmDriver {
             s.stale = stale;
             if let Some(st) = s.fb.status {
                 let cur = (st.status, st.err_code);
-                let bad = st.status != ArmStatusCode::Normal || st.err_code != 0;
+                // Teach record / execute / pause are states, not errors.
+                let benign = matches!(
+                    st.status,
+                    ArmStatusCode::Normal
+                        | ArmStatusCode::TeachRecord
+                        | ArmStatusCode::TeachExecute
+                        | ArmStatusCode::TeachPause
+                );
+                let bad = !benign || st.err_code != 0;
                 if bad && s.last_status != Some(cur) {
                     faults.push((
                         s.spec.name.clone(),

@@ -14,6 +14,7 @@ pub mod driver;
 pub mod frame;
 pub mod kinematics;
 pub mod protocol;
+pub mod rig;
 pub mod safety;
 pub mod sim_arm;
 

@@ -938,3 +938,68 @@ mod tests {
         );
     }
 }
+
+/// The simulated bimanual rig: two buses (left, right), each with a follower on base IDs and a
+/// leader on IDs offset by 0x10, all on one manual clock. The host side of each bus is handed
+/// out once by [`SimBimanual::take_host_ports`].
+pub struct SimBimanual {
+    /// The shared clock.
+    pub clock: crate::clock::ManualClock,
+    /// `[side][0 = follower, 1 = leader]`.
+    pub arms: [[SimArm; 2]; 2],
+    host: [Option<BusPort>; 2],
+}
+
+impl SimBimanual {
+    /// Four arms with the given firmware; the leaders start 0.05 rad away from the followers on
+    /// joint 1, as two physical arms never start exactly aligned.
+    pub fn new(firmware: FirmwareVersion) -> Self {
+        Self::with(firmware, |_, _, _| {})
+    }
+
+    /// As [`SimBimanual::new`], with `tweak(side, is_leader, config)` applied to each arm's
+    /// configuration first.
+    pub fn with(
+        firmware: FirmwareVersion,
+        mut tweak: impl FnMut(usize, bool, &mut SimArmConfig),
+    ) -> Self {
+        let clock = crate::clock::ManualClock::new();
+        let mk = |side: usize, tweak: &mut dyn FnMut(usize, bool, &mut SimArmConfig)| {
+            let name = ["left", "right"][side];
+            let bus = crate::transport::bus::VirtualBus::new(Arc::new(clock.clone()));
+            let mut f = SimArmConfig::follower(&format!("{name}/follower"), firmware);
+            let mut l = SimArmConfig::rig_leader(&format!("{name}/leader"), firmware);
+            l.initial_joints[0] += 0.05;
+            tweak(side, false, &mut f);
+            tweak(side, true, &mut l);
+            let arms = [
+                SimArm::new(f, bus.port("follower")),
+                SimArm::new(l, bus.port("leader")),
+            ];
+            (arms, bus.port("host"))
+        };
+        let (left, lh) = mk(0, &mut tweak);
+        let (right, rh) = mk(1, &mut tweak);
+        SimBimanual {
+            clock,
+            arms: [left, right],
+            host: [Some(lh), Some(rh)],
+        }
+    }
+
+    /// The host's ports on the left and right buses (once; later calls return `None`).
+    pub fn take_host_ports(&mut self) -> Option<(BusPort, BusPort)> {
+        Some((self.host[0].take()?, self.host[1].take()?))
+    }
+
+    /// Advance the clock by `dt` and step every arm.
+    pub fn step(&mut self, dt: Duration) {
+        self.clock.advance(dt);
+        let now = self.clock.now();
+        for side in &mut self.arms {
+            for arm in side {
+                arm.step(now);
+            }
+        }
+    }
+}

@@ -9,7 +9,8 @@ use std::f64::consts::PI;
 /// Bytes that carry meaning for each ID; the rest is padding the encoder writes as zero.
 fn meaningful_mask(base: u16) -> [bool; 8] {
     let n = match base {
-        0x158 | 0x471 | 0x472 => 2,
+        0x158 => 1,
+        0x471 | 0x472 => 2,
         0x47C => 3,
         0x191 => 3,
         0x470 => 4,
