@@ -4,6 +4,7 @@
 //! `(1765650000.000100) can_left 2A5#0000271000004E20`. IDs of 3 hex digits are standard, of 8
 //! extended; `ID#R` (optionally `ID#R<dlc>`) is a remote frame. CAN FD records (`ID##...`) and
 //! error frames (CAN_ERR_FLAG set) are refused with the line number, since PiPER uses neither.
+//! A trailing direction field (`R` / `T`, as python-can's canutils writer adds) is accepted.
 //! Timestamps are kept to the microsecond exactly (parsed as integers, not floats).
 
 use super::{CanTransport, TransportError};
@@ -75,6 +76,11 @@ pub fn parse_line(text: &str, file: &str, line: usize) -> Result<LogRecord, Cand
     let ts = parts.next().ok_or_else(|| bad("empty line"))?;
     let iface = parts.next().ok_or_else(|| bad("no interface name"))?;
     let body = parts.next().ok_or_else(|| bad("no frame"))?;
+    // python-can's canutils writer (and can-utils with -x) append the direction, R or T.
+    match parts.next() {
+        None | Some("R") | Some("T") => {}
+        Some(_) => return Err(bad("extra fields after the frame")),
+    }
     if parts.next().is_some() {
         return Err(bad("extra fields after the frame"));
     }
@@ -263,8 +269,16 @@ impl Drop for CandumpWriter {
 /// interface are played when `iface` is given.
 pub struct CandumpReplay {
     name: String,
-    records: std::vec::IntoIter<LogRecord>,
+    records: std::iter::Peekable<std::vec::IntoIter<LogRecord>>,
     sent: Vec<CanFrame>,
+    pace: Option<Pace>,
+}
+
+/// Real-time (or simulated-time) playback: a record is due once as much clock time has passed
+/// since the first receive as log time since the first record.
+struct Pace {
+    clock: std::sync::Arc<dyn crate::clock::Clock>,
+    start: Option<(Duration, Duration)>,
 }
 
 impl CandumpReplay {
@@ -286,9 +300,17 @@ impl CandumpReplay {
             .collect();
         CandumpReplay {
             name: name.to_string(),
-            records: recs.into_iter(),
+            records: recs.into_iter().peekable(),
             sent: Vec::new(),
+            pace: None,
         }
+    }
+
+    /// Release records at the pace they were recorded, on `clock` (without this, every record
+    /// is available at once, which suits decoding).
+    pub fn paced(mut self, clock: std::sync::Arc<dyn crate::clock::Clock>) -> Self {
+        self.pace = Some(Pace { clock, start: None });
+        self
     }
 
     /// Frames sent to the replay.
@@ -297,8 +319,8 @@ impl CandumpReplay {
     }
 
     /// Whether every record has been played.
-    pub fn is_exhausted(&self) -> bool {
-        self.records.len() == 0
+    pub fn is_exhausted(&mut self) -> bool {
+        self.records.peek().is_none()
     }
 }
 
@@ -311,6 +333,16 @@ impl CanTransport for CandumpReplay {
         Ok(())
     }
     fn try_recv(&mut self) -> Result<Option<TimedFrame>, TransportError> {
+        if let Some(p) = &mut self.pace {
+            let Some(next) = self.records.peek() else {
+                return Ok(None);
+            };
+            let now = p.clock.now();
+            let (clock0, log0) = *p.start.get_or_insert((now, next.time));
+            if next.time.saturating_sub(log0) > now.saturating_sub(clock0) {
+                return Ok(None);
+            }
+        }
         Ok(self.records.next().map(|r| TimedFrame {
             time: r.time,
             frame: r.frame,
