@@ -15,8 +15,21 @@
 //! | [`calibration`] | 7 | per-mode quantile thresholds |
 //! | [`config`] | 8 | the TOML configuration |
 
+pub mod calibration;
 pub mod config;
 pub mod memory;
+pub mod monitor;
+pub mod query;
+pub mod replay;
 pub mod retrieval;
+pub mod scoring;
 pub mod synthetic;
 pub mod trajectory;
+pub mod windows;
+
+pub use config::Config;
+pub use memory::{Dtype, Memory};
+pub use monitor::{Evaluation, HandoffMonitor, Mode, Monitor, Reason, Thresholds};
+pub use query::Query;
+pub use retrieval::{BackendChoice, CpuBackend, CpuOptions, RetrievalBackend};
+pub use trajectory::Trajectory;

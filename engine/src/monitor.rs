@@ -1,0 +1,698 @@
+//! The AutoIntervene monitor: one [`Monitor::evaluate`] call per query runs retrieval (global
+//! or phase-local), scoring, risk smoothing, the acceptance test and the bidirectional
+//! authority selector (SPEC.md sections 3-5).
+//!
+//! Decision (mode `beta`): accepted iff `s >= theta_s^beta` and `r_bar <= theta_r^beta` and
+//! the reason is neither `empty` nor `exhausted`.
+//! Policy mode: accepted -> `c = 0`, otherwise `c += 1`; `c >= L_pol` -> operator.
+//! Operator mode: accepted -> `c += 1`, otherwise `c = 0`; `c >= L_op` -> policy.
+//! On a switch: `c = 0`, the risk history empties, the windows are dropped.
+
+use std::collections::VecDeque;
+use std::ops::Range;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::MonitorConfig;
+use crate::memory::Memory;
+use crate::query::{Query, QueryError};
+use crate::retrieval::{
+    candidates_for, rescore, Hit, Neighbour, RetrievalBackend, RetrievalError, Scope,
+};
+use crate::scoring::{Scorer, Scores};
+use crate::windows::{TrajectoryMatch, Windows};
+
+/// Who controls the robot (`beta`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// The policy (`pol`): phase-local retrieval.
+    Policy,
+    /// The operator (`op`): global retrieval over background proposals.
+    Operator,
+}
+
+impl Mode {
+    /// `policy` or `operator`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Policy => "policy",
+            Mode::Operator => "operator",
+        }
+    }
+    /// The other mode.
+    pub fn other(self) -> Mode {
+        match self {
+            Mode::Policy => Mode::Operator,
+            Mode::Operator => Mode::Policy,
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "policy" => Ok(Mode::Policy),
+            "operator" => Ok(Mode::Operator),
+            _ => Err(format!("unknown mode {s:?}, expected policy or operator")),
+        }
+    }
+}
+
+/// Why an evaluation was (not) accepted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reason {
+    /// Both thresholds met.
+    Accepted,
+    /// A threshold missed (or no thresholds: calibration).
+    Rejected,
+    /// The retrieval set was empty: no scores.
+    Empty,
+    /// Every phase-local window is at its trajectory's end (scored, but a rejection).
+    Exhausted,
+}
+
+impl Reason {
+    /// The SPEC's spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reason::Accepted => "accepted",
+            Reason::Rejected => "rejected",
+            Reason::Empty => "empty",
+            Reason::Exhausted => "exhausted",
+        }
+    }
+}
+
+/// The thresholds of one mode.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModeThresholds {
+    /// `theta_s^beta`: the lower visual-support threshold.
+    pub visual_support: f64,
+    /// `theta_r^beta`: the upper action-risk threshold.
+    pub action_risk: f64,
+    /// Calibration samples behind them.
+    pub samples: usize,
+}
+
+/// Thresholds of both modes (the `calibrate` output).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Thresholds {
+    /// Under policy control.
+    pub policy: ModeThresholds,
+    /// Under operator control.
+    pub operator: ModeThresholds,
+}
+
+impl Thresholds {
+    /// The thresholds of a mode.
+    pub fn of(&self, mode: Mode) -> &ModeThresholds {
+        match mode {
+            Mode::Policy => &self.policy,
+            Mode::Operator => &self.operator,
+        }
+    }
+
+    /// Reads a thresholds JSON file and checks every number is finite.
+    pub fn load(path: &std::path::Path) -> Result<Self, MonitorError> {
+        let text = std::fs::read_to_string(path).map_err(|e| MonitorError::Thresholds {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let t: Thresholds = serde_json::from_str(&text).map_err(|e| MonitorError::Thresholds {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        for (mode, m) in [("policy", t.policy), ("operator", t.operator)] {
+            if !m.visual_support.is_finite() || !m.action_risk.is_finite() {
+                return Err(MonitorError::Thresholds {
+                    path: path.display().to_string(),
+                    message: format!("{mode} thresholds must be finite numbers"),
+                });
+            }
+        }
+        Ok(t)
+    }
+}
+
+/// Errors of the monitor.
+#[derive(Debug, thiserror::Error)]
+pub enum MonitorError {
+    /// The configuration does not fit the memory.
+    #[error("config does not fit the memory: {0}")]
+    Mismatch(String),
+    /// A refused query.
+    #[error(transparent)]
+    Query(#[from] QueryError),
+    /// The retrieval backend failed.
+    #[error(transparent)]
+    Retrieval(#[from] RetrievalError),
+    /// A task label with no entries.
+    #[error("task {task:?} has no entries in the memory (tasks: {known})")]
+    UnknownTask {
+        /// The requested task.
+        task: String,
+        /// The tasks the memory has.
+        known: String,
+    },
+    /// A thresholds file that cannot be used.
+    #[error("thresholds {path}: {message}")]
+    Thresholds {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// Precomputed neighbours were given where the retrieval set is not global.
+    #[error("precomputed candidates apply only to operator-mode (global) evaluations")]
+    NotGlobal,
+}
+
+/// The result of one evaluation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation {
+    /// The step `t` this evaluation decides.
+    pub step: u64,
+    /// The mode it was evaluated in.
+    pub mode: Mode,
+    /// Scores, unless the retrieval set was empty.
+    pub scores: Option<Scores>,
+    /// `r_bar`, when scored.
+    pub smoothed_risk: Option<f64>,
+    /// Whether the proposal was accepted.
+    pub accepted: bool,
+    /// Why.
+    pub reason: Reason,
+    /// The persistence counter after the decision.
+    pub counter: usize,
+    /// Authority after the decision.
+    pub authority: Mode,
+    /// Whether authority changed at this evaluation.
+    pub switched: bool,
+    /// Whether the phase-local windows were (re)initialised at this evaluation.
+    pub windows_initialised: bool,
+    /// Whether the windows were advanced by the update rule at this evaluation.
+    pub windows_updated: bool,
+}
+
+/// A handoff monitor: a query in, a decision and the authority out. AutoIntervene's
+/// [`Monitor`] implements it; baselines and ablations implement it too (reusing the parts).
+pub trait HandoffMonitor: Send {
+    /// Evaluates the query that decides step `step` (steps count executed actions).
+    fn evaluate(&mut self, query: &Query, step: u64) -> Result<&Evaluation, MonitorError>;
+    /// Who controls the robot now.
+    fn authority(&self) -> Mode;
+    /// Starts a new episode with `start` in control.
+    fn reset(&mut self, start: Mode);
+    /// Forces authority (an operator's manual takeover or release); behaves like a switch.
+    fn force_authority(&mut self, mode: Mode);
+}
+
+/// Candidates kept per trajectory when windows are (re)initialised, for exact rescoring.
+const PER_TRAJECTORY_CANDIDATES: usize = 4;
+
+/// The AutoIntervene monitor (see the module docs).
+pub struct Monitor {
+    memory: Arc<Memory>,
+    backend: Box<dyn RetrievalBackend>,
+    config: MonitorConfig,
+    thresholds: Option<Thresholds>,
+    switching: bool,
+    authority: Mode,
+    counter: usize,
+    history: VecDeque<f64>,
+    windows: Option<Windows>,
+    /// Entries the monitor may use (one task's), or all.
+    restrict: Option<Vec<Range<u32>>>,
+    /// Trajectories in scope, as entry ranges (for window initialisation).
+    segments: Vec<Range<u32>>,
+    segment_trajectory: Vec<usize>,
+    scorer: Scorer,
+    hits: Vec<Vec<Hit>>,
+    neighbours: Vec<Neighbour>,
+    matches: Vec<TrajectoryMatch>,
+    ranges: Vec<Range<u32>>,
+    row: Vec<f64>,
+    last: Evaluation,
+}
+
+impl std::fmt::Debug for Monitor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Monitor")
+            .field("backend", &self.backend.name())
+            .field("authority", &self.authority)
+            .field("counter", &self.counter)
+            .field("windows", &self.windows)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Monitor {
+    /// A monitor over the backend's memory. `thresholds` may be `None` (calibration: nothing is
+    /// accepted). Checks that the config fits the memory (`C`, `H_r`, groups within `A`).
+    pub fn new(
+        backend: Box<dyn RetrievalBackend>,
+        config: &MonitorConfig,
+        thresholds: Option<Thresholds>,
+        start: Mode,
+    ) -> Result<Self, MonitorError> {
+        let memory = backend.memory().clone();
+        if config.views != memory.views() {
+            return Err(MonitorError::Mismatch(format!(
+                "monitor.views = {} but the memory has C = {}",
+                config.views,
+                memory.views()
+            )));
+        }
+        if config.chunk_steps != memory.chunk_steps() {
+            return Err(MonitorError::Mismatch(format!(
+                "monitor.chunk_steps = {} but the memory was built with H_r = {}",
+                config.chunk_steps,
+                memory.chunk_steps()
+            )));
+        }
+        for g in &config.groups {
+            if g.dims[1] > memory.action_dim() || g.dims[0] >= g.dims[1] {
+                return Err(MonitorError::Mismatch(format!(
+                    "group {:?} dims {:?} do not fit A = {}",
+                    g.name,
+                    g.dims,
+                    memory.action_dim()
+                )));
+            }
+        }
+        let scorer = Scorer::new(
+            config.groups.iter().map(|g| g.range()).collect(),
+            config.m,
+            memory.sigma(),
+        );
+        let mut m = Self {
+            memory,
+            backend,
+            config: config.clone(),
+            thresholds,
+            switching: true,
+            authority: start,
+            counter: 0,
+            history: VecDeque::with_capacity(config.w + 1),
+            windows: None,
+            restrict: None,
+            segments: Vec::new(),
+            segment_trajectory: Vec::new(),
+            scorer,
+            hits: Vec::new(),
+            neighbours: Vec::new(),
+            matches: Vec::new(),
+            ranges: Vec::new(),
+            row: Vec::new(),
+            last: Evaluation {
+                step: 0,
+                mode: start,
+                scores: None,
+                smoothed_risk: None,
+                accepted: false,
+                reason: Reason::Empty,
+                counter: 0,
+                authority: start,
+                switched: false,
+                windows_initialised: false,
+                windows_updated: false,
+            },
+        };
+        m.set_segments();
+        Ok(m)
+    }
+
+    /// Restricts retrieval to the entries of trajectories labelled `task` (a multi-task memory
+    /// serving one task).
+    pub fn restrict_to_task(&mut self, task: &str) -> Result<(), MonitorError> {
+        let ranges = self.memory.task_ranges(task);
+        if ranges.is_empty() {
+            let mut known: Vec<String> = self
+                .memory
+                .summary()
+                .tasks
+                .into_iter()
+                .map(|(t, _)| t.unwrap_or_else(|| "<none>".into()))
+                .collect();
+            known.dedup();
+            return Err(MonitorError::UnknownTask {
+                task: task.to_string(),
+                known: known.join(", "),
+            });
+        }
+        let mut ranges = ranges;
+        crate::retrieval::normalize_ranges(&mut ranges);
+        self.restrict = Some(ranges);
+        self.set_segments();
+        self.windows = None;
+        Ok(())
+    }
+
+    fn set_segments(&mut self) {
+        self.segments.clear();
+        self.segment_trajectory.clear();
+        for (i, t) in self.memory.trajectories().iter().enumerate() {
+            let r = t.entry_range();
+            let inside = match &self.restrict {
+                None => true,
+                Some(rs) => rs.iter().any(|x| x.start <= r.start && r.end <= x.end),
+            };
+            if inside {
+                self.segments.push(r);
+                self.segment_trajectory.push(i);
+            }
+        }
+    }
+
+    /// Enables or disables authority switching (`--forced`, calibration). Counters still count.
+    pub fn set_switching(&mut self, on: bool) {
+        self.switching = on;
+    }
+
+    /// Sets or clears the thresholds (`None`: nothing is accepted, as during calibration).
+    pub fn set_thresholds(&mut self, thresholds: Option<Thresholds>) {
+        self.thresholds = thresholds;
+    }
+
+    /// Batched global retrieval for [`Monitor::evaluate_with_candidates`]: the `k` best
+    /// candidates of each query (`[n][C][D]`, normalised) over the operator-mode scope.
+    pub fn batch_candidates(
+        &mut self,
+        queries: &[f32],
+        k: usize,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), MonitorError> {
+        let scope = match &self.restrict {
+            None => Scope::All,
+            Some(r) => Scope::Ranges(r),
+        };
+        self.backend.top_k(queries, scope, k, out)?;
+        Ok(())
+    }
+
+    /// The memory.
+    pub fn memory(&self) -> &Arc<Memory> {
+        &self.memory
+    }
+
+    /// The backend's name.
+    pub fn backend_name(&self) -> String {
+        self.backend.name()
+    }
+
+    /// The current phase-local windows (policy mode, after initialisation).
+    pub fn windows(&self) -> Option<&Windows> {
+        self.windows.as_ref()
+    }
+
+    /// The monitor configuration.
+    pub fn config(&self) -> &MonitorConfig {
+        &self.config
+    }
+
+    /// An empty query of this monitor's shape.
+    pub fn new_query(&self) -> Query {
+        Query::with_shape(
+            self.memory.views(),
+            self.memory.dim(),
+            self.memory.chunk_steps(),
+            self.memory.action_dim(),
+        )
+    }
+
+    fn check_query(&self, query: &Query) -> Result<(), MonitorError> {
+        let want = (
+            self.memory.views(),
+            self.memory.dim(),
+            self.memory.chunk_steps(),
+            self.memory.action_dim(),
+        );
+        if query.shape() != want {
+            return Err(MonitorError::Mismatch(format!(
+                "query shape (C, D, H_r, A) = {:?} but the memory has {:?}",
+                query.shape(),
+                want
+            )));
+        }
+        Ok(())
+    }
+
+    /// (Re)initialises the windows from a global match of `query` over the trajectories in scope.
+    fn initialise_windows(&mut self, query: &Query, step: u64) -> Result<(), MonitorError> {
+        self.backend.top_k_per_segment(
+            query.embeddings_f32(),
+            &self.segments,
+            PER_TRAJECTORY_CANDIDATES,
+            &mut self.hits,
+        )?;
+        self.matches.clear();
+        for (s, hits) in self.hits.iter().enumerate() {
+            if hits.is_empty() {
+                continue;
+            }
+            rescore(
+                &self.memory,
+                query.embeddings_f64(),
+                hits,
+                1,
+                &mut self.row,
+                &mut self.neighbours,
+            );
+            let best = self.neighbours[0];
+            let (trajectory, u) = self.memory.locate(best.entry);
+            debug_assert_eq!(trajectory, self.segment_trajectory[s]);
+            self.matches.push(TrajectoryMatch {
+                trajectory,
+                u,
+                score: best.score,
+            });
+        }
+        self.windows = Some(Windows::initialise(
+            &self.memory,
+            &mut self.matches,
+            self.config.j,
+            self.config.b,
+            step,
+        ));
+        Ok(())
+    }
+
+    /// Evaluates the query deciding step `step` with candidates the caller already retrieved
+    /// over the whole scope (the batched calibration path). Operator mode only.
+    pub fn evaluate_with_candidates(
+        &mut self,
+        query: &Query,
+        step: u64,
+        hits: &[Hit],
+    ) -> Result<&Evaluation, MonitorError> {
+        self.check_query(query)?;
+        if self.authority != Mode::Operator {
+            return Err(MonitorError::NotGlobal);
+        }
+        self.neighbours.clear();
+        rescore(
+            &self.memory,
+            query.embeddings_f64(),
+            hits,
+            self.config.k,
+            &mut self.row,
+            &mut self.neighbours,
+        );
+        self.decide(query, step, false, false)
+    }
+
+    /// The scope of an operator-mode evaluation, for callers batching global retrievals.
+    pub fn global_scope(&self) -> Scope<'_> {
+        match &self.restrict {
+            None => Scope::All,
+            Some(r) => Scope::Ranges(r),
+        }
+    }
+
+    fn retrieve(&mut self, query: &Query, step: u64) -> Result<(bool, bool), MonitorError> {
+        let k = self.config.k;
+        let mut initialised = false;
+        let mut exhausted = false;
+        let scope_empty;
+        match self.authority {
+            Mode::Operator => {
+                scope_empty = self.global_scope().count(self.memory.len()) == 0;
+                if !scope_empty {
+                    let scope = match &self.restrict {
+                        None => Scope::All,
+                        Some(r) => Scope::Ranges(r),
+                    };
+                    self.backend.top_k(
+                        query.embeddings_f32(),
+                        scope,
+                        candidates_for(k),
+                        &mut self.hits,
+                    )?;
+                }
+            }
+            Mode::Policy => {
+                if self.windows.is_none() {
+                    self.initialise_windows(query, step)?;
+                    initialised = true;
+                }
+                let windows = self.windows.as_ref().expect("initialised above");
+                windows.ranges(&self.memory, &mut self.ranges);
+                exhausted = windows.exhausted();
+                scope_empty = self.ranges.is_empty();
+                if !scope_empty {
+                    self.backend.top_k(
+                        query.embeddings_f32(),
+                        Scope::Ranges(&self.ranges),
+                        candidates_for(k),
+                        &mut self.hits,
+                    )?;
+                }
+            }
+        }
+        self.neighbours.clear();
+        if !scope_empty {
+            let hits = std::mem::take(&mut self.hits);
+            rescore(
+                &self.memory,
+                query.embeddings_f64(),
+                &hits[0],
+                k,
+                &mut self.row,
+                &mut self.neighbours,
+            );
+            self.hits = hits;
+        }
+        Ok((initialised, exhausted))
+    }
+
+    /// Scoring, window update, smoothing, decision and authority, given `self.neighbours`.
+    fn decide(
+        &mut self,
+        query: &Query,
+        step: u64,
+        initialised: bool,
+        exhausted: bool,
+    ) -> Result<&Evaluation, MonitorError> {
+        let mode = self.authority;
+        let mut scores = self.last.scores.take().unwrap_or_default();
+        let scored =
+            self.scorer
+                .score(&self.memory, query.actions(), &self.neighbours, &mut scores);
+        let mut updated = false;
+        if scored && mode == Mode::Policy {
+            if let Some(w) = self.windows.as_mut() {
+                updated = w.update(&scores.references, step, self.config.u_win);
+            }
+        }
+        let smoothed = if scored {
+            self.history.push_back(scores.action_risk);
+            while self.history.len() > self.config.w {
+                self.history.pop_front();
+            }
+            Some(self.history.iter().sum::<f64>() / self.history.len() as f64)
+        } else {
+            None
+        };
+        let reason = if !scored {
+            Reason::Empty
+        } else if exhausted {
+            Reason::Exhausted
+        } else {
+            match &self.thresholds {
+                Some(t) => {
+                    let th = t.of(mode);
+                    if scores.visual_support >= th.visual_support
+                        && smoothed.expect("scored") <= th.action_risk
+                    {
+                        Reason::Accepted
+                    } else {
+                        Reason::Rejected
+                    }
+                }
+                None => Reason::Rejected,
+            }
+        };
+        let accepted = reason == Reason::Accepted;
+        let mut switched = false;
+        match mode {
+            Mode::Policy => {
+                self.counter = if accepted { 0 } else { self.counter + 1 };
+                if self.switching && self.counter >= self.config.l_pol {
+                    switched = true;
+                }
+            }
+            Mode::Operator => {
+                self.counter = if accepted { self.counter + 1 } else { 0 };
+                if self.switching && self.counter >= self.config.l_op {
+                    switched = true;
+                }
+            }
+        }
+        if switched {
+            self.switch_to(mode.other());
+        }
+        self.last = Evaluation {
+            step,
+            mode,
+            scores: scored.then_some(scores),
+            smoothed_risk: smoothed,
+            accepted,
+            reason,
+            counter: self.counter,
+            authority: self.authority,
+            switched,
+            windows_initialised: initialised,
+            windows_updated: updated,
+        };
+        Ok(&self.last)
+    }
+
+    fn switch_to(&mut self, mode: Mode) {
+        self.authority = mode;
+        self.counter = 0;
+        self.history.clear();
+        self.windows = None;
+    }
+
+    /// The last evaluation.
+    pub fn last(&self) -> &Evaluation {
+        &self.last
+    }
+}
+
+impl HandoffMonitor for Monitor {
+    fn evaluate(&mut self, query: &Query, step: u64) -> Result<&Evaluation, MonitorError> {
+        self.check_query(query)?;
+        let (initialised, exhausted) = self.retrieve(query, step)?;
+        self.decide(query, step, initialised, exhausted)
+    }
+
+    fn authority(&self) -> Mode {
+        self.authority
+    }
+
+    fn reset(&mut self, start: Mode) {
+        self.switch_to(start);
+    }
+
+    fn force_authority(&mut self, mode: Mode) {
+        if mode != self.authority {
+            self.switch_to(mode);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;
