@@ -542,3 +542,42 @@ fn proposal_files_round_trip() {
         Err(PolicyError::Io { .. })
     ));
 }
+
+/// The worked export script on a randomly initialised LeRobot ACT (no download: pretrained
+/// backbone off): the package must load on every runtime and propose what LeRobot's own
+/// `predict_action_chunk` (with its own normalisation) predicts for the same observation.
+#[test]
+fn exported_lerobot_act_package_proposes_what_lerobot_predicts() {
+    require_modules(&["torch", "onnx", "lerobot", "safetensors"]);
+    let work = tempfile::tempdir().unwrap();
+    let pkg = work.path().join("act");
+    let check = work.path().join("check.safetensors");
+    run_script(
+        "export_lerobot_act.py",
+        &[
+            "--random-init",
+            "--cameras",
+            "top,left_wrist,right_wrist",
+            "--image-size",
+            "96x128",
+            "--out",
+            pkg.to_str().unwrap(),
+            "--check",
+            check.to_str().unwrap(),
+        ],
+    );
+    let obs = read_observation(&check).unwrap();
+    let (ashape, expected_actions) = read_f32(&check, "expected_actions");
+    let (eshape, expected_emb) = read_f32(&check, "expected_embeddings");
+    assert_eq!(ashape, vec![100, 14]);
+    assert_eq!(eshape, vec![3, 512]);
+    for rt in runtimes() {
+        let mut policy = Policy::load(&pkg, &opts(rt)).unwrap_or_else(|e| panic!("{rt}: {e}"));
+        let p = policy.propose(&obs.view()).unwrap();
+        assert_eq!((p.horizon(), p.action_dim(), p.views(), p.embedding_dim()), (100, 14, 3, 512));
+        let wa = worst(p.actions(), &expected_actions, 1e-3, 1e-3);
+        let we = worst(p.embeddings(), &expected_emb, 1e-4, 1e-3);
+        eprintln!("lerobot act [{rt}]: actions {wa:.3}, embeddings {we:.3} of tolerance");
+        assert!(wa <= 1.0 && we <= 1.0, "{rt}: actions {wa}, embeddings {we} x tolerance");
+    }
+}
