@@ -85,6 +85,7 @@ fn f32s(view: &TensorView<'_>) -> Vec<f32> {
 /// Reads an observation file.
 pub fn read_observation(path: &Path) -> Result<ObservationBuf> {
     let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
+        action: "read",
         path: path.to_path_buf(),
         source,
     })?;
@@ -163,6 +164,7 @@ pub fn write_f32_tensors(path: &Path, tensors: &[(&str, Vec<usize>, &[f32])]) ->
 pub fn write_atomic(path: &Path, data: &[u8]) -> Result<()> {
     use std::io::Write;
     let io = |source| PolicyError::Io {
+        action: "write",
         path: path.to_path_buf(),
         source,
     };

@@ -220,9 +220,10 @@ pub struct PackageConfig {
 }
 
 impl PackageConfig {
-    /// Reads and validates `DIR/policy.toml` (or the file itself if `path` is a file).
+    /// Reads and validates `DIR/policy.toml` (or `path` itself if it names a `.toml` file).
     pub fn read(path: &Path) -> Result<PackageConfig> {
-        let (dir, file) = if path.is_dir() {
+        let is_file = path.extension().is_some_and(|e| e == "toml") && !path.is_dir();
+        let (dir, file) = if !is_file {
             (path.to_path_buf(), path.join(PACKAGE_FILE))
         } else {
             let dir = path
@@ -231,6 +232,7 @@ impl PackageConfig {
             (dir, path.to_path_buf())
         };
         let text = std::fs::read_to_string(&file).map_err(|source| PolicyError::Io {
+            action: "read",
             path: file.clone(),
             source,
         })?;
