@@ -2,3 +2,60 @@
 //!
 //! This crate holds shader sources only; `engine`'s GPU backend compiles them with wgpu.
 //! Keeping them in a crate of their own lets a shader change rebuild just what includes it.
+//!
+//! WGSL has no include directive, so a kernel is compiled from parts, in this order:
+//!
+//! | kernel | parts |
+//! |---|---|
+//! | scan (one query x one task: fused min cross-view cosine + top-K) | a row loader, [`TOPK`], [`SCAN`] |
+//! | gemm (batched: tiled `Q_v X_v^T`, minimum over views) | a row loader, [`GEMM`] |
+//! | select (top-K of score-matrix rows) | [`TOPK`], [`SELECT`] |
+//! | merge (task candidate lists -> final top-K per query or segment) | [`TOPK`], [`MERGE`] |
+//!
+//! The row loaders ([`ROWS_F32`], [`ROWS_F16`], [`ROWS_F16_PACKED`]) read one 8-element block
+//! of a stored row as f32, whatever the storage; [`ROWS_F16`] needs the `shader-f16` feature
+//! (it starts with `enable f16;`, so it must come first), [`ROWS_F16_PACKED`] does not.
+
+/// Row loader for f32 storage (binding 1: `array<vec4<f32>>`).
+pub const ROWS_F32: &str = include_str!("../wgsl/rows_f32.wgsl");
+/// Row loader for f16 storage with the `shader-f16` feature (binding 1: `array<vec4<f16>>`).
+pub const ROWS_F16: &str = include_str!("../wgsl/rows_f16.wgsl");
+/// Row loader for f16 storage without `shader-f16` (binding 1: `array<vec4<u32>>`, two halves
+/// per word, decoded with `unpack2x16float`).
+pub const ROWS_F16_PACKED: &str = include_str!("../wgsl/rows_f16_packed.wgsl");
+/// Workgroup top-K selection by (score descending, entry ascending).
+pub const TOPK: &str = include_str!("../wgsl/topk.wgsl");
+/// Scan kernel: min cross-view cosine of every entry of a task against one query + top-K.
+pub const SCAN: &str = include_str!("../wgsl/scan.wgsl");
+/// Batched kernel: tiled per-view matrix product with the minimum over views fused in.
+pub const GEMM: &str = include_str!("../wgsl/gemm.wgsl");
+/// Select kernel: top-K of runs of score-matrix rows.
+pub const SELECT: &str = include_str!("../wgsl/select.wgsl");
+/// Merge kernel: candidate lists to the final top-K of each group.
+pub const MERGE: &str = include_str!("../wgsl/merge.wgsl");
+
+/// The largest `k` the device selection supports (`KMAX` in [`TOPK`]).
+pub const KMAX: usize = 512;
+
+/// Concatenates kernel parts into one WGSL module source.
+pub fn compose(parts: &[&str]) -> String {
+    parts.join("\n")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kmax_matches_the_shader() {
+        assert!(TOPK.contains(&format!("const KMAX: u32 = {KMAX}u;")));
+    }
+
+    #[test]
+    fn f16_loader_enables_f16_first() {
+        let first = ROWS_F16
+            .lines()
+            .find(|l| !l.trim().is_empty() && !l.trim_start().starts_with("//"));
+        assert_eq!(first, Some("enable f16;"));
+    }
+}

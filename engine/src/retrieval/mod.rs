@@ -16,6 +16,8 @@
 
 pub mod conformance;
 pub mod cpu;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 pub mod select;
 mod simd;
 mod topk;
@@ -24,6 +26,8 @@ use std::ops::Range;
 use std::sync::Arc;
 
 pub use cpu::{CpuBackend, CpuOptions};
+#[cfg(feature = "gpu")]
+pub use gpu::{GpuBackend, GpuOptions};
 pub use select::{open_backend, BackendChoice, Selected};
 pub use simd::Isa;
 pub use topk::TopK;
