@@ -1,1 +1,599 @@
-//! Shared helpers for the criterion benchmarks in `benches/`.
+//! Engine benchmarks shared by the criterion benches in `benches/` and `autointervene bench`.
+//!
+//! Every figure is reported against its physical limit measured in the same run: single
+//! queries against this machine's streaming read bandwidth, batched calibration against faer's
+//! GEMM rate, the policy-mode query against its 1 ms budget, loading against 1 s.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, Result};
+use engine::config::MonitorConfig;
+use engine::memory::{BuildOptions, Dtype, Memory, PlannedTrajectory};
+use engine::monitor::{HandoffMonitor as _, Mode, ModeThresholds, Monitor, Thresholds};
+use engine::retrieval::{
+    candidates_for, open_backend, BackendChoice, CpuOptions, RetrievalBackend, Scope,
+};
+use engine::synthetic::Rng;
+use engine::trajectory::{Trajectory, TrajectoryMeta};
+use engine::Query;
+use serde::Serialize;
+
+/// Options of `autointervene bench`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchOptions {
+    /// Memory sizes (entries) for the single-query benchmarks.
+    #[arg(long, value_delimiter = ',', default_value = "50000,1000000")]
+    pub entries: Vec<usize>,
+    /// Embedding storage types to benchmark.
+    #[arg(long, value_delimiter = ',', default_value = "f16,f32", value_parser = parse_dtype)]
+    pub dtypes: Vec<Dtype>,
+    /// Camera views `C`.
+    #[arg(long, default_value_t = 3)]
+    pub views: usize,
+    /// Embedding width `D`.
+    #[arg(long, default_value_t = 1024)]
+    pub dim: usize,
+    /// Timed repetitions per single-query case (the median is reported).
+    #[arg(long, default_value_t = 15)]
+    pub repeats: usize,
+    /// Queries of the batched calibration case.
+    #[arg(long, default_value_t = 1000)]
+    pub batch_queries: usize,
+    /// Entries of the batched calibration case.
+    #[arg(long, default_value_t = 50_000)]
+    pub batch_entries: usize,
+    /// CPU threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Retrieval backend to time: auto, gpu or cpu.
+    #[arg(long, default_value = "cpu", value_parser = parse_backend)]
+    pub backend: BackendChoice,
+    /// Directory for the memory file of the load benchmark (needs room for the largest memory).
+    #[arg(long)]
+    pub scratch: Option<PathBuf>,
+    /// Skip the load benchmark (it writes the largest f16 memory to disk).
+    #[arg(long)]
+    pub no_load: bool,
+    /// Also write the report as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+fn parse_dtype(s: &str) -> std::result::Result<Dtype, String> {
+    s.parse()
+}
+fn parse_backend(s: &str) -> std::result::Result<BackendChoice, String> {
+    s.parse()
+}
+
+/// What the benchmarks ran on.
+#[derive(Debug, Clone, Serialize)]
+pub struct Machine {
+    /// CPU model.
+    pub cpu: String,
+    /// Logical cores.
+    pub cores: usize,
+    /// Threads used.
+    pub threads: usize,
+    /// Local date and time of the run.
+    pub date: String,
+    /// Retrieval backend name.
+    pub backend: String,
+}
+
+/// One benchmark result.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// What was timed.
+    pub case: String,
+    /// Median time in milliseconds.
+    pub median_ms: f64,
+    /// Fastest run in milliseconds.
+    pub min_ms: f64,
+    /// Achieved rate (GB/s or GFLOP/s, see `unit`).
+    pub rate: f64,
+    /// Unit of `rate` and `limit`.
+    pub unit: String,
+    /// The limit the rate is compared with.
+    pub limit: f64,
+    /// `rate / limit` (or `limit_ms / median_ms` for time budgets).
+    pub ratio: f64,
+    /// The target ratio of issue 2.
+    pub target: String,
+    /// Whether the target is met.
+    pub meets_target: bool,
+}
+
+/// A whole benchmark run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    /// The machine.
+    pub machine: Machine,
+    /// Measured streaming read bandwidth, GB/s (all threads).
+    pub read_bandwidth_gbs: f64,
+    /// Measured faer f32 GEMM rate, GFLOP/s (all threads).
+    pub gemm_gflops: f64,
+    /// Results.
+    pub rows: Vec<Row>,
+}
+
+impl Report {
+    /// A Markdown table of the results.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "machine: {} ({} cores, {} threads), backend {}, {}\nread bandwidth {:.1} GB/s, faer f32 GEMM {:.1} GFLOP/s\n\n",
+            self.machine.cpu,
+            self.machine.cores,
+            self.machine.threads,
+            self.machine.backend,
+            self.machine.date,
+            self.read_bandwidth_gbs,
+            self.gemm_gflops
+        );
+        s.push_str("| case | median | min | rate | limit | ratio | target | met |\n|---|---|---|---|---|---|---|---|\n");
+        for r in &self.rows {
+            s.push_str(&format!(
+                "| {} | {:.3} ms | {:.3} ms | {:.2} {} | {:.2} {} | {:.2} | {} | {} |\n",
+                r.case,
+                r.median_ms,
+                r.min_ms,
+                r.rate,
+                r.unit,
+                r.limit,
+                r.unit,
+                r.ratio,
+                r.target,
+                if r.meets_target { "yes" } else { "no" }
+            ));
+        }
+        s
+    }
+}
+
+/// Median and minimum of durations, in milliseconds.
+pub fn median_min_ms(times: &mut [Duration]) -> (f64, f64) {
+    times.sort();
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    (ms(times[times.len() / 2]), ms(times[0]))
+}
+
+/// Streaming read bandwidth with `threads` threads over a `bytes`-byte buffer, GB/s (best of
+/// several passes, so it is the achievable peak the scans are compared with).
+pub fn read_bandwidth(bytes: usize, threads: usize) -> f64 {
+    use rayon::prelude::*;
+    let words = bytes / 8;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool");
+    let buf: Vec<u64> = pool.install(|| (0..words).into_par_iter().map(|i| i as u64).collect());
+    let chunk = words.div_ceil(threads * 8).max(1);
+    let mut best = 0f64;
+    for _ in 0..6 {
+        let t = Instant::now();
+        let x = pool.install(|| {
+            buf.par_chunks(chunk)
+                .map(|c| {
+                    let mut acc = [0u64; 8];
+                    for w in c.chunks_exact(8) {
+                        for j in 0..8 {
+                            acc[j] = acc[j].wrapping_add(w[j]);
+                        }
+                    }
+                    acc.iter().fold(0u64, |a, b| a ^ b)
+                })
+                .reduce(|| 0, |a, b| a ^ b)
+        });
+        let dt = t.elapsed().as_secs_f64();
+        std::hint::black_box(x);
+        best = best.max(bytes as f64 / dt / 1e9);
+    }
+    best
+}
+
+/// faer's f32 GEMM rate on this machine with `threads` threads, GFLOP/s (best of several).
+pub fn gemm_rate(threads: usize) -> f64 {
+    use faer::{Accum, Mat, Par};
+    let (m, n, k) = (1024usize, 4096usize, 1024usize);
+    let a = Mat::<f32>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 17) as f32 * 0.01);
+    let b = Mat::<f32>::from_fn(k, n, |i, j| ((i * 5 + j * 11) % 13) as f32 * 0.01);
+    let mut c = Mat::<f32>::zeros(m, n);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool");
+    let par = if threads > 1 {
+        Par::rayon(threads)
+    } else {
+        Par::Seq
+    };
+    let mut best = 0f64;
+    for _ in 0..5 {
+        let t = Instant::now();
+        pool.install(|| {
+            faer::linalg::matmul::matmul(
+                c.as_mut(),
+                Accum::Replace,
+                a.as_ref(),
+                b.as_ref(),
+                1.0f32,
+                par,
+            )
+        });
+        let dt = t.elapsed().as_secs_f64();
+        best = best.max(2.0 * (m * n * k) as f64 / dt / 1e9);
+    }
+    std::hint::black_box(&c);
+    best
+}
+
+/// A synthetic memory of about `entries` entries (random unit views, smooth actions, H_r = 40,
+/// A = 14, trajectories of 1,000 steps), built one trajectory at a time.
+pub fn synthetic_memory(
+    entries: usize,
+    views: usize,
+    dim: usize,
+    dtype: Dtype,
+    seed: u64,
+) -> Result<Memory> {
+    let h = 40usize;
+    let a = 14usize;
+    let per = 1000usize;
+    let per_entries = per - h + 1;
+    let n_traj = entries.div_ceil(per_entries).max(1);
+    let last_steps = entries - (n_traj - 1) * per_entries + h - 1;
+    let shapes: Vec<PlannedTrajectory> = (0..n_traj)
+        .map(|i| PlannedTrajectory {
+            name: format!("bench_{i:05}"),
+            meta: TrajectoryMeta::default(),
+            steps: if i + 1 == n_traj { last_steps } else { per },
+            views,
+            dim,
+            action_dim: a,
+        })
+        .collect();
+    let make = |i: usize| {
+        let steps = shapes[i].steps;
+        let mut rng = Rng::new(seed.wrapping_add(i as u64 * 7_919));
+        let mut emb = Vec::with_capacity(steps * views * dim);
+        for _ in 0..steps * views * dim / 2 {
+            let r = rng.next_u64();
+            emb.push(((r & 0xFFFF_FFFF) as u32 as f32 / u32::MAX as f32) - 0.5);
+            emb.push(((r >> 32) as u32 as f32 / u32::MAX as f32) - 0.5);
+        }
+        if emb.len() < steps * views * dim {
+            emb.push(0.25);
+        }
+        let actions: Vec<f32> = (0..steps * a)
+            .map(|k| ((k / a) as f32 * 0.01 + (k % a) as f32).sin())
+            .collect();
+        Trajectory::from_parts(
+            &shapes[i].name,
+            TrajectoryMeta::default(),
+            steps,
+            views,
+            dim,
+            a,
+            emb,
+            Some(actions),
+            None,
+        )
+        .expect("synthetic trajectory")
+    };
+    Ok(Memory::build_lazy(
+        &shapes,
+        make,
+        BuildOptions {
+            chunk_steps: h,
+            dtype,
+            shard_entries: None,
+        },
+    )?)
+}
+
+/// A query like the memory's data (random unit views, a chunk near the actions).
+pub fn synthetic_query(memory: &Memory, seed: u64) -> Query {
+    let (c, d, h, a) = (
+        memory.views(),
+        memory.dim(),
+        memory.chunk_steps(),
+        memory.action_dim(),
+    );
+    let mut rng = Rng::new(seed);
+    let emb: Vec<f32> = (0..c * d).map(|_| rng.symmetric()).collect();
+    let chunk: Vec<f32> = memory
+        .entry_actions(0)
+        .iter()
+        .map(|x| x + 0.1 * rng.symmetric())
+        .collect();
+    debug_assert_eq!(chunk.len(), h * a);
+    Query::new(&emb, &chunk, c, d, h, a).expect("valid query")
+}
+
+fn monitor_config(memory: &Memory) -> MonitorConfig {
+    MonitorConfig {
+        views: memory.views(),
+        chunk_steps: memory.chunk_steps(),
+        ..MonitorConfig::default()
+    }
+}
+
+fn open(
+    choice: BackendChoice,
+    memory: Arc<Memory>,
+    threads: usize,
+) -> Result<Box<dyn RetrievalBackend>> {
+    Ok(open_backend(
+        choice,
+        memory,
+        CpuOptions {
+            threads,
+            ..CpuOptions::default()
+        },
+    )?
+    .backend)
+}
+
+/// Thresholds that accept everything (the benchmarks time work, not decisions).
+fn permissive() -> Thresholds {
+    let m = ModeThresholds {
+        visual_support: -2.0,
+        action_risk: f64::MAX,
+        samples: 0,
+    };
+    Thresholds {
+        policy: m,
+        operator: m,
+    }
+}
+
+/// Times `repeats` global (operator-mode) evaluations: retrieval over every entry + scoring.
+pub fn time_global_query(
+    memory: &Arc<Memory>,
+    choice: BackendChoice,
+    threads: usize,
+    repeats: usize,
+) -> Result<Vec<Duration>> {
+    let backend = open(choice, memory.clone(), threads)?;
+    let mut monitor = Monitor::new(
+        backend,
+        &monitor_config(memory),
+        Some(permissive()),
+        Mode::Operator,
+    )?;
+    monitor.set_switching(false);
+    let mut times = Vec::with_capacity(repeats);
+    for i in 0..repeats + 1 {
+        let q = synthetic_query(memory, 1000 + i as u64);
+        let t = Instant::now();
+        let e = monitor.evaluate(&q, i as u64)?;
+        std::hint::black_box(e);
+        if i > 0 {
+            times.push(t.elapsed());
+        }
+    }
+    Ok(times)
+}
+
+/// Times policy-mode evaluations inside `J = 16` windows of `B = 40` (the windows are
+/// initialised first, untimed; then evaluations every 6 steps, window updates included).
+pub fn time_policy_query(
+    memory: &Arc<Memory>,
+    choice: BackendChoice,
+    threads: usize,
+    repeats: usize,
+) -> Result<Vec<Duration>> {
+    let backend = open(choice, memory.clone(), threads)?;
+    let mut monitor = Monitor::new(
+        backend,
+        &monitor_config(memory),
+        Some(permissive()),
+        Mode::Policy,
+    )?;
+    monitor.set_switching(false);
+    let q = synthetic_query(memory, 77);
+    monitor.evaluate(&q, 0)?;
+    let mut times = Vec::with_capacity(repeats);
+    for i in 1..=repeats {
+        let t = Instant::now();
+        let e = monitor.evaluate(&q, 6 * i as u64)?;
+        std::hint::black_box(e);
+        times.push(t.elapsed());
+    }
+    Ok(times)
+}
+
+/// Times the batched retrieval of calibration: `n` queries against the whole memory.
+pub fn time_batch(
+    memory: &Arc<Memory>,
+    choice: BackendChoice,
+    threads: usize,
+    n: usize,
+    repeats: usize,
+) -> Result<Vec<Duration>> {
+    let mut backend = open(choice, memory.clone(), threads)?;
+    let (c, d) = (memory.views(), memory.dim());
+    let mut queries = Vec::with_capacity(n * c * d);
+    for i in 0..n {
+        queries.extend_from_slice(synthetic_query(memory, 5000 + i as u64).embeddings_f32());
+    }
+    let mut out = Vec::new();
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats {
+        let t = Instant::now();
+        backend.top_k(&queries, Scope::All, candidates_for(16), &mut out)?;
+        times.push(t.elapsed());
+        std::hint::black_box(&out);
+    }
+    Ok(times)
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|x| x.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+/// Runs every benchmark of issue 2 and returns the report.
+pub fn run(opts: &BenchOptions) -> Result<Report> {
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let threads = if opts.threads == 0 {
+        cores
+    } else {
+        opts.threads
+    };
+    let date = std::process::Command::new("date")
+        .arg("+%Y-%m-%d %H:%M %Z")
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default();
+    tracing::info!("measuring read bandwidth and GEMM rate ({threads} threads)");
+    let bw = read_bandwidth(1 << 30, threads);
+    let gemm = gemm_rate(threads);
+    let mut rows = Vec::new();
+    let mut backend_name = String::new();
+    let largest = opts.entries.iter().copied().max().unwrap_or(0);
+    for &dtype in &opts.dtypes {
+        for &n in &opts.entries {
+            tracing::info!("building a synthetic {dtype} memory of {n} entries");
+            let memory = Arc::new(synthetic_memory(n, opts.views, opts.dim, dtype, 42)?);
+            if backend_name.is_empty() {
+                backend_name = open(opts.backend, memory.clone(), threads)?.name();
+            }
+            let bytes = (memory.len() * memory.views() * memory.dim() * dtype.size()) as f64;
+            tracing::info!("timing global queries");
+            let mut t = time_global_query(&memory, opts.backend, threads, opts.repeats)?;
+            let (median, min) = median_min_ms(&mut t);
+            let rate = bytes / (median / 1e3) / 1e9;
+            let ratio = rate / bw;
+            let target = if dtype == Dtype::F16 {
+                ">= 0.70 of read bandwidth"
+            } else {
+                "(f16 target only)"
+            };
+            rows.push(Row {
+                case: format!(
+                    "global query, N={}, C={}, D={}, {dtype}",
+                    memory.len(),
+                    opts.views,
+                    opts.dim
+                ),
+                median_ms: median,
+                min_ms: min,
+                rate,
+                unit: "GB/s".into(),
+                limit: bw,
+                ratio,
+                target: target.into(),
+                meets_target: dtype != Dtype::F16 || ratio >= 0.7,
+            });
+            if n == *opts.entries.iter().min().expect("entries") {
+                tracing::info!("timing policy-mode queries");
+                let mut t =
+                    time_policy_query(&memory, opts.backend, threads, opts.repeats.max(50) * 4)?;
+                let (median, min) = median_min_ms(&mut t);
+                rows.push(Row {
+                    case: format!(
+                        "policy-mode query, J=16 x B=40, N={}, {dtype}",
+                        memory.len()
+                    ),
+                    median_ms: median,
+                    min_ms: min,
+                    rate: 1.0 / median,
+                    unit: "1/ms".into(),
+                    limit: 1.0,
+                    ratio: 1.0 / median,
+                    target: "< 1 ms (ratio > 1)".into(),
+                    meets_target: median < 1.0,
+                });
+            }
+            if n == largest && dtype == Dtype::F16 && !opts.no_load {
+                let dir = opts.scratch.clone().unwrap_or_else(std::env::temp_dir);
+                let path = dir.join(format!("autointervene-bench-{}.aimem", std::process::id()));
+                tracing::info!("writing {} for the load benchmark", path.display());
+                memory
+                    .save(&path)
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+                let mut times = Vec::new();
+                for _ in 0..3 {
+                    let t = Instant::now();
+                    let m = Memory::open(&path)?;
+                    times.push(t.elapsed());
+                    std::hint::black_box(m.len());
+                }
+                std::fs::remove_file(&path).ok();
+                let (median, min) = median_min_ms(&mut times);
+                let file_bytes = memory.byte_len() as f64;
+                rows.push(Row {
+                    case: format!(
+                        "open + verify memory file, N={}, {dtype} ({:.2} GB)",
+                        memory.len(),
+                        file_bytes / 1e9
+                    ),
+                    median_ms: median,
+                    min_ms: min,
+                    rate: file_bytes / (median / 1e3) / 1e9,
+                    unit: "GB/s".into(),
+                    limit: bw,
+                    ratio: 1000.0 / median,
+                    target: "< 1 s (ratio > 1)".into(),
+                    meets_target: median < 1000.0,
+                });
+            }
+        }
+        tracing::info!(
+            "timing batched calibration ({} x {})",
+            opts.batch_queries,
+            opts.batch_entries
+        );
+        let memory = Arc::new(synthetic_memory(
+            opts.batch_entries,
+            opts.views,
+            opts.dim,
+            dtype,
+            43,
+        )?);
+        let mut t = time_batch(&memory, opts.backend, threads, opts.batch_queries, 3)?;
+        let (median, min) = median_min_ms(&mut t);
+        let flops = 2.0 * (opts.batch_queries * memory.len() * opts.views * opts.dim) as f64;
+        let rate = flops / (median / 1e3) / 1e9;
+        rows.push(Row {
+            case: format!(
+                "batched calibration, {} queries x N={}, {dtype}",
+                opts.batch_queries,
+                memory.len()
+            ),
+            median_ms: median,
+            min_ms: min,
+            rate,
+            unit: "GFLOP/s".into(),
+            limit: gemm,
+            ratio: rate / gemm,
+            target: ">= 0.50 of GEMM rate".into(),
+            meets_target: rate / gemm >= 0.5,
+        });
+    }
+    Ok(Report {
+        machine: Machine {
+            cpu: cpu_model(),
+            cores,
+            threads,
+            date,
+            backend: backend_name,
+        },
+        read_bandwidth_gbs: bw,
+        gemm_gflops: gemm,
+        rows,
+    })
+}

@@ -1,31 +1,401 @@
 //! Engine commands: `memory`, `calibrate`, `replay`, `bench` (SPEC.md section 9).
+//!
+//! Parsing and wiring only: every computation is an `engine` (or `bench`) call.
 
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
+use engine::memory::{BuildOptions, Dtype, Memory};
+use engine::monitor::{HandoffMonitor as _, Mode, Monitor, Thresholds};
+use engine::retrieval::{open_backend, BackendChoice, CpuOptions};
+use engine::trajectory::{expand_paths, Role, Trajectory};
+use engine::Config;
+use indicatif::{ProgressBar, ProgressStyle};
 
+/// `autointervene memory ...`
 #[derive(Debug, Subcommand)]
-pub enum MemoryCmd {}
-
-#[derive(Debug, Args)]
-pub struct CalibrateArgs {}
-
-#[derive(Debug, Args)]
-pub struct ReplayArgs {}
-
-#[derive(Debug, Args)]
-pub struct BenchArgs {}
-
-pub fn memory(cmd: MemoryCmd) -> anyhow::Result<()> {
-    match cmd {}
+pub enum MemoryCmd {
+    /// Build a memory file from demonstration trajectories (SPEC.md section 2).
+    ///
+    /// Each TRAJ is a *.safetensors file or a directory (all its *.safetensors, sorted by name);
+    /// arguments keep their order, which is the entry order. Trajectories shorter than H_r
+    /// contribute nothing (a warning). Any bad input is an error and nothing is written.
+    Build {
+        /// TOML config; `monitor.views` and `monitor.chunk_steps` (H_r) shape the memory.
+        #[arg(long, value_name = "CFG")]
+        config: PathBuf,
+        /// The memory file to write (whole or not at all).
+        #[arg(long, value_name = "MEM")]
+        out: PathBuf,
+        /// Embedding storage: f32 (exact) or f16 (half the bytes, scores within 1e-3).
+        #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+        dtype: Dtype,
+        /// Entries per shard (default 2^18, capped so a shard's view block stays under 1 GiB).
+        #[arg(long, value_name = "N")]
+        shard_entries: Option<u32>,
+        /// Trajectory files or directories.
+        #[arg(required = true, value_name = "TRAJ")]
+        trajectories: Vec<PathBuf>,
+    },
+    /// Append trajectories (e.g. intervention segments) to a memory without rebuilding it.
+    Append {
+        /// The memory to extend.
+        #[arg(long, value_name = "MEM")]
+        memory: PathBuf,
+        /// Where to write the extended memory (default: replace MEM atomically).
+        #[arg(long, value_name = "OUT")]
+        out: Option<PathBuf>,
+        /// Trajectory files or directories.
+        #[arg(required = true, value_name = "TRAJ")]
+        trajectories: Vec<PathBuf>,
+    },
+    /// Print what a memory file holds (verifies every checksum).
+    Info {
+        /// The memory file.
+        #[arg(value_name = "MEM")]
+        memory: PathBuf,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
-pub fn calibrate(_args: CalibrateArgs) -> anyhow::Result<()> {
-    anyhow::bail!("calibrate is being built")
+/// Options shared by the commands that retrieve.
+#[derive(Debug, Args)]
+pub struct RetrievalArgs {
+    /// Retrieval backend: `auto` (a hardware GPU when present, else the CPU), `gpu` or `cpu`.
+    #[arg(long, default_value = "auto", value_parser = parse_backend)]
+    pub backend: BackendChoice,
+    /// CPU worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Restrict retrieval to the entries of trajectories with this task label.
+    #[arg(long)]
+    pub task: Option<String>,
 }
 
-pub fn replay(_args: ReplayArgs) -> anyhow::Result<()> {
-    anyhow::bail!("replay is being built")
+/// `autointervene calibrate`
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// TOML config (monitor, schedule and calibration sections).
+    #[arg(long, value_name = "CFG")]
+    pub config: PathBuf,
+    /// The memory file (calibration trajectories must not be part of it).
+    #[arg(long, value_name = "MEM")]
+    pub memory: PathBuf,
+    /// Where to write the thresholds JSON (whole or not at all).
+    #[arg(long, value_name = "THRESH.json")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub retrieval: RetrievalArgs,
+    /// Held-out calibration trajectories (files or directories) with `proposals`.
+    #[arg(required = true, value_name = "CAL")]
+    pub trajectories: Vec<PathBuf>,
 }
 
-pub fn bench(_args: BenchArgs) -> anyhow::Result<()> {
-    anyhow::bail!("bench is being built")
+/// `autointervene replay`
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// TOML config.
+    #[arg(long, value_name = "CFG")]
+    pub config: PathBuf,
+    /// The memory file.
+    #[arg(long, value_name = "MEM")]
+    pub memory: PathBuf,
+    /// Thresholds from `autointervene calibrate`.
+    #[arg(long, value_name = "THRESH.json")]
+    pub thresholds: PathBuf,
+    /// Who controls the robot at the first recorded step.
+    #[arg(long, value_parser = parse_mode)]
+    pub start: Mode,
+    /// Disable authority switching (counters still count).
+    #[arg(long)]
+    pub forced: bool,
+    #[command(flatten)]
+    pub retrieval: RetrievalArgs,
+    /// The recorded trajectory to replay (with `embeddings` and `proposals`).
+    #[arg(value_name = "QUERY")]
+    pub trajectory: PathBuf,
+}
+
+/// `autointervene bench`
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    pub options: bench::BenchOptions,
+}
+
+fn parse_dtype(s: &str) -> Result<Dtype, String> {
+    s.parse()
+}
+fn parse_backend(s: &str) -> Result<BackendChoice, String> {
+    s.parse()
+}
+fn parse_mode(s: &str) -> Result<Mode, String> {
+    s.parse()
+}
+
+fn bar(len: usize, what: &str) -> ProgressBar {
+    let b = ProgressBar::new(len as u64);
+    b.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} ({eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    b.set_message(what.to_string());
+    b
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir)
+        .with_context(|| format!("cannot write in {}", dir.display()))?;
+    tmp.write_all(bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+pub fn memory(cmd: MemoryCmd) -> Result<()> {
+    match cmd {
+        MemoryCmd::Build {
+            config,
+            out,
+            dtype,
+            shard_entries,
+            trajectories,
+        } => {
+            let config = Config::load(&config)?;
+            let paths = expand_paths(&trajectories)?;
+            let progress = bar(paths.len(), "building");
+            let summary = Memory::build_file(
+                &paths,
+                BuildOptions {
+                    chunk_steps: config.monitor.chunk_steps,
+                    dtype,
+                    shard_entries,
+                },
+                &out,
+                &mut |n| progress.set_position(n as u64),
+            )?;
+            progress.finish_and_clear();
+            if summary.views != config.monitor.views {
+                std::fs::remove_file(&out).ok();
+                bail!(
+                    "the trajectories have C = {} views but monitor.views = {}; nothing written",
+                    summary.views,
+                    config.monitor.views
+                );
+            }
+            tracing::info!(
+                "wrote {}: {} entries from {} trajectories ({} bytes)",
+                out.display(),
+                summary.entries,
+                summary.trajectories,
+                summary.bytes
+            );
+            Ok(())
+        }
+        MemoryCmd::Append {
+            memory,
+            out,
+            trajectories,
+        } => {
+            let base = Memory::open(&memory)?;
+            let paths = expand_paths(&trajectories)?;
+            let out = out.unwrap_or_else(|| memory.clone());
+            let progress = bar(paths.len(), "appending");
+            let summary =
+                base.append_file(&paths, &out, &mut |n| progress.set_position(n as u64))?;
+            progress.finish_and_clear();
+            tracing::info!(
+                "wrote {}: {} entries ({} new) from {} trajectories",
+                out.display(),
+                summary.entries,
+                summary.entries - base.len() as u64,
+                summary.trajectories
+            );
+            Ok(())
+        }
+        MemoryCmd::Info { memory, json } => {
+            let m = Memory::open(&memory)?;
+            let s = m.summary();
+            let mut stdout = std::io::stdout().lock();
+            if json {
+                serde_json::to_writer(&mut stdout, &s)?;
+                writeln!(stdout)?;
+            } else {
+                writeln!(stdout, "file          {}", memory.display())?;
+                writeln!(stdout, "entries       {}", s.entries)?;
+                writeln!(stdout, "trajectories  {}", s.trajectories)?;
+                writeln!(stdout, "views (C)     {}", s.views)?;
+                writeln!(stdout, "dim (D)       {}", s.dim)?;
+                writeln!(stdout, "chunk (H_r)   {}", s.chunk_steps)?;
+                writeln!(stdout, "actions (A)   {}", s.action_dim)?;
+                writeln!(stdout, "dtype         {}", s.dtype)?;
+                writeln!(stdout, "bytes         {}", s.bytes)?;
+                writeln!(
+                    stdout,
+                    "shards        {} of {} entries",
+                    s.shards, s.shard_entries
+                )?;
+                for (task, n) in &s.tasks {
+                    writeln!(
+                        stdout,
+                        "task          {}: {} entries",
+                        task.as_deref().unwrap_or("<none>"),
+                        n
+                    )?;
+                }
+                let sigma: Vec<String> = s.sigma.iter().map(|x| format!("{x:.4}")).collect();
+                writeln!(stdout, "sigma         [{}]", sigma.join(", "))?;
+            }
+            Ok(())
+        }
+    }
+}
+
+/// Loads the config and memory and builds the monitor the retrieving commands share.
+fn open_monitor(
+    config: &Path,
+    memory: &Path,
+    retrieval: &RetrievalArgs,
+    thresholds: Option<Thresholds>,
+    start: Mode,
+) -> Result<(Config, Arc<Memory>, Monitor)> {
+    let config = Config::load(config)?;
+    let memory = Arc::new(Memory::open(memory)?);
+    config.check_action_dim(memory.action_dim(), "config")?;
+    let selected = open_backend(
+        retrieval.backend,
+        memory.clone(),
+        CpuOptions {
+            threads: retrieval.threads,
+            ..CpuOptions::default()
+        },
+    )?;
+    tracing::info!("retrieval: {}", selected.reason);
+    let mut monitor = Monitor::new(selected.backend, &config.monitor, thresholds, start)?;
+    if let Some(task) = &retrieval.task {
+        monitor.restrict_to_task(task)?;
+    }
+    Ok((config, memory, monitor))
+}
+
+fn load_queries(paths: &[PathBuf], memory: &Memory) -> Result<Vec<Trajectory>> {
+    let role = Role::Query {
+        chunk_steps: memory.chunk_steps(),
+    };
+    let mut out = Vec::with_capacity(paths.len());
+    for p in paths {
+        let t = Trajectory::load(p, role)?;
+        engine::replay::check_trajectory(&t, memory)?;
+        out.push(t);
+    }
+    Ok(out)
+}
+
+pub fn calibrate(args: CalibrateArgs) -> Result<()> {
+    let (config, memory, mut monitor) = open_monitor(
+        &args.config,
+        &args.memory,
+        &args.retrieval,
+        None,
+        Mode::Policy,
+    )?;
+    let paths = expand_paths(&args.trajectories)?;
+    let trajectories = load_queries(&paths, &memory)?;
+    for t in &trajectories {
+        if memory.trajectories().iter().any(|m| m.name == t.name) {
+            tracing::warn!(
+                "calibration trajectory {:?} has the name of a memory trajectory; calibration data must not be part of the memory",
+                t.name
+            );
+        }
+    }
+    let progress = bar(2 * trajectories.len(), "calibrating");
+    let n = trajectories.len();
+    let thresholds =
+        engine::calibration::calibrate(&mut monitor, &config, &trajectories, &mut |mode, i| {
+            let done = match mode {
+                Mode::Policy => i,
+                Mode::Operator => n + i,
+            };
+            progress.set_position(done as u64);
+        })?;
+    progress.finish_and_clear();
+    let mut json = serde_json::to_vec_pretty(&thresholds)?;
+    json.push(b'\n');
+    write_atomic(&args.out, &json)?;
+    tracing::info!(
+        "wrote {}: policy s >= {:.6}, r <= {:.6} ({} samples); operator s >= {:.6}, r <= {:.6} ({} samples)",
+        args.out.display(),
+        thresholds.policy.visual_support,
+        thresholds.policy.action_risk,
+        thresholds.policy.samples,
+        thresholds.operator.visual_support,
+        thresholds.operator.action_risk,
+        thresholds.operator.samples
+    );
+    Ok(())
+}
+
+pub fn replay(args: ReplayArgs) -> Result<()> {
+    let thresholds = Thresholds::load(&args.thresholds)?;
+    let (config, memory, mut monitor) = open_monitor(
+        &args.config,
+        &args.memory,
+        &args.retrieval,
+        Some(thresholds),
+        args.start,
+    )?;
+    monitor.set_switching(!args.forced);
+    let trajectory = load_queries(std::slice::from_ref(&args.trajectory), &memory)?.remove(0);
+    let mut query = monitor.new_query();
+    let stdout = std::io::stdout().lock();
+    let mut out = std::io::BufWriter::new(stdout);
+    let mut write_error: Option<std::io::Error> = None;
+    engine::replay::replay(
+        &mut monitor,
+        &memory,
+        &trajectory,
+        &config.schedule,
+        args.start,
+        &mut query,
+        &mut |e| {
+            if write_error.is_none() {
+                let event = engine::replay::Event::new(e, &memory);
+                let line = serde_json::to_string(&event).expect("events serialise");
+                if let Err(err) = writeln!(out, "{line}") {
+                    write_error = Some(err);
+                }
+            }
+        },
+    )?;
+    if let Some(err) = write_error {
+        return Err(err).context("cannot write to stdout");
+    }
+    out.flush().context("cannot write to stdout")?;
+    debug_assert_eq!(monitor.authority(), monitor.last().authority);
+    Ok(())
+}
+
+pub fn bench(args: BenchArgs) -> Result<()> {
+    let report = bench::run(&args.options)?;
+    let mut stdout = std::io::stdout().lock();
+    writeln!(stdout, "{}", report.table())?;
+    if let Some(path) = &args.options.json {
+        let mut json = serde_json::to_vec_pretty(&report)?;
+        json.push(b'\n');
+        write_atomic(path, &json)?;
+    }
+    Ok(())
 }

@@ -615,6 +615,32 @@ impl Memory {
             .map(|(m, _)| m.expect("heap build returns the memory"))
     }
 
+    /// Builds a memory in memory from trajectories made one at a time by `make(i)`, so the
+    /// inputs never need to be held together (large synthetic memories, converters).
+    /// `shapes[i]` must describe what `make(i)` returns.
+    pub fn build_lazy(
+        shapes: &[PlannedTrajectory],
+        make: impl FnMut(usize) -> Trajectory,
+        opts: BuildOptions,
+    ) -> Result<Memory, MemoryError> {
+        let mut make = make;
+        let shapes: Vec<InputShape> = shapes
+            .iter()
+            .map(|p| InputShape {
+                steps: p.steps,
+                views: p.views,
+                dim: p.dim,
+                action_dim: p.action_dim,
+                name: p.name.clone(),
+                meta: p.meta.clone(),
+                path: PathBuf::from(&p.name),
+            })
+            .collect();
+        let n = shapes.len();
+        Self::extend_image(None, (0..n).map(|i| Ok(make(i))), shapes, opts, None)
+            .map(|(m, _)| m.expect("heap build returns the memory"))
+    }
+
     /// Builds a memory file from trajectory files, loading one trajectory at a time; the file
     /// is written to a temporary name beside `out` and renamed, so it is whole or absent.
     /// `progress` is called after each trajectory.
@@ -1124,6 +1150,23 @@ impl Memory {
             path,
         })
     }
+}
+
+/// The sizes of one trajectory that [`Memory::build_lazy`] will be given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedTrajectory {
+    /// Name (file stem).
+    pub name: String,
+    /// Labels.
+    pub meta: TrajectoryMeta,
+    /// `T`.
+    pub steps: usize,
+    /// `C`.
+    pub views: usize,
+    /// `D`.
+    pub dim: usize,
+    /// `A`.
+    pub action_dim: usize,
 }
 
 /// Sizes of one build input, known before its data is read.

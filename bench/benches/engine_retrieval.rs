@@ -1,0 +1,127 @@
+//! Criterion benchmarks of the engine (issue 2): one global query (retrieval + scoring) at
+//! N = 50,000 and 1,000,000 entries, C = 3, D = 1024, f16 and f32; a policy-mode query
+//! (J = 16 windows of B = 40); batched calibration retrieval of 1,000 queries against 50,000
+//! entries. Throughput is reported in bytes (scans) or elements (batch) so criterion prints
+//! GB/s; `autointervene bench` prints the same cases against the measured limits.
+//!
+//! `AUTOINTERVENE_BENCH_LARGE=0` skips the 1M-entry cases (they need ~20 GB of RAM for f32).
+
+use std::sync::Arc;
+
+use bench::{synthetic_memory, synthetic_query};
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use engine::config::MonitorConfig;
+use engine::memory::Dtype;
+use engine::monitor::{HandoffMonitor as _, Mode, ModeThresholds, Monitor, Thresholds};
+use engine::retrieval::{candidates_for, CpuBackend, CpuOptions, RetrievalBackend as _, Scope};
+
+fn permissive() -> Thresholds {
+    let m = ModeThresholds {
+        visual_support: -2.0,
+        action_risk: f64::MAX,
+        samples: 0,
+    };
+    Thresholds {
+        policy: m,
+        operator: m,
+    }
+}
+
+fn monitor(memory: &Arc<engine::Memory>, start: Mode) -> Monitor {
+    let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).expect("backend");
+    let cfg = MonitorConfig {
+        views: memory.views(),
+        chunk_steps: memory.chunk_steps(),
+        ..MonitorConfig::default()
+    };
+    let mut m = Monitor::new(Box::new(backend), &cfg, Some(permissive()), start).expect("monitor");
+    m.set_switching(false);
+    m
+}
+
+fn global_query(c: &mut Criterion) {
+    let large = std::env::var("AUTOINTERVENE_BENCH_LARGE")
+        .map(|v| v != "0")
+        .unwrap_or(true);
+    let sizes: &[usize] = if large {
+        &[50_000, 1_000_000]
+    } else {
+        &[50_000]
+    };
+    let mut group = c.benchmark_group("global_query");
+    group.sample_size(10);
+    for &dtype in &[Dtype::F16, Dtype::F32] {
+        for &n in sizes {
+            let memory = Arc::new(synthetic_memory(n, 3, 1024, dtype, 42).expect("memory"));
+            group.throughput(Throughput::Bytes(
+                (memory.len() * 3 * 1024 * dtype.size()) as u64,
+            ));
+            let mut mon = monitor(&memory, Mode::Operator);
+            let q = synthetic_query(&memory, 9);
+            let mut step = 0u64;
+            group.bench_function(format!("{dtype}/N={n}"), |b| {
+                b.iter(|| {
+                    step += 1;
+                    mon.evaluate(&q, step).expect("evaluate").accepted
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
+fn policy_query(c: &mut Criterion) {
+    let mut group = c.benchmark_group("policy_query");
+    for &dtype in &[Dtype::F16, Dtype::F32] {
+        let memory = Arc::new(synthetic_memory(50_000, 3, 1024, dtype, 42).expect("memory"));
+        group.throughput(Throughput::Bytes(
+            (16 * 40 * 3 * 1024 * dtype.size()) as u64,
+        ));
+        let q = synthetic_query(&memory, 9);
+        group.bench_function(format!("{dtype}/J=16,B=40"), |b| {
+            b.iter_batched_ref(
+                || {
+                    let mut m = monitor(&memory, Mode::Policy);
+                    m.evaluate(&q, 0).expect("initialise windows");
+                    (m, 0u64)
+                },
+                |(m, step)| {
+                    *step += 6;
+                    m.evaluate(&q, *step).expect("evaluate").accepted
+                },
+                BatchSize::LargeInput,
+            )
+        });
+    }
+    group.finish();
+}
+
+fn batched_calibration(c: &mut Criterion) {
+    let mut group = c.benchmark_group("batched_calibration");
+    group.sample_size(10);
+    for &dtype in &[Dtype::F16, Dtype::F32] {
+        let memory = Arc::new(synthetic_memory(50_000, 3, 1024, dtype, 43).expect("memory"));
+        let mut backend = CpuBackend::new(memory.clone(), CpuOptions::default()).expect("backend");
+        let mut queries = Vec::new();
+        for i in 0..1000 {
+            queries.extend_from_slice(synthetic_query(&memory, 100 + i).embeddings_f32());
+        }
+        // Elements = multiply-adds, so criterion's elem/s is half the FLOP rate.
+        group.throughput(Throughput::Elements(
+            (1000 * memory.len() * 3 * 1024) as u64,
+        ));
+        let mut out = Vec::new();
+        group.bench_function(format!("{dtype}/1000x50000"), |b| {
+            b.iter(|| {
+                backend
+                    .top_k(&queries, Scope::All, candidates_for(16), &mut out)
+                    .expect("batch");
+                out.len()
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, global_query, policy_query, batched_calibration);
+criterion_main!(benches);
