@@ -1,11 +1,273 @@
-//! `autointervene piper ...`: PiPER CAN tools (issue 5). Wiring only; the protocol lives in `robot`.
+//! `autointervene piper ...`: PiPER CAN tools (issue 5). Wiring only; the protocol, the log
+//! formats and the driver live in `robot`.
 
-use clap::Subcommand;
+use anyhow::{bail, Context};
+use clap::{Subcommand, ValueEnum};
+use robot::clock::{Clock, MonotonicClock};
+use robot::driver::{ArmDriver, DriverConfig};
+use robot::jsonl;
+use robot::protocol::{FirmwareVersion, MitFormat};
+use robot::transport::candump::{CandumpReader, CandumpWriter};
+use robot::transport::CanTransport;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
 
 /// PiPER CAN commands.
 #[derive(Debug, Subcommand)]
-pub enum PiperCmd {}
+pub enum PiperCmd {
+    /// Decode a `candump -L` log: one JSON line per frame on stdout, an `error` line for a frame
+    /// (or log line) that does not decode.
+    Decode {
+        /// The log file, or `-` for standard input.
+        #[arg(value_name = "LOG")]
+        file: PathBuf,
+        /// MIT frame layout: `legacy` (firmware before S-V1.8-8, piper_sdk 0.6.2) or `v188`.
+        #[arg(long, value_enum, default_value_t = Mit::Legacy)]
+        mit_format: Mit,
+        /// Only frames seen on this interface.
+        #[arg(long)]
+        iface: Option<String>,
+    },
+    /// Encode typed messages (JSON lines, the objects `piper decode` prints) as `candump -L`
+    /// lines. Nothing is written unless every line encodes.
+    Encode {
+        /// JSON-lines input; standard input when absent.
+        input: Option<PathBuf>,
+        /// Write the log here (via a temporary file and a rename) instead of standard output.
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+        /// Interface name for lines without `iface`.
+        #[arg(long, default_value = "can0")]
+        iface: String,
+        /// MIT frame layout.
+        #[arg(long, value_enum, default_value_t = Mit::Legacy)]
+        mit_format: Mit,
+        /// Spacing of lines without `t`, in microseconds (starting at 0).
+        #[arg(long, default_value_t = 1000)]
+        step_us: u64,
+    },
+    /// Connect to one arm read-only (firmware and limit queries, as piper_sdk does on connect;
+    /// nothing is enabled or moved) and print its status as JSON.
+    Status {
+        /// SocketCAN interface, e.g. `can0` (up at 1 Mbit/s).
+        #[arg(long, required_unless_present = "sim", conflicts_with = "sim")]
+        can: Option<String>,
+        /// Talk to a simulated arm on an in-process bus instead.
+        #[arg(long)]
+        sim: bool,
+        /// Firmware of the simulated arm.
+        #[arg(long, default_value = "S-V1.8-6", requires = "sim")]
+        sim_firmware: String,
+        /// How long to listen, seconds.
+        #[arg(long, default_value_t = 1.0)]
+        duration: f64,
+    },
+}
 
+/// MIT frame layout on the command line.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Mit {
+    /// Firmware before S-V1.8-8.
+    Legacy,
+    /// Firmware S-V1.8-8 and later.
+    V188,
+}
+
+impl From<Mit> for MitFormat {
+    fn from(m: Mit) -> Self {
+        match m {
+            Mit::Legacy => MitFormat::Legacy,
+            Mit::V188 => MitFormat::V188,
+        }
+    }
+}
+
+/// Run a `piper` subcommand.
 pub fn run(cmd: PiperCmd) -> anyhow::Result<()> {
-    match cmd {}
+    match cmd {
+        PiperCmd::Decode {
+            file,
+            mit_format,
+            iface,
+        } => decode(file, mit_format.into(), iface),
+        PiperCmd::Encode {
+            input,
+            output,
+            iface,
+            mit_format,
+            step_us,
+        } => encode(input, output, &iface, mit_format.into(), step_us),
+        PiperCmd::Status {
+            can,
+            sim,
+            sim_firmware,
+            duration,
+        } => status(can, sim, &sim_firmware, duration),
+    }
+}
+
+fn decode(log: PathBuf, mit: MitFormat, iface: Option<String>) -> anyhow::Result<()> {
+    let reader: Box<dyn BufRead> = if log.as_os_str() == "-" {
+        Box::new(BufReader::new(std::io::stdin()))
+    } else {
+        let f = std::fs::File::open(&log).with_context(|| format!("opening {}", log.display()))?;
+        Box::new(BufReader::new(f))
+    };
+    let out = std::io::stdout();
+    let mut out = BufWriter::new(out.lock());
+    let (ok, bad) = decode_to(
+        reader,
+        &log.display().to_string(),
+        mit,
+        iface.as_deref(),
+        &mut out,
+    )?;
+    out.flush()?;
+    tracing::info!("{ok} frames decoded, {bad} errors");
+    Ok(())
+}
+
+/// Decode every record of `reader` to one JSON line each on `out`; returns (decoded, errors).
+fn decode_to(
+    reader: impl BufRead,
+    name: &str,
+    mit: MitFormat,
+    iface: Option<&str>,
+    out: &mut impl Write,
+) -> anyhow::Result<(usize, usize)> {
+    let (mut ok, mut bad) = (0usize, 0usize);
+    for (i, rec) in CandumpReader::new(reader, name).enumerate() {
+        let v = match rec {
+            Ok(r) if iface.is_some_and(|f| f != r.iface) => continue,
+            Ok(r) => jsonl::decode_record(i + 1, &r, mit),
+            Err(e) => jsonl::log_error(&e),
+        };
+        if v.get("error").is_some() {
+            bad += 1;
+        } else {
+            ok += 1;
+        }
+        writeln!(out, "{v}")?;
+    }
+    Ok((ok, bad))
+}
+
+fn encode(
+    input: Option<PathBuf>,
+    output: Option<PathBuf>,
+    iface: &str,
+    mit: MitFormat,
+    step_us: u64,
+) -> anyhow::Result<()> {
+    let reader: Box<dyn BufRead> = match &input {
+        Some(p) => Box::new(BufReader::new(
+            std::fs::File::open(p).with_context(|| format!("opening {}", p.display()))?,
+        )),
+        None => Box::new(BufReader::new(std::io::stdin())),
+    };
+    let mut recs = Vec::new();
+    let mut n = 0u64;
+    for (i, line) in reader.lines().enumerate() {
+        let line = line.context("reading input")?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let t = Duration::from_micros(n * step_us);
+        recs.push(jsonl::encode_line(i + 1, &line, iface, t, mit)?);
+        n += 1;
+    }
+    match output {
+        Some(path) => {
+            let mut w = CandumpWriter::create(&path)?;
+            for r in &recs {
+                w.write(r)?;
+            }
+            w.finish()?;
+        }
+        None => {
+            let out = std::io::stdout();
+            let mut out = BufWriter::new(out.lock());
+            for r in &recs {
+                writeln!(out, "{}", r.to_line())?;
+            }
+            out.flush()?;
+        }
+    }
+    Ok(())
+}
+
+fn status(can: Option<String>, sim: bool, sim_firmware: &str, duration: f64) -> anyhow::Result<()> {
+    if !(duration.is_finite() && duration > 0.0 && duration <= 3600.0) {
+        bail!("--duration must be in (0, 3600] seconds, got {duration}");
+    }
+    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+    let mut _sim_thread = None;
+    let transport: Box<dyn CanTransport> = if sim {
+        let fw = FirmwareVersion::parse(sim_firmware)?;
+        let bus = robot::transport::bus::VirtualBus::new(clock.clone());
+        let arm = robot::sim_arm::SimArm::new(
+            robot::sim_arm::SimArmConfig::follower("sim", fw),
+            bus.port("sim-arm"),
+        );
+        _sim_thread = Some(arm.spawn(clock.clone(), Duration::from_millis(1)));
+        Box::new(bus.port("sim"))
+    } else {
+        open_socketcan(can.as_deref().unwrap_or("can0"), clock.clone())?
+    };
+    let mut driver = ArmDriver::new(transport, DriverConfig::single("arm"));
+    let end = clock.now() + Duration::from_secs_f64(duration);
+    while clock.now() < end {
+        driver.poll(clock.now());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let report = driver.status_report();
+    let faults = driver.take_faults();
+    let v = serde_json::json!({ "status": report, "faults": faults, "listened_s": duration });
+    println!("{}", serde_json::to_string_pretty(&v)?);
+    Ok(())
+}
+
+#[cfg(target_os = "linux")]
+fn open_socketcan(iface: &str, clock: Arc<dyn Clock>) -> anyhow::Result<Box<dyn CanTransport>> {
+    Ok(Box::new(
+        robot::transport::socketcan::SocketCanTransport::open(iface, clock)?,
+    ))
+}
+
+#[cfg(not(target_os = "linux"))]
+fn open_socketcan(iface: &str, _clock: Arc<dyn Clock>) -> anyhow::Result<Box<dyn CanTransport>> {
+    bail!("SocketCAN ({iface}) is Linux only; use --sim")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decode_reads_the_robot_candump_fixture() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../robot/tests/fixtures/piper_bus.log"
+        );
+        let f = BufReader::new(std::fs::File::open(path).unwrap());
+        let mut out = Vec::new();
+        let (ok, bad) = decode_to(f, path, MitFormat::Legacy, None, &mut out).unwrap();
+        // The fixture's script put 378 frames in it, 5 of them bad (see its expectation file).
+        assert_eq!((ok, bad), (373, 5));
+        let text = String::from_utf8(out).unwrap();
+        let lines: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines[0]["type"], "firmware_query");
+        assert_eq!(lines[374]["error"], "id 0x190 is not a PiPER message");
+        let mut right = Vec::new();
+        let f = BufReader::new(std::fs::File::open(path).unwrap());
+        assert_eq!(
+            decode_to(f, path, MitFormat::Legacy, Some("can_right"), &mut right).unwrap(),
+            (1, 0)
+        );
+    }
 }

@@ -154,16 +154,19 @@ pub struct ArmFeedback {
     /// Joint angles (0x2A5..0x2A7), rad.
     pub joints: [f64; 6],
     /// Arrival time of each joint pair.
+    #[serde(with = "crate::secs::opt_array")]
     pub joints_time: [Option<Duration>; 3],
     /// Joint torques from the drivers' current (0x251..0x256, firmware factor applied), N·m.
     pub torques: [f64; 6],
     /// Joint speeds (0x251..0x256), rad/s.
     pub speeds: [f64; 6],
     /// Arrival time of the last high-speed driver frame.
+    #[serde(with = "crate::secs::opt")]
     pub torques_time: Option<Duration>,
     /// Driver enabled bits (0x261..0x266 B5 bit 6).
     pub motors_enabled: [bool; 6],
     /// Arrival time of the last low-speed driver frame.
+    #[serde(with = "crate::secs::opt")]
     pub motors_time: Option<Duration>,
     /// Gripper width (0x2A8), m.
     pub gripper_m: f64,
@@ -172,14 +175,17 @@ pub struct ArmFeedback {
     /// Gripper driver enabled.
     pub gripper_enabled: bool,
     /// Arrival time of the last gripper frame.
+    #[serde(with = "crate::secs::opt")]
     pub gripper_time: Option<Duration>,
     /// Flange pose (0x2A2..0x2A4): x, y, z (m), rx, ry, rz (rad).
     pub end_pose: [f64; 6],
     /// The last 0x2A1.
     pub status: Option<ArmStatus>,
     /// Arrival time of the last status frame.
+    #[serde(with = "crate::secs::opt")]
     pub status_time: Option<Duration>,
     /// Arrival time of the last feedback frame of any kind.
+    #[serde(with = "crate::secs::opt")]
     pub last_frame: Option<Duration>,
 }
 
@@ -219,13 +225,12 @@ pub enum DriverError {
         count: usize,
     },
     /// A target the safety filter refused.
-    #[error("{arm}: {source}")]
+    #[error("{arm}: {cause}")]
     Safety {
         /// The arm.
         arm: String,
         /// Why.
-        #[source]
-        source: SafetyError,
+        cause: SafetyError,
     },
     /// A message the driver built could not be encoded (a value out of the wire's range).
     #[error(transparent)]
@@ -238,6 +243,41 @@ pub enum DriverError {
         /// Its phase.
         phase: Phase,
     },
+}
+
+/// What `autointervene piper status` prints: the bus, its firmware and phase, and each arm's
+/// measured state and limits.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StatusReport {
+    /// The bus (interface) name.
+    pub bus: String,
+    /// Driver phase.
+    pub phase: Phase,
+    /// Firmware version, if read.
+    pub firmware: Option<String>,
+    /// Whether MIT-based control is available on this firmware.
+    pub mit_usable: bool,
+    /// Frames received.
+    pub frames_in: u64,
+    /// Frames received that are not valid PiPER messages.
+    pub frames_undecodable: u64,
+    /// Frames sent (queries only, for a status read).
+    pub frames_out: u64,
+    /// Per arm.
+    pub arms: Vec<ArmReport>,
+}
+
+/// One arm in a [`StatusReport`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ArmReport {
+    /// The arm's name.
+    pub name: String,
+    /// Feedback older than the stale limit.
+    pub stale: bool,
+    /// Measured state.
+    pub feedback: ArmFeedback,
+    /// Safety limits in force (from the arm's 0x473 replies and the documented table).
+    pub limits: SafetyLimits,
 }
 
 struct Slot {
@@ -377,6 +417,29 @@ impl ArmDriver {
     /// Frames received, sent, and received-but-undecodable so far.
     pub fn counters(&self) -> (u64, u64, u64) {
         (self.frames_in, self.frames_out, self.undecodable)
+    }
+
+    /// A snapshot for display.
+    pub fn status_report(&self) -> StatusReport {
+        StatusReport {
+            bus: self.transport.name().to_string(),
+            phase: self.phase,
+            firmware: self.firmware.map(|f| f.to_string()),
+            mit_usable: self.mit_usable(),
+            frames_in: self.frames_in,
+            frames_undecodable: self.undecodable,
+            frames_out: self.frames_out,
+            arms: self
+                .slots
+                .iter()
+                .map(|s| ArmReport {
+                    name: s.spec.name.clone(),
+                    stale: s.stale,
+                    feedback: s.fb.clone(),
+                    limits: *s.filter.limits(),
+                })
+                .collect(),
+        }
     }
 
     /// Faults since the last call.
@@ -795,9 +858,9 @@ impl ArmDriver {
         let (t, rep) = s
             .filter
             .filter(want, now)
-            .map_err(|source| DriverError::Safety {
+            .map_err(|cause| DriverError::Safety {
                 arm: s.spec.name.clone(),
-                source,
+                cause,
             })?;
         s.target = Some(t);
         Ok(rep)

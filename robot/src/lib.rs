@@ -12,10 +12,12 @@
 pub mod clock;
 pub mod driver;
 pub mod frame;
+pub mod jsonl;
 pub mod kinematics;
 pub mod protocol;
 pub mod rig;
 pub mod safety;
+mod secs;
 pub mod sim_arm;
 
 pub use frame::{CanFrame, FrameError, TimedFrame};

@@ -56,6 +56,7 @@ pub enum QueueMode {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RigState {
     /// When the cycle ran, on the rig's clock.
+    #[serde(with = "crate::secs")]
     pub time: Duration,
     /// Who is in control.
     pub authority: Authority,
@@ -68,6 +69,7 @@ pub struct RigState {
     /// The targets streamed to the followers this cycle (after the safety filter).
     pub follower_targets: [f32; 14],
     /// When each side's follower joint vector was last complete (left, right).
+    #[serde(with = "crate::secs::opt_array")]
     pub feedback_time: [Option<Duration>; 2],
     /// Every arm connected, enabled, and with fresh feedback.
     pub ready: bool,

@@ -285,6 +285,7 @@ pub enum FaultKind {
     /// No feedback from an arm for longer than the stale limit.
     FeedbackStale {
         /// Time since the last frame.
+        #[serde(with = "crate::secs")]
         age: Duration,
     },
     /// No firmware reply (0x4AF) within the connect timeout.
@@ -318,6 +319,7 @@ pub enum FaultKind {
     /// No fresh policy command under policy authority for longer than the command timeout.
     PolicyStale {
         /// Time since the last command.
+        #[serde(with = "crate::secs")]
         age: Duration,
     },
     /// A command that the safety filter refused (non-finite values, wrong size).
@@ -333,6 +335,7 @@ pub enum FaultKind {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Fault {
     /// When it was detected, on the rig's clock.
+    #[serde(with = "crate::secs")]
     pub time: Duration,
     /// Which arm or bus (`left/follower`, `right`, `rig`).
     pub source: String,

@@ -30,13 +30,12 @@ pub enum CandumpError {
         text: String,
     },
     /// The file could not be read or written.
-    #[error("{file}: {source}")]
+    #[error("{file}: {cause}")]
     Io {
         /// The file.
         file: String,
         /// The OS error.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 }
 
@@ -161,7 +160,7 @@ impl CandumpReader<BufReader<File>> {
     pub fn open(path: &Path) -> Result<Self, CandumpError> {
         let f = File::open(path).map_err(|source| CandumpError::Io {
             file: path.display().to_string(),
-            source,
+            cause: source,
         })?;
         Ok(Self::new(BufReader::new(f), &path.display().to_string()))
     }
@@ -189,7 +188,7 @@ impl<R: BufRead> Iterator for CandumpReader<R> {
                 Err(source) => {
                     return Some(Err(CandumpError::Io {
                         file: self.file.clone(),
-                        source,
+                        cause: source,
                     }))
                 }
             };
@@ -218,7 +217,7 @@ impl CandumpWriter {
         let tmp = path.with_file_name(name);
         let f = File::create(&tmp).map_err(|source| CandumpError::Io {
             file: tmp.display().to_string(),
-            source,
+            cause: source,
         })?;
         Ok(CandumpWriter {
             out: Some(BufWriter::new(f)),
@@ -231,11 +230,11 @@ impl CandumpWriter {
     pub fn write(&mut self, rec: &LogRecord) -> Result<(), CandumpError> {
         let out = self.out.as_mut().ok_or_else(|| CandumpError::Io {
             file: self.path.display().to_string(),
-            source: std::io::Error::other("writer already finished"),
+            cause: std::io::Error::other("writer already finished"),
         })?;
         writeln!(out, "{}", rec.to_line()).map_err(|source| CandumpError::Io {
             file: self.tmp.display().to_string(),
-            source,
+            cause: source,
         })
     }
 
@@ -243,7 +242,7 @@ impl CandumpWriter {
     pub fn finish(mut self) -> Result<(), CandumpError> {
         let io = |file: &Path, source| CandumpError::Io {
             file: file.display().to_string(),
-            source,
+            cause: source,
         };
         if let Some(out) = self.out.take() {
             let f = out

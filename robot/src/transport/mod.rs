@@ -20,13 +20,12 @@ use std::time::Duration;
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
     /// An operating-system error on an interface.
-    #[error("CAN interface {iface}: {source}")]
+    #[error("CAN interface {iface}: {cause}")]
     Io {
         /// The interface (or file) name.
         iface: String,
         /// The OS error.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// The controller went bus-off (too many errors); frames are no longer sent or received
     /// until the interface restarts (`ip link set IFACE type can restart-ms 100`).

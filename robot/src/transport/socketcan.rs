@@ -25,7 +25,7 @@ impl SocketCanTransport {
     pub fn open(iface: &str, clock: Arc<dyn Clock>) -> Result<Self, TransportError> {
         let io = |source| TransportError::Io {
             iface: iface.to_string(),
-            source,
+            cause: source,
         };
         let socket = CanSocket::open(iface).map_err(io)?;
         // Error frames carry bus-off and controller state; data frames of every id are wanted.
@@ -41,7 +41,7 @@ impl SocketCanTransport {
     fn io(&self, source: std::io::Error) -> TransportError {
         TransportError::Io {
             iface: self.iface.clone(),
-            source,
+            cause: source,
         }
     }
 

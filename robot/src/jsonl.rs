@@ -1,0 +1,189 @@
+//! candump records <-> JSON lines, the formats of `autointervene piper decode` and
+//! `autointervene piper encode`.
+//!
+//! A decoded line carries where the frame came from and the message, flattened:
+//! `{"line":12,"t":"1765650000.000250","iface":"can0","id":"0x2A5","bank":"base",
+//! "type":"joint_feedback","pair":"j1_j2","first_rad":0.17,"second_rad":0.34}`; a frame that
+//! does not decode gives `{"line":..,"t":..,"iface":..,"id":..,"data":"0100","error":"..."}`.
+//! `encode` reads the same objects (only `type` and the message's fields are required; `bank`,
+//! `t` and `iface` are optional), so `decode | encode` reproduces the log's frames.
+
+use crate::frame::CanFrame;
+use crate::protocol::{decode, encode, Bank, Message, MitFormat};
+use crate::transport::candump::{CandumpError, LogRecord};
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+use std::time::Duration;
+
+/// Why an input line of `encode` could not become a frame.
+#[derive(Debug, thiserror::Error)]
+pub enum JsonlError {
+    /// Not JSON, or not a message object.
+    #[error("line {line}: {cause}")]
+    Json {
+        /// 1-based line number.
+        line: usize,
+        /// The parse error (names the field).
+        cause: serde_json::Error,
+    },
+    /// A message the encoder refuses (a value out of range, ...).
+    #[error("line {line}: {cause}")]
+    Encode {
+        /// 1-based line number.
+        line: usize,
+        /// Why.
+        cause: crate::protocol::EncodeError,
+    },
+    /// A `t` that is not `SECONDS.MICROS`.
+    #[error("line {line}: t = {text:?} is not SECONDS.MICROS")]
+    BadTime {
+        /// 1-based line number.
+        line: usize,
+        /// The text.
+        text: String,
+    },
+}
+
+fn time_text(t: Duration) -> String {
+    format!("{}.{:06}", t.as_secs(), t.subsec_micros())
+}
+
+fn hex(data: &[u8]) -> String {
+    data.iter().map(|b| format!("{b:02X}")).collect()
+}
+
+fn head(line: usize, rec: &LogRecord) -> Map<String, Value> {
+    let mut m = Map::new();
+    m.insert("line".into(), line.into());
+    m.insert("t".into(), time_text(rec.time).into());
+    m.insert("iface".into(), rec.iface.clone().into());
+    let id = if rec.frame.is_extended() {
+        format!("0x{:08X}", rec.frame.id())
+    } else {
+        format!("0x{:03X}", rec.frame.id())
+    };
+    m.insert("id".into(), id.into());
+    m
+}
+
+/// The JSON object for one log record: the decoded message, or an `error` naming what is wrong.
+pub fn decode_record(line: usize, rec: &LogRecord, mit: MitFormat) -> Value {
+    let mut m = head(line, rec);
+    match decode(&rec.frame, mit) {
+        Ok(d) => {
+            if let Ok(Value::Object(body)) = serde_json::to_value(&d) {
+                m.extend(body);
+            }
+        }
+        Err(e) => {
+            m.insert("data".into(), hex(rec.frame.data()).into());
+            m.insert("error".into(), e.to_string().into());
+        }
+    }
+    Value::Object(m)
+}
+
+/// The JSON object for a log line that is not a candump record.
+pub fn log_error(e: &CandumpError) -> Value {
+    let mut m = Map::new();
+    if let CandumpError::BadLine { line, .. } = e {
+        m.insert("line".into(), (*line).into());
+    }
+    m.insert("error".into(), e.to_string().into());
+    Value::Object(m)
+}
+
+#[derive(Debug, Deserialize, Serialize)]
+struct EncodeLine {
+    #[serde(default)]
+    t: Option<String>,
+    #[serde(default)]
+    iface: Option<String>,
+    #[serde(default)]
+    bank: Bank,
+    #[serde(flatten)]
+    message: Message,
+}
+
+fn parse_time(line: usize, text: &str) -> Result<Duration, JsonlError> {
+    let bad = || JsonlError::BadTime {
+        line,
+        text: text.to_string(),
+    };
+    let (s, us) = text.split_once('.').ok_or_else(bad)?;
+    if us.len() != 6 || !us.bytes().all(|b| b.is_ascii_digit()) {
+        return Err(bad());
+    }
+    let s: u64 = s.parse().map_err(|_| bad())?;
+    let us: u32 = us.parse().map_err(|_| bad())?;
+    Ok(Duration::new(s, us * 1000))
+}
+
+/// One `encode` input line as a log record. Lines without `t` get `default_time`, without
+/// `iface` get `default_iface`.
+pub fn encode_line(
+    line: usize,
+    text: &str,
+    default_iface: &str,
+    default_time: Duration,
+    mit: MitFormat,
+) -> Result<LogRecord, JsonlError> {
+    let l: EncodeLine =
+        serde_json::from_str(text).map_err(|cause| JsonlError::Json { line, cause })?;
+    let frame: CanFrame =
+        encode(&l.message, l.bank, mit).map_err(|cause| JsonlError::Encode { line, cause })?;
+    let time = match &l.t {
+        Some(t) => parse_time(line, t)?,
+        None => default_time,
+    };
+    Ok(LogRecord {
+        time,
+        iface: l.iface.unwrap_or_else(|| default_iface.to_string()),
+        frame,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::transport::candump::parse_line;
+
+    #[test]
+    fn decode_then_encode_gives_the_same_record() {
+        for text in [
+            "(1765650000.000250) can_left 2A5#0000271000004E20",
+            "(1765650000.000500) can_left 165#FFFE9C6600000000",
+            "(1765650000.000750) can_left 15A#851E7FF0519478F9",
+        ] {
+            let rec = parse_line(text, "t", 1).unwrap();
+            let v = decode_record(1, &rec, MitFormat::Legacy);
+            assert!(v.get("error").is_none(), "{v}");
+            let back =
+                encode_line(1, &v.to_string(), "x", Duration::ZERO, MitFormat::Legacy).unwrap();
+            assert_eq!(back, rec);
+        }
+    }
+
+    #[test]
+    fn errors_name_the_line_and_the_field() {
+        let e = encode_line(
+            3,
+            r#"{"type":"joint_targets","pair":"j1_j2","first_rad":0.1}"#,
+            "c",
+            Duration::ZERO,
+            MitFormat::Legacy,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.starts_with("line 3: missing field `second_rad`"), "{e}");
+        let e = encode_line(4, r#"{"type":"mode_ctrl","ctrl_mode":"can","move_mode":"move_j","speed_percent":150,"mit_mode":"position_velocity"}"#, "c", Duration::ZERO, MitFormat::Legacy)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "line 4: speed_percent = 150 is outside [0, 100]");
+        let rec = parse_line("(1.000000) can0 190#0100000000000000", "t", 1).unwrap();
+        let v = decode_record(9, &rec, MitFormat::Legacy);
+        assert_eq!(v["error"], "id 0x190 is not a PiPER message");
+        assert_eq!(v["data"], "0100000000000000");
+        assert_eq!(v["line"], 9);
+    }
+}
