@@ -89,6 +89,7 @@ pub(crate) struct Context {
     pub adapter: AdapterSummary,
     pub limits: wgpu::Limits,
     pub shader_f16: bool,
+    pub subgroups: bool,
     pub faults: Arc<Mutex<Faults>>,
 }
 
@@ -99,6 +100,7 @@ impl Context {
         name: Option<&str>,
         allow_software: bool,
         want_f16: bool,
+        want_subgroups: bool,
     ) -> Result<Self, GpuError> {
         let instance = instance();
         let mut adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
@@ -125,11 +127,10 @@ impl Context {
         let info = adapter.get_info();
         let summary = AdapterSummary::of(&info);
         let shader_f16 = want_f16 && adapter.features().contains(wgpu::Features::SHADER_F16);
-        let features = if shader_f16 {
-            wgpu::Features::SHADER_F16
-        } else {
-            wgpu::Features::empty()
-        };
+        let subgroups = want_subgroups && adapter.features().contains(wgpu::Features::SUBGROUP);
+        let mut features = wgpu::Features::empty();
+        features.set(wgpu::Features::SHADER_F16, shader_f16);
+        features.set(wgpu::Features::SUBGROUP, subgroups);
         // Everything the adapter offers: chunk sizes follow from these limits.
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -162,6 +163,7 @@ impl Context {
             adapter: summary,
             limits,
             shader_f16,
+            subgroups,
             faults,
         })
     }

@@ -66,21 +66,34 @@ impl Kernels {
         blocks: u32,
         views: u32,
         lanes: u32,
+        subgroups: bool,
         trusted: bool,
     ) -> Result<Self, GpuError> {
         ctx.scoped("compiling the retrieval kernels", || {
             let shape = [("BLOCKS", blocks as f64), ("VIEWS", views as f64)];
             let scan_consts = [shape[0], shape[1], ("LANES", lanes as f64)];
             use B::*;
-            Ok(Kernels {
-                scan: kernel(
+            let scan = if subgroups {
+                kernel(
+                    ctx,
+                    "scan (subgroups)",
+                    &[format.loader(), shaders::TOPK, shaders::SCAN_SUBGROUP],
+                    &[Params, Read, Read, Read, Write],
+                    &shape,
+                    trusted,
+                )
+            } else {
+                kernel(
                     ctx,
                     "scan",
                     &[format.loader(), shaders::TOPK, shaders::SCAN],
                     &[Params, Read, Read, Read, Write],
                     &scan_consts,
                     trusted,
-                ),
+                )
+            };
+            Ok(Kernels {
+                scan,
                 gemm: kernel(
                     ctx,
                     "gemm",

@@ -145,6 +145,9 @@ pub struct GpuOptions {
     /// Read f16 storage as native f16 where the adapter has `shader-f16`; `false` forces the
     /// packed-u32 fallback (also what adapters without the feature get).
     pub shader_f16: bool,
+    /// Reduce with subgroup operations in the scan kernel where the adapter has `subgroups`;
+    /// `false` forces the workgroup-memory variant (also what adapters without it get).
+    pub subgroups: bool,
     /// Cap on one chunk's bytes below the adapter's limits (tests force tiny chunks).
     pub max_chunk_bytes: Option<u64>,
     /// Entries per scan task; `None` picks from the scope size (about 2048 tasks per query,
@@ -164,6 +167,7 @@ impl Default for GpuOptions {
             adapter: None,
             allow_software: true,
             shader_f16: true,
+            subgroups: true,
             max_chunk_bytes: None,
             task_entries: None,
             gemm_min_queries: 64,
@@ -297,15 +301,6 @@ impl Buffers {
     }
 }
 
-/// One planned merge pass: groups `[group_base, +n_groups)` of the groups buffer, reading
-/// `src` lists and writing `dst` lists (0: `lists`, 1: `lists2`, 2: `merged`).
-struct MergePass {
-    group_base: u32,
-    n_groups: u32,
-    src: u8,
-    dst: u8,
-}
-
 /// Everything one submission does, recorded before buffers are bound.
 #[derive(Default)]
 struct Recording {
@@ -365,7 +360,6 @@ pub struct GpuBackend {
     resident: Resident,
     format: RowFormat,
     options: GpuOptions,
-    lanes: u32,
     bufs: Buffers,
     rec: Recording,
     raw: Vec<RawHit>,
@@ -375,7 +369,12 @@ impl GpuBackend {
     /// Opens an adapter, compiles the kernels and uploads `memory`.
     pub fn new(memory: Arc<Memory>, options: GpuOptions) -> Result<Self, GpuError> {
         let want_f16 = options.shader_f16 && memory.dtype() == Dtype::F16;
-        let ctx = Context::open(options.adapter.as_deref(), options.allow_software, want_f16)?;
+        let ctx = Context::open(
+            options.adapter.as_deref(),
+            options.allow_software,
+            want_f16,
+            options.subgroups,
+        )?;
         let format = match memory.dtype() {
             Dtype::F32 => RowFormat::F32,
             Dtype::F16 if ctx.shader_f16 => RowFormat::F16,
@@ -389,6 +388,7 @@ impl GpuBackend {
             blocks,
             memory.views() as u32,
             lanes,
+            ctx.subgroups,
             options.trusted_shaders,
         )?;
         let resident = Resident::new(&ctx, &memory, options.max_chunk_bytes)?;
@@ -407,7 +407,6 @@ impl GpuBackend {
             resident,
             format,
             options,
-            lanes,
             bufs: Buffers::new(),
             rec: Recording::default(),
             raw: Vec::new(),
@@ -422,6 +421,11 @@ impl GpuBackend {
     /// How the kernels read the stored rows.
     pub fn row_format(&self) -> RowFormat {
         self.format
+    }
+
+    /// Whether the scan kernel reduces with subgroup operations.
+    pub fn uses_subgroups(&self) -> bool {
+        self.ctx.subgroups
     }
 
     /// Device chunks holding the memory, and entries per full chunk.
@@ -978,7 +982,12 @@ impl GpuBackend {
 
 impl RetrievalBackend for GpuBackend {
     fn name(&self) -> String {
-        format!("gpu-{}-{}", self.format, self.ctx.adapter.name)
+        format!(
+            "gpu-{}{}-{}",
+            self.format,
+            if self.ctx.subgroups { "-sg" } else { "" },
+            self.ctx.adapter.name
+        )
     }
 
     fn memory(&self) -> &Arc<Memory> {

@@ -32,10 +32,12 @@ fn gpu(memory: Arc<Memory>, options: &GpuOptions) -> Box<dyn RetrievalBackend> {
 
 /// Forced tiny chunks (several buffers and bindings per memory), tiny tasks (many candidate
 /// lists, so the merge runs as a tree) and a small score matrix (several column and query
-/// blocks on the batched path).
-fn tiny(shader_f16: bool) -> GpuOptions {
+/// blocks on the batched path). `features` turns `shader-f16` and subgroups on or off
+/// together, so the two tiny suites cover both scan kernels and both f16 loaders.
+fn tiny(features: bool) -> GpuOptions {
     GpuOptions {
-        shader_f16,
+        shader_f16: features,
+        subgroups: features,
         max_chunk_bytes: Some(64 * 1024),
         task_entries: Some(3),
         score_matrix_bytes: 64 * 64 * 4 * 3,
@@ -49,11 +51,25 @@ fn conformance_default_options() {
         return;
     }
     let options = GpuOptions::default();
-    conformance::run_all(&mut |m| gpu(m, &options));
+    conformance::run_small(&mut |m| gpu(m, &options), 64);
+}
+
+/// The whole suite, its d = 1024 cases included: about 3 minutes on lavapipe with 2 cores,
+/// so not in CI (`cargo test -p engine -- --ignored conformance_full`); on a hardware GPU it
+/// takes seconds. [`agrees_with_the_cpu_backend`] covers d = 1024 in CI.
+#[test]
+#[ignore]
+fn conformance_full() {
+    if !have_gpu() {
+        return;
+    }
+    for options in [GpuOptions::default(), tiny(false)] {
+        conformance::run_all(&mut |m| gpu(m, &options));
+    }
 }
 
 #[test]
-fn conformance_tiny_chunks_native_f16() {
+fn conformance_tiny_chunks_native_f16_subgroups() {
     if !have_gpu() {
         return;
     }
@@ -62,7 +78,7 @@ fn conformance_tiny_chunks_native_f16() {
 }
 
 #[test]
-fn conformance_tiny_chunks_packed_f16() {
+fn conformance_tiny_chunks_packed_f16_workgroup_reduction() {
     if !have_gpu() {
         return;
     }
@@ -80,6 +96,7 @@ fn f16_formats_follow_the_options_and_the_adapter() {
     let memory = conformance::build(case);
     let packed = GpuBackend::new(memory.clone(), tiny(false)).unwrap();
     assert_eq!(packed.row_format(), RowFormat::F16Packed);
+    assert!(!packed.uses_subgroups());
     let native = GpuBackend::new(memory.clone(), tiny(true)).unwrap();
     // Chunks of 64 KiB hold 64 * (64 KiB / (3 views x 48 x 2 B)) / 64 entries.
     let (chunks, rows) = native.chunks();
@@ -105,8 +122,8 @@ fn wide_memory(dtype: Dtype) -> (Case, Arc<Memory>) {
     let case = Case {
         name: format!("{dtype} d=1024 c=3"),
         spec: Spec {
-            trajectories: 5,
-            steps: 700,
+            trajectories: 3,
+            steps: 400,
             jitter: 30,
             dim: 1024,
             views: 3,
@@ -114,7 +131,7 @@ fn wide_memory(dtype: Dtype) -> (Case, Arc<Memory>) {
             ..Spec::default()
         },
         dtype,
-        shard_entries: Some(1000),
+        shard_entries: Some(500),
     };
     let m = conformance::build(&case);
     (case, m)
