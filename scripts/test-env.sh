@@ -19,3 +19,8 @@ if [ -n "$_pa_site" ]; then
   unset _pa_ort _pa_ld _pa_d
 fi
 unset _pa_site
+# engine GPU backend: its tests run on whatever wgpu adapter exists (lavapipe from
+# mesa-vulkan-drivers in CI) and fail, rather than skip, when there is none. Mesa's Vulkan
+# loader warns on every device open without a runtime dir.
+export AUTOINTERVENE_REQUIRE_GPU=1
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}"
