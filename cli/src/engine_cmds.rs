@@ -175,6 +175,17 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
         } => {
             let config = Config::load(&config)?;
             let paths = expand_paths(&trajectories)?;
+            // Every file must agree with the first on C (the build checks that); the first
+            // must agree with the config, checked before anything is written.
+            let (shape, _) = Trajectory::inspect(&paths[0], Role::Memory)?;
+            if shape.views != config.monitor.views {
+                bail!(
+                    "{}: C = {} views but monitor.views = {}; nothing written",
+                    paths[0].display(),
+                    shape.views,
+                    config.monitor.views
+                );
+            }
             let progress = bar(paths.len(), "building");
             let summary = Memory::build_file(
                 &paths,
@@ -187,14 +198,6 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
                 &mut |n| progress.set_position(n as u64),
             )?;
             progress.finish_and_clear();
-            if summary.views != config.monitor.views {
-                std::fs::remove_file(&out).ok();
-                bail!(
-                    "the trajectories have C = {} views but monitor.views = {}; nothing written",
-                    summary.views,
-                    config.monitor.views
-                );
-            }
             tracing::info!(
                 "wrote {}: {} entries from {} trajectories ({} bytes)",
                 out.display(),
