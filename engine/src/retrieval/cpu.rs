@@ -470,7 +470,95 @@ impl RetrievalBackend for CpuBackend {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::retrieval::conformance;
+    use crate::memory::{BuildOptions, Dtype};
+    use crate::retrieval::{candidates_for, conformance, naive_top_k, normalize_ranges};
+    use crate::synthetic::{self, Spec};
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+        /// Random memories (sizes, widths, shard sizes, storage), random scopes and k: the
+        /// backend's answer, after exact rescoring, is the definition's.
+        #[test]
+        fn random_memories_match_the_naive_definition(
+            trajectories in 1usize..6,
+            steps in 3usize..60,
+            views in 1usize..4,
+            dim in 1usize..80,
+            shard in 1u32..200,
+            f16 in any::<bool>(),
+            k in 1usize..20,
+            threads in 1usize..3,
+            seed in any::<u64>(),
+            cuts in proptest::collection::vec(0.0f64..1.0, 0..6),
+        ) {
+            let spec = Spec { trajectories, steps, jitter: steps / 2, views, dim, seed, ..Spec::default() };
+            let ts = synthetic::trajectories(&spec);
+            let dtype = if f16 { Dtype::F16 } else { Dtype::F32 };
+            let memory = Arc::new(Memory::build(&ts, BuildOptions { chunk_steps: 2, dtype, shard_entries: Some(shard) }).unwrap());
+            let n = memory.len() as u32;
+            let mut ranges: Vec<Range<u32>> = cuts
+                .chunks(2)
+                .filter(|c| c.len() == 2)
+                .map(|c| {
+                    let (a, b) = ((c[0] * n as f64) as u32, (c[1] * n as f64) as u32);
+                    a.min(b)..a.max(b)
+                })
+                .collect();
+            normalize_ranges(&mut ranges);
+            let mut backend = CpuBackend::new(memory.clone(), CpuOptions { threads, ..CpuOptions::default() }).unwrap();
+            let (q32, q64) = synthetic::unit_queries(2, views, dim, seed ^ 0xABCD);
+            let cd = views * dim;
+            let mut out = Vec::new();
+            for j in 0..2 {
+                for scope in [Scope::All, Scope::Ranges(&ranges)] {
+                    backend.top_k(&q32[j * cd..(j + 1) * cd], scope, candidates_for(k), &mut out).unwrap();
+                    let want = naive_top_k(&memory, &q64[j * cd..(j + 1) * cd], scope, candidates_for(k));
+                    conformance::check_answer(&memory, &q64[j * cd..(j + 1) * cd], scope, k, &out[0], &want, "proptest");
+                }
+            }
+        }
+    }
+
+    /// f16 storage moves every exact score by at most 1e-3 (the bound for unit vectors is
+    /// 2^-11 per view from rounding each element, plus f32 accumulation; min over views keeps it).
+    #[test]
+    fn f16_scores_stay_within_1e_3_of_f32() {
+        let spec = Spec {
+            trajectories: 3,
+            steps: 200,
+            dim: 1024,
+            views: 3,
+            seed: 5,
+            ..Spec::default()
+        };
+        let ts = synthetic::trajectories(&spec);
+        let build = |dtype| {
+            Memory::build(
+                &ts,
+                BuildOptions {
+                    chunk_steps: 4,
+                    dtype,
+                    shard_entries: None,
+                },
+            )
+            .unwrap()
+        };
+        let (m32, m16) = (build(Dtype::F32), build(Dtype::F16));
+        let (_, q64) = synthetic::unit_queries(4, 3, 1024, 99);
+        let mut row = vec![0f64; 1024];
+        let mut worst = 0f64;
+        for j in 0..4 {
+            let q = &q64[j * 3072..(j + 1) * 3072];
+            for e in 0..m32.len() as u32 {
+                let a = crate::retrieval::exact_score(&m32, q, e, 3, 1024, &mut row);
+                let b = crate::retrieval::exact_score(&m16, q, e, 3, 1024, &mut row);
+                worst = worst.max((a - b).abs());
+            }
+        }
+        assert!(worst < 1e-3, "f16 moved a score by {worst}");
+    }
 
     #[test]
     fn conformance_every_isa_single_thread() {
