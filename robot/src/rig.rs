@@ -301,14 +301,14 @@ impl PiperRig {
         if self.authority == Authority::Policy {
             tracing::warn!("fault under policy authority: holding, authority to operator");
         }
-        self.to_operator(now);
+        self.hand_to_operator(now);
         for d in &mut self.sides {
             // Hold is best effort: a driver that cannot send has already reported a fault.
             let _ = d.hold(FOLLOWER, now);
         }
     }
 
-    fn to_operator(&mut self, now: Duration) {
+    fn hand_to_operator(&mut self, now: Duration) {
         self.authority = Authority::Operator;
         self.queue.clear();
         let mode = self.operator_leader_mode();
@@ -397,6 +397,8 @@ impl PiperRig {
         self.state = s;
     }
 
+    // Sides are indexed in parallel arrays (drivers, names, configured flags).
+    #[allow(clippy::needless_range_loop)]
     fn run_cycle(&mut self) {
         let now = self.clock.now();
         let before = self.faults.len();
@@ -454,6 +456,7 @@ impl PiperRig {
         self.build_state(now, new_faults);
     }
 
+    #[allow(clippy::needless_range_loop)]
     fn policy_cycle(&mut self, now: Duration) {
         if let Some(a) = self.queue.pop_front() {
             self.policy_watchdog.feed(now);
@@ -490,6 +493,7 @@ impl PiperRig {
         }
     }
 
+    #[allow(clippy::needless_range_loop)]
     fn operator_cycle(&mut self, now: Duration) {
         let reflection = if self.reflection_active() {
             self.cfg.force_reflection
@@ -562,7 +566,7 @@ impl Rig for PiperRig {
         let now = self.clock.now();
         match to {
             Authority::Operator => {
-                self.to_operator(now);
+                self.hand_to_operator(now);
                 Ok(())
             }
             Authority::Policy => {

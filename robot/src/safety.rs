@@ -186,6 +186,8 @@ impl SafetyFilter {
     }
 
     /// Filter a target at time `now`.
+    // Joints index four parallel arrays (limits, steps, velocities, last target).
+    #[allow(clippy::needless_range_loop)]
     pub fn filter(
         &mut self,
         want: &ArmTarget,
@@ -364,6 +366,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::needless_range_loop)]
     fn step_velocity_and_range_by_hand() {
         let mut f = filter();
         // 5 ms later: bound = min(0.01, 1.5 * 0.005 = 0.0075).

@@ -51,14 +51,15 @@ impl Default for FeedbackRates {
     }
 }
 
-/// The documented standard-PiPER joint limits (rad), piper_protocol.md §3.4.
+/// The documented standard-PiPER joint limits, piper_protocol.md §3.4: J1 ±150°, J2 0..180°,
+/// J3 -170..0°, J4 ±100°, J5 ±70°, J6 ±120° (in rad).
 pub const PIPER_JOINT_LIMITS: [(f64, f64); 6] = [
-    (-2.618, 2.618),
-    (0.0, 3.14),
-    (-2.967, 0.0),
-    (-1.745, 1.745),
-    (-1.22, 1.22),
-    (-2.0944, 2.0944),
+    ((-150.0f64).to_radians(), 150.0f64.to_radians()),
+    (0.0, 180.0f64.to_radians()),
+    ((-170.0f64).to_radians(), 0.0),
+    ((-100.0f64).to_radians(), 100.0f64.to_radians()),
+    ((-70.0f64).to_radians(), 70.0f64.to_radians()),
+    ((-120.0f64).to_radians(), 120.0f64.to_radians()),
 ];
 
 /// How a simulated arm is built and what its flash holds.
@@ -134,8 +135,11 @@ impl SimArmConfig {
 /// The operator's hand on an arm: where it pulls the joints and the gripper. Clones share it.
 #[derive(Debug, Clone, Default)]
 pub struct OperatorHand {
-    inner: Arc<Mutex<Option<([f64; 6], f64)>>>,
+    inner: Arc<Mutex<Option<HandPose>>>,
 }
+
+/// Where the hand pulls: joint angles (rad) and gripper width (m).
+type HandPose = ([f64; 6], f64);
 
 impl OperatorHand {
     /// Hold the arm and pull it toward `joints` (rad) and `gripper_m`.
@@ -146,7 +150,7 @@ impl OperatorHand {
     pub fn release(&self) {
         *self.inner.lock().unwrap_or_else(|p| p.into_inner()) = None;
     }
-    fn get(&self) -> Option<([f64; 6], f64)> {
+    fn get(&self) -> Option<HandPose> {
         *self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
 }
@@ -589,7 +593,11 @@ impl SimArm {
                     if new == IdOffset::None {
                         IdOffset::None
                     } else {
-                        new.is_known().then_some(new).unwrap_or(old)
+                        if new.is_known() {
+                            new
+                        } else {
+                            old
+                        }
                     }
                 };
                 if l.role != LinkageRole::NoChange && l.role.is_known() {
@@ -605,10 +613,12 @@ impl SimArm {
             Message::MotorEnable(e) => {
                 let all = matches!(e.motor, 7 | 0xFF);
                 match e.enable {
-                    EnableFlag::Enable if all || (1..=6).contains(&e.motor) => {
-                        if !self.st.enabled && self.enable_at.is_none() {
-                            self.enable_at = Some(f.time + self.cfg.enable_delay);
-                        }
+                    EnableFlag::Enable
+                        if (all || (1..=6).contains(&e.motor))
+                            && !self.st.enabled
+                            && self.enable_at.is_none() =>
+                    {
+                        self.enable_at = Some(f.time + self.cfg.enable_delay);
                     }
                     EnableFlag::Disable => {
                         self.st.enabled = false;
@@ -887,58 +897,6 @@ pub fn firmware_blob(fw: FirmwareVersion) -> [u8; 88] {
     b
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::clock::ManualClock;
-    use crate::transport::bus::VirtualBus;
-
-    fn rig() -> (ManualClock, VirtualBus, SimArm, BusPort) {
-        let clock = ManualClock::new();
-        let bus = VirtualBus::new(Arc::new(clock.clone()));
-        let arm = SimArm::new(
-            SimArmConfig::follower("f", FirmwareVersion::new(1, 8, 6)),
-            bus.port("arm"),
-        );
-        let host = bus.port("host");
-        (clock, bus, arm, host)
-    }
-
-    #[test]
-    fn streams_about_3040_frames_per_second() {
-        let (clock, _bus, mut arm, mut host) = rig();
-        for _ in 0..1000 {
-            clock.advance(Duration::from_millis(1));
-            arm.step(clock.now());
-        }
-        let mut n = 0;
-        while host.try_recv().unwrap().is_some() {
-            n += 1;
-        }
-        // 14 ids x 200 Hz + 6 ids x 40 Hz over one second (plus the frames at t = 0).
-        assert!((3040..=3040 + 20).contains(&n), "{n} frames in 1 s");
-    }
-
-    #[test]
-    fn answers_the_firmware_query_with_a_blob_piper_sdk_would_parse() {
-        let (clock, _bus, mut arm, mut host) = rig();
-        host.send(&encode(&Message::FirmwareQuery, Bank::Base, MitFormat::Legacy).unwrap())
-            .unwrap();
-        arm.step(clock.now());
-        let mut blob = Vec::new();
-        while let Some(f) = host.try_recv().unwrap() {
-            if f.frame.id() == 0x4AF {
-                blob.extend_from_slice(f.frame.data());
-            }
-        }
-        assert_eq!(blob.len(), 88);
-        assert_eq!(
-            FirmwareVersion::from_reply(&blob).unwrap(),
-            FirmwareVersion::new(1, 8, 6)
-        );
-    }
-}
-
 /// The simulated bimanual rig: two buses (left, right), each with a follower on base IDs and a
 /// leader on IDs offset by 0x10, all on one manual clock. The host side of each bus is handed
 /// out once by [`SimBimanual::take_host_ports`].
@@ -1001,5 +959,57 @@ impl SimBimanual {
                 arm.step(now);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::ManualClock;
+    use crate::transport::bus::VirtualBus;
+
+    fn rig() -> (ManualClock, VirtualBus, SimArm, BusPort) {
+        let clock = ManualClock::new();
+        let bus = VirtualBus::new(Arc::new(clock.clone()));
+        let arm = SimArm::new(
+            SimArmConfig::follower("f", FirmwareVersion::new(1, 8, 6)),
+            bus.port("arm"),
+        );
+        let host = bus.port("host");
+        (clock, bus, arm, host)
+    }
+
+    #[test]
+    fn streams_about_3040_frames_per_second() {
+        let (clock, _bus, mut arm, mut host) = rig();
+        for _ in 0..1000 {
+            clock.advance(Duration::from_millis(1));
+            arm.step(clock.now());
+        }
+        let mut n = 0;
+        while host.try_recv().unwrap().is_some() {
+            n += 1;
+        }
+        // 14 ids x 200 Hz + 6 ids x 40 Hz over one second (plus the frames at t = 0).
+        assert!((3040..=3040 + 20).contains(&n), "{n} frames in 1 s");
+    }
+
+    #[test]
+    fn answers_the_firmware_query_with_a_blob_piper_sdk_would_parse() {
+        let (clock, _bus, mut arm, mut host) = rig();
+        host.send(&encode(&Message::FirmwareQuery, Bank::Base, MitFormat::Legacy).unwrap())
+            .unwrap();
+        arm.step(clock.now());
+        let mut blob = Vec::new();
+        while let Some(f) = host.try_recv().unwrap() {
+            if f.frame.id() == 0x4AF {
+                blob.extend_from_slice(f.frame.data());
+            }
+        }
+        assert_eq!(blob.len(), 88);
+        assert_eq!(
+            FirmwareVersion::from_reply(&blob).unwrap(),
+            FirmwareVersion::new(1, 8, 6)
+        );
     }
 }

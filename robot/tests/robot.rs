@@ -5,5 +5,7 @@ mod robot {
     pub mod conformance;
     pub mod fixtures;
     pub mod protocol_props;
+    // Joint loops there index several per-joint arrays at once.
+    #[allow(clippy::needless_range_loop)]
     pub mod rig;
 }

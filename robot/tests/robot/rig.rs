@@ -490,7 +490,7 @@ fn joint_limits_come_from_the_arm_and_are_never_exceeded() {
         "no target ever exceeded the arm's limits"
     );
     assert!((st.q[0] - (1.0 - margin)).abs() < 2e-3, "{}", st.q[0]);
-    assert!(st.q[1] <= 3.14 - margin + 1e-3 && st.q[2] <= -margin + 1e-3);
+    assert!(st.q[1] <= std::f64::consts::PI - margin + 1e-3 && st.q[2] <= -margin + 1e-3);
     assert!(st.gripper <= 0.07 + 1e-6);
 }
 
