@@ -326,3 +326,13 @@ impl PolicyAdapter for Policy {
         self.head.reseed(seed.or(self.seed));
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn adapters_can_move_to_the_control_thread() {
+        fn send<T: Send>() {}
+        send::<super::Policy>();
+        send::<Box<dyn super::PolicyAdapter>>();
+    }
+}

@@ -574,10 +574,16 @@ fn exported_lerobot_act_package_proposes_what_lerobot_predicts() {
     for rt in runtimes() {
         let mut policy = Policy::load(&pkg, &opts(rt)).unwrap_or_else(|e| panic!("{rt}: {e}"));
         let p = policy.propose(&obs.view()).unwrap();
-        assert_eq!((p.horizon(), p.action_dim(), p.views(), p.embedding_dim()), (100, 14, 3, 512));
+        assert_eq!(
+            (p.horizon(), p.action_dim(), p.views(), p.embedding_dim()),
+            (100, 14, 3, 512)
+        );
         let wa = worst(p.actions(), &expected_actions, 1e-3, 1e-3);
         let we = worst(p.embeddings(), &expected_emb, 1e-4, 1e-3);
         eprintln!("lerobot act [{rt}]: actions {wa:.3}, embeddings {we:.3} of tolerance");
-        assert!(wa <= 1.0 && we <= 1.0, "{rt}: actions {wa}, embeddings {we} x tolerance");
+        assert!(
+            wa <= 1.0 && we <= 1.0,
+            "{rt}: actions {wa}, embeddings {we} x tolerance"
+        );
     }
 }
