@@ -218,9 +218,10 @@ fn status(can: Option<String>, sim: bool, sim_firmware: &str, duration: f64) -> 
     };
     let mut driver = ArmDriver::new(transport, DriverConfig::single("arm"));
     let end = clock.now() + Duration::from_secs_f64(duration);
+    let mut ticker = robot::clock::Ticker::new(Duration::from_millis(5));
     while clock.now() < end {
         driver.poll(clock.now());
-        std::thread::sleep(Duration::from_millis(5));
+        ticker.wait();
     }
     let report = driver.status_report();
     let faults = driver.take_faults();

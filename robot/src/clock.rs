@@ -66,3 +66,72 @@ impl Clock for ManualClock {
         Duration::from_nanos(self.nanos.load(Ordering::SeqCst))
     }
 }
+
+/// Paces a loop at a fixed period on the wall clock with absolute deadlines, so that the rate
+/// does not drift with the loop body's run time (a late cycle is followed by a shorter wait,
+/// and cycles missed entirely are counted, not run in a burst).
+#[derive(Debug)]
+pub struct Ticker {
+    period: Duration,
+    epoch: Instant,
+    next: u64,
+    missed: u64,
+}
+
+impl Ticker {
+    /// A ticker whose first tick is one period from now.
+    pub fn new(period: Duration) -> Self {
+        Ticker {
+            period: period.max(Duration::from_micros(1)),
+            epoch: Instant::now(),
+            next: 1,
+            missed: 0,
+        }
+    }
+
+    /// Sleep until the next tick. Returns how many ticks were missed since the last call.
+    pub fn wait(&mut self) -> u64 {
+        let deadline = self.epoch + self.period * self.next as u32;
+        let now = Instant::now();
+        let mut missed = 0;
+        if now < deadline {
+            std::thread::sleep(deadline - now);
+            self.next += 1;
+        } else {
+            let behind = (now - self.epoch).as_nanos() / self.period.as_nanos();
+            missed = (behind as u64).saturating_sub(self.next);
+            self.next = behind as u64 + 1;
+        }
+        self.missed += missed;
+        missed
+    }
+
+    /// Ticks missed in total.
+    pub fn missed(&self) -> u64 {
+        self.missed
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticker_keeps_absolute_deadlines() {
+        let start = Instant::now();
+        let mut t = Ticker::new(Duration::from_millis(2));
+        for _ in 0..10 {
+            t.wait();
+        }
+        // Ten 2 ms ticks end no earlier than 20 ms after the start (sleep never returns early).
+        assert!(start.elapsed() >= Duration::from_millis(20));
+    }
+
+    #[test]
+    fn manual_clock_never_goes_back() {
+        let c = ManualClock::new();
+        c.advance(Duration::from_millis(5));
+        c.set(Duration::from_millis(1));
+        assert_eq!(c.now(), Duration::from_millis(5));
+    }
+}

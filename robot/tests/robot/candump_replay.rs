@@ -74,6 +74,30 @@ fn fixture_log_decodes_as_piper_sdk_encoded_it() {
 }
 
 #[test]
+fn fixture_is_what_the_committed_script_makes() {
+    let dir = tempfile::tempdir().unwrap();
+    let py = super::fixtures::python();
+    let out = std::process::Command::new(&py)
+        .arg(crate_path("scripts/make_candump_fixture.py"))
+        .arg(dir.path())
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {py}: {e}; run scripts/test.sh"));
+    assert!(
+        out.status.success(),
+        "make_candump_fixture.py failed: {} (needs piper-sdk and python-can: run scripts/test.sh)",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in ["piper_bus.log", "piper_bus.expected.json"] {
+        let made = std::fs::read(dir.path().join(f)).unwrap();
+        let committed = std::fs::read(crate_path(&format!("tests/fixtures/{f}"))).unwrap();
+        assert!(
+            made == committed,
+            "{f} differs from what the script makes now"
+        );
+    }
+}
+
+#[test]
 fn recorded_bus_replays_into_the_same_driver_state() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("live.log");
