@@ -101,7 +101,13 @@ def main():
         style = rng.normal(size=args.actions) * 0.05
         emb = task.embeddings(phase, rng, 0.15)
         act = task.actions(phase, rng, 0.02, style)
-        prop = proposals_from(act, args.horizon, rng, 0.03) if with_proposals else None
+        prop = None
+        if with_proposals:
+            # A recording with proposals stops where the last full chunk of the episode starts:
+            # later proposals would run past the end of the task.
+            prop = proposals_from(act, args.horizon, rng, 0.03)
+            keep = steps - args.horizon
+            emb, act, prop = emb[:keep], act[:keep], prop[:keep]
         meta = {"task": args.task, "source": "demo", "success": "true"}
         save(os.path.join(folder, f"{prefix}_{i:03d}.safetensors"), emb, act, prop, meta, f16)
 
@@ -110,13 +116,16 @@ def main():
     for i in range(args.calibration):
         demo(i, dirs["calibration"], "cal", True, f16=False)
 
-    # Nominal rollout: a policy that behaves like the demonstrations.
-    steps = args.steps - 10
+    # Nominal rollout: a policy that behaves like the demonstrations (recorded, like the
+    # calibration demonstrations, up to the start of the episode's last full chunk).
+    steps = args.steps
+    keep = steps - args.horizon
     phase = progress(rng, steps, 0.3)
     style = rng.normal(size=args.actions) * 0.05
     emb = task.embeddings(phase, rng, 0.15)
     act = task.actions(phase, rng, 0.02, style)
     prop = proposals_from(act, args.horizon, rng, 0.03)
+    emb, act, prop = emb[:keep], act[:keep], prop[:keep]
     save(os.path.join(dirs["rollouts"], "nominal.safetensors"), emb, act, prop,
          {"task": args.task, "source": "demo", "success": "true"})
 
@@ -131,6 +140,7 @@ def main():
     wrong = np.zeros(args.actions)
     wrong[: args.actions // 2] = 1.5
     prop = prop + bump[:, None, None] * wrong[None, None, :]
+    emb, act, prop = emb[:keep], act[:keep], prop[:keep]
     save(os.path.join(dirs["rollouts"], "perturbed.safetensors"), emb, act, prop,
          {"task": args.task, "source": "demo", "success": "true"})
 

@@ -1,1 +1,4 @@
 //! Cross-crate integration tests: one binary, with shared fixtures.
+
+mod fixtures;
+mod spec_reference;
