@@ -72,6 +72,8 @@ pub struct DriverConfig {
     pub high_follow: bool,
     /// Gripper effort sent with targets, N·m.
     pub gripper_effort_nm: f64,
+    /// Gripper stroke (0x47D B1: 70 or 100 mm), the upper limit of gripper targets, m.
+    pub gripper_stroke_m: f64,
     /// Safety parameters (per-arm limits come from the arm).
     pub safety: SafetyConfig,
     /// The documented joint-limit table intersected with the arm's configured limits.
@@ -104,6 +106,7 @@ impl DriverConfig {
             speed_percent: 100,
             high_follow: false,
             gripper_effort_nm: 1.0,
+            gripper_stroke_m: 0.07,
             safety: SafetyConfig::default(),
             joint_table: PIPER_JOINT_LIMITS,
         }
