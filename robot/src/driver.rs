@@ -725,13 +725,12 @@ impl ArmDriver {
             }
         }
         for s in &mut self.slots {
-            // The gripper stroke is not read back here; 70 mm is the standard gripper.
             let lim = SafetyLimits::new(
                 &self.cfg.safety,
                 &configured,
                 &speed,
                 &self.cfg.joint_table,
-                0.07,
+                self.cfg.gripper_stroke_m,
             );
             s.filter.set_limits(lim);
             s.filter.reset_reference(s.fb.joints, s.fb.gripper_m, now);
