@@ -9,6 +9,8 @@
 //! Nothing here knows of `engine` or `policy_adapters`: plain data crosses (the 28-dim state,
 //! `[14]` f32 commands).
 
+#![warn(missing_docs)]
+
 pub mod clock;
 pub mod driver;
 pub mod frame;

@@ -17,7 +17,11 @@ macro_rules! wire_enum {
         $(#[$meta])*
         #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
         pub enum $name {
-            $( $(#[$vmeta])* $variant, )+
+            $(
+                $(#[$vmeta])*
+                #[doc = concat!("`", $text, "`: wire byte ", stringify!($value), ".")]
+                $variant,
+            )+
             /// A byte the protocol description does not list; kept as received.
             Unknown(u8),
         }
