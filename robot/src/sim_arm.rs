@@ -882,8 +882,8 @@ impl Drop for SimArmThread {
     }
 }
 
-/// The 88-byte firmware information blob in pyAgxArm's layout: hardware version at [0:8], node
-/// type at [32:38], software version at [60:68], production date at [68:74].
+/// The 88-byte firmware information blob in pyAgxArm's layout: hardware version at `[0:8]`, node
+/// type at `[32:38]`, software version at `[60:68]`, production date at `[68:74]`.
 pub fn firmware_blob(fw: FirmwareVersion) -> [u8; 88] {
     let mut b = [0u8; 88];
     b[0..8].copy_from_slice(b"H-V1.2-1");
