@@ -49,8 +49,10 @@ pub fn quantile(values: &mut [f64], p: f64) -> Option<f64> {
     }
     values.sort_by(f64::total_cmp);
     let n = values.len();
-    // numpy: virtual index = n*p + (alpha + p*(1 - alpha - beta)) - 1 with alpha = beta = 1.
-    let virtual_index = n as f64 * p + (1.0 + p * (1.0 - 1.0 - 1.0)) - 1.0;
+    // numpy: virtual index = n*p + (alpha + p*(1 - alpha - beta)) - 1 with alpha = beta = 1,
+    // evaluated in that order so the rounding matches.
+    let (alpha, beta) = (1.0f64, 1.0f64);
+    let virtual_index = n as f64 * p + (alpha + p * (1.0 - alpha - beta)) - 1.0;
     let lo = virtual_index.floor();
     let gamma = virtual_index - lo;
     let lo_i = (lo.max(0.0) as usize).min(n - 1);

@@ -277,6 +277,7 @@ struct Layout {
 }
 
 impl Layout {
+    #[allow(clippy::too_many_arguments)]
     fn new(
         dtype: Dtype,
         views: usize,

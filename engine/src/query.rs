@@ -90,7 +90,7 @@ impl Query {
                 expected: c * d,
             });
         }
-        if chunk.len() < h * a || a == 0 || chunk.len() % a != 0 {
+        if chunk.len() < h * a || a == 0 || !chunk.len().is_multiple_of(a) {
             return Err(QueryError::ChunkShape {
                 found: chunk.len(),
                 needed: h * a,
@@ -121,8 +121,8 @@ impl Query {
             if norm == 0.0 {
                 return Err(QueryError::ZeroView { view: v });
             }
-            for k in 0..d {
-                let y = x[k] as f64 / norm;
+            for (k, xk) in x.iter().enumerate() {
+                let y = *xk as f64 / norm;
                 self.e64[v * d + k] = y;
                 self.e32[v * d + k] = y as f32;
             }

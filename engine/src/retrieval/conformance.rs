@@ -235,7 +235,10 @@ pub fn scopes(memory: &Memory) -> Vec<(String, Vec<Range<u32>>)> {
                 })
                 .collect(),
         ),
-        ("tiny".to_string(), vec![n / 2..n / 2 + 3]),
+        (
+            "tiny".to_string(),
+            std::iter::once(n / 2..n / 2 + 3).collect(),
+        ),
         ("straddling".to_string(), vec![1..n / 3, n / 2..n - 1]),
     ];
     for (_, r) in &mut out {
@@ -394,7 +397,7 @@ pub fn run_case(case: &Case, factory: &mut Factory<'_>) {
     });
     let grown = Arc::new(memory.append(&extra).expect("append"));
     backend.sync(grown.clone()).expect("sync");
-    let tail = [memory.len() as u32..grown.len() as u32];
+    let tail: Vec<Range<u32>> = std::iter::once(memory.len() as u32..grown.len() as u32).collect();
     for j in 0..2 {
         let (qa, qb) = (
             &q32[j * c * d..(j + 1) * c * d],
@@ -431,7 +434,7 @@ pub fn run_case(case: &Case, factory: &mut Factory<'_>) {
     assert!(backend
         .top_k(&q32[..c * d - 1], Scope::All, 4, &mut out)
         .is_err());
-    let past = [0..grown.len() as u32 + 1];
+    let past: Vec<Range<u32>> = std::iter::once(0..grown.len() as u32 + 1).collect();
     assert!(backend
         .top_k(&q32[..c * d], Scope::Ranges(&past), 4, &mut out)
         .is_err());

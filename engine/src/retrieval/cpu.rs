@@ -132,7 +132,7 @@ impl CpuBackend {
 
     fn check(&self, queries: &[f32], ranges: &[Range<u32>]) -> Result<usize, RetrievalError> {
         let cd = self.memory.views() * self.memory.dim();
-        if queries.is_empty() || queries.len() % cd != 0 {
+        if queries.is_empty() || !queries.len().is_multiple_of(cd) {
             return Err(RetrievalError::QueryShape {
                 found: queries.len(),
                 expected: cd,
