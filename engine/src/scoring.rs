@@ -102,7 +102,7 @@ impl Scorer {
                 self.distances.push((d, n.entry, idx));
             }
             self.distances
-                .sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+                .sort_unstable_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
             let mean = self.distances[..take].iter().map(|x| x.0).sum::<f64>() / take as f64;
             out.group_means.push(mean);
             if best.is_none_or(|(_, m)| mean > m) {
@@ -117,7 +117,7 @@ impl Scorer {
             self.distances.push((d, n.entry, idx));
         }
         self.distances
-            .sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+            .sort_unstable_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
         out.references.clear();
         let mut support = 0.0;
         for &(d, entry, idx) in &self.distances[..take] {

@@ -79,18 +79,22 @@ impl Scope<'_> {
     }
 }
 
-/// Sorts and merges ranges into the canonical form of [`Scope::Ranges`].
+/// Sorts and merges ranges into the canonical form of [`Scope::Ranges`], in place (no
+/// allocation: it runs on every policy-mode evaluation).
 pub fn normalize_ranges(ranges: &mut Vec<Range<u32>>) {
     ranges.retain(|r| r.start < r.end);
-    ranges.sort_by_key(|r| r.start);
-    let mut out: Vec<Range<u32>> = Vec::with_capacity(ranges.len());
-    for r in ranges.drain(..) {
-        match out.last_mut() {
-            Some(last) if r.start <= last.end => last.end = last.end.max(r.end),
-            _ => out.push(r),
+    ranges.sort_unstable_by_key(|r| r.start);
+    let mut kept = 0;
+    for i in 0..ranges.len() {
+        let r = ranges[i].clone();
+        if kept > 0 && r.start <= ranges[kept - 1].end {
+            ranges[kept - 1].end = ranges[kept - 1].end.max(r.end);
+        } else {
+            ranges[kept] = r;
+            kept += 1;
         }
     }
-    *ranges = out;
+    ranges.truncate(kept);
 }
 
 /// Errors of a retrieval backend.
@@ -191,7 +195,8 @@ pub fn rescore(
             score: exact_score(memory, query, h.entry, c, d, row),
         });
     }
-    out.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.entry.cmp(&b.entry)));
+    // Entries are unique, so the unstable (allocation-free) sort is deterministic.
+    out.sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.entry.cmp(&b.entry)));
     out.truncate(k);
 }
 

@@ -23,12 +23,14 @@ impl TopK {
         }
     }
 
-    /// Empties the selection and sets its capacity, keeping the allocation.
+    /// Empties the selection and sets its capacity, keeping the allocation. Buffers grow to at
+    /// least 64 at once, so a buffer reused for different `k` (per-trajectory searches use a
+    /// small one) does not reallocate on the hot path later.
     pub fn reset(&mut self, k: usize) {
         self.k = k;
         self.hits.clear();
         if self.hits.capacity() < k {
-            self.hits.reserve(k);
+            self.hits.reserve_exact(k.max(64));
         }
     }
 
