@@ -597,3 +597,5 @@ pub fn run(opts: &BenchOptions) -> Result<Report> {
         rows,
     })
 }
+#[cfg(feature = "gpu")]
+pub mod gpu;

@@ -227,3 +227,67 @@ impl Context {
             })
     }
 }
+
+/// A measured device-to-device copy rate: the bandwidth limit benchmark reports compare the
+/// scan kernel against.
+#[derive(Debug, Clone)]
+pub struct CopyBandwidth {
+    /// The adapter measured.
+    pub adapter: AdapterSummary,
+    /// Bytes per copy.
+    pub bytes: u64,
+    /// Copies timed.
+    pub copies: u32,
+    /// Wall time of the timed copies (one submission), seconds.
+    pub seconds: f64,
+    /// Memory traffic rate, GB/s: each copy reads and writes `bytes` (2 x bytes of traffic).
+    pub gbs: f64,
+}
+
+/// Times `copies` copies of a `bytes` buffer (clamped to the adapter's buffer limit) on the
+/// adapter the backend would pick (`adapter`: a name substring, as [`super::GpuOptions`]).
+pub fn copy_bandwidth(
+    adapter: Option<&str>,
+    bytes: u64,
+    copies: u32,
+) -> Result<CopyBandwidth, GpuError> {
+    let ctx = Context::open(adapter, true, false, false)?;
+    let bytes = bytes.min(ctx.limits.max_buffer_size).max(4) / 4 * 4;
+    let make = |usage| {
+        ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("bandwidth"),
+            size: bytes,
+            usage,
+            mapped_at_creation: false,
+        })
+    };
+    let (src, dst) = ctx.scoped("allocating bandwidth buffers", || {
+        Ok((
+            make(wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST),
+            make(wgpu::BufferUsages::COPY_DST),
+        ))
+    })?;
+    let run = |n: u32| -> Result<f64, GpuError> {
+        let mut encoder = ctx
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        for _ in 0..n {
+            encoder.copy_buffer_to_buffer(&src, 0, &dst, 0, bytes);
+        }
+        let t = std::time::Instant::now();
+        ctx.queue.submit([encoder.finish()]);
+        ctx.wait()?;
+        Ok(t.elapsed().as_secs_f64())
+    };
+    ctx.scoped("copying", || {
+        run(1)?;
+        let seconds = run(copies.max(1))?;
+        Ok(CopyBandwidth {
+            adapter: ctx.adapter.clone(),
+            bytes,
+            copies: copies.max(1),
+            seconds,
+            gbs: 2.0 * bytes as f64 * copies.max(1) as f64 / seconds / 1e9,
+        })
+    })
+}

@@ -40,7 +40,7 @@ use std::sync::Arc;
 
 use bytemuck::{Pod, Zeroable};
 
-pub use device::{list_adapters, AdapterSummary};
+pub use device::{copy_bandwidth, list_adapters, AdapterSummary, CopyBandwidth};
 pub use kernels::RowFormat;
 
 use super::{Hit, RetrievalBackend, RetrievalError, Scope};
