@@ -72,24 +72,32 @@ fn global_query(c: &mut Criterion) {
 
 fn policy_query(c: &mut Criterion) {
     let mut group = c.benchmark_group("policy_query");
+    let flusher = bench::CacheFlusher::new();
     for &dtype in &[Dtype::F16, Dtype::F32] {
         let memory = Arc::new(synthetic_memory(50_000, 3, 1024, dtype, 42).expect("memory"));
         group.throughput(Throughput::Bytes(
             (16 * 40 * 3 * 1024 * dtype.size()) as u64,
         ));
         let q = synthetic_query(&memory, 9);
-        group.bench_function(format!("{dtype}/J=16,B=40"), |b| {
-            b.iter_batched_ref(
-                || {
-                    let mut m = monitor(&memory, Mode::Policy);
-                    m.evaluate(&q, 0).expect("initialise windows");
-                    (m, 0u64)
+        // Steady state: windows initialised once, then one evaluation every 6 steps.
+        let mut mon = monitor(&memory, Mode::Policy);
+        mon.evaluate(&q, 0).expect("initialise windows");
+        let mut step = 0u64;
+        group.bench_function(format!("{dtype}/J=16,B=40/warm"), |b| {
+            b.iter(|| {
+                step += 6;
+                mon.evaluate(&q, step).expect("evaluate").accepted
+            })
+        });
+        // The same with the caches flushed first (the policy's inference runs in between).
+        group.bench_function(format!("{dtype}/J=16,B=40/cold"), |b| {
+            b.iter_batched(
+                || flusher.flush(),
+                |()| {
+                    step += 6;
+                    mon.evaluate(&q, step).expect("evaluate").accepted
                 },
-                |(m, step)| {
-                    *step += 6;
-                    m.evaluate(&q, *step).expect("evaluate").accepted
-                },
-                BatchSize::LargeInput,
+                BatchSize::PerIteration,
             )
         });
     }

@@ -377,14 +377,49 @@ pub fn time_global_query(
     Ok(times)
 }
 
+/// Evicts the caches: reads a buffer larger than any last-level cache.
+pub struct CacheFlusher(Vec<u64>);
+
+impl CacheFlusher {
+    /// A 256 MiB buffer.
+    pub fn new() -> Self {
+        Self((0..(256usize << 20) / 8).map(|i| i as u64).collect())
+    }
+    /// Reads the whole buffer.
+    pub fn flush(&self) {
+        let x = self.0.iter().step_by(8).fold(0u64, |a, b| a ^ b);
+        std::hint::black_box(x);
+    }
+}
+
+impl Default for CacheFlusher {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 /// Times policy-mode evaluations inside `J = 16` windows of `B = 40` (the windows are
-/// initialised first, untimed; then evaluations every 6 steps, window updates included).
+/// initialised first, untimed; then evaluations every 6 steps, window updates included),
+/// back to back (warm caches).
 pub fn time_policy_query(
     memory: &Arc<Memory>,
     choice: BackendChoice,
     threads: usize,
     repeats: usize,
 ) -> Result<Vec<Duration>> {
+    time_policy_query_with(memory, choice, threads, repeats, false)
+}
+
+/// [`time_policy_query`], with `cold`: the caches are flushed before each evaluation, as the
+/// policy's own inference between two 5 Hz evaluations would.
+pub fn time_policy_query_with(
+    memory: &Arc<Memory>,
+    choice: BackendChoice,
+    threads: usize,
+    repeats: usize,
+    cold: bool,
+) -> Result<Vec<Duration>> {
+    let flusher = cold.then(CacheFlusher::new);
     let backend = open(choice, memory.clone(), threads)?;
     let mut monitor = Monitor::new(
         backend,
@@ -397,6 +432,9 @@ pub fn time_policy_query(
     monitor.evaluate(&q, 0)?;
     let mut times = Vec::with_capacity(repeats);
     for i in 1..=repeats {
+        if let Some(f) = &flusher {
+            f.flush();
+        }
         let t = Instant::now();
         let e = monitor.evaluate(&q, 6 * i as u64)?;
         std::hint::black_box(e);
@@ -499,24 +537,35 @@ pub fn run(opts: &BenchOptions) -> Result<Report> {
                 meets_target: dtype != Dtype::F16 || ratio >= 0.7,
             });
             if n == *opts.entries.iter().min().expect("entries") {
-                tracing::info!("timing policy-mode queries");
-                let mut t =
-                    time_policy_query(&memory, opts.backend, threads, opts.repeats.max(50) * 4)?;
-                let (median, min) = median_min_ms(&mut t);
-                rows.push(Row {
-                    case: format!(
-                        "policy-mode query, J=16 x B=40, N={}, {dtype}",
-                        memory.len()
-                    ),
-                    median_ms: median,
-                    min_ms: min,
-                    rate: 1.0 / median,
-                    unit: "1/ms".into(),
-                    limit: 1.0,
-                    ratio: 1.0 / median,
-                    target: "< 1 ms (ratio > 1)".into(),
-                    meets_target: median < 1.0,
-                });
+                for cold in [false, true] {
+                    tracing::info!(
+                        "timing policy-mode queries ({} caches)",
+                        if cold { "cold" } else { "warm" }
+                    );
+                    let mut t = time_policy_query_with(
+                        &memory,
+                        opts.backend,
+                        threads,
+                        opts.repeats.max(50) * 4,
+                        cold,
+                    )?;
+                    let (median, min) = median_min_ms(&mut t);
+                    rows.push(Row {
+                        case: format!(
+                            "policy-mode query, J=16 x B=40, N={}, {dtype}, {} caches",
+                            memory.len(),
+                            if cold { "cold" } else { "warm" }
+                        ),
+                        median_ms: median,
+                        min_ms: min,
+                        rate: 1.0 / median,
+                        unit: "1/ms".into(),
+                        limit: 1.0,
+                        ratio: 1.0 / median,
+                        target: "< 1 ms (ratio > 1)".into(),
+                        meets_target: median < 1.0,
+                    });
+                }
             }
             if n == largest && dtype == Dtype::F16 && !opts.no_load {
                 let dir = opts.scratch.clone().unwrap_or_else(std::env::temp_dir);

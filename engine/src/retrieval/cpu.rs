@@ -25,8 +25,10 @@ use crate::memory::{Memory, ViewRows};
 pub const TASK_ENTRIES: u32 = 4096;
 /// Rows scored per view before their minimum is offered to the selection.
 pub const SUB_ENTRIES: usize = 64;
-/// Below this many entries a search runs on the calling thread (pool wake-up costs more).
-const PARALLEL_MIN_ENTRIES: usize = 16 * 1024;
+/// Below this many bytes of embeddings a search runs on the calling thread (waking the pool
+/// costs more than it saves). Phase-local windows (16 x 40 entries, 2-4 MB at D = 1024) are
+/// above it: read from DRAM they are memory-bound, and two threads fetch twice as fast.
+const PARALLEL_MIN_BYTES: usize = 512 * 1024;
 /// Entries per GEMM tile.
 const GEMM_TILE: u32 = 2048;
 /// Queries per GEMM tile.
@@ -188,9 +190,10 @@ impl CpuBackend {
         let tasks = &self.tasks;
         let partial = &mut self.partial[..n_tasks * nq];
         let entries: usize = tasks.iter().map(|t| (t.end - t.start) as usize).sum();
+        let bytes = entries * memory.views() * memory.dim() * memory.dtype().size();
         let run = |(task, tops): (&Task, &mut [TopK])| scan_task(memory, isa, queries, task, tops);
         match &self.pool {
-            Some(pool) if entries >= PARALLEL_MIN_ENTRIES && n_tasks > 1 => pool.install(|| {
+            Some(pool) if bytes >= PARALLEL_MIN_BYTES && n_tasks > 1 => pool.install(|| {
                 tasks
                     .par_iter()
                     .zip(partial.par_chunks_mut(nq))
