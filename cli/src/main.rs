@@ -43,6 +43,13 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    // Mesa's implicit Vulkan layer VK_LAYER_MESA_device_select looks for a Wayland or X display
+    // when a Vulkan instance is created and prints an error on a headless machine. It only
+    // reorders adapters, and the GPU backend chooses its adapter itself, so it is switched off
+    // (before any thread exists) unless the user set it.
+    if std::env::var_os("NODEVICE_SELECT").is_none() {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
     let cli = Cli::parse();
     init_logging(&cli.log);
     let result = match cli.command {
