@@ -173,3 +173,62 @@ fn bench(args: BenchArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Debug, Parser)]
+    struct Top {
+        #[command(subcommand)]
+        cmd: PolicyCmd,
+    }
+
+    #[test]
+    fn parses_both_commands_and_rejects_bad_runtime_or_device() {
+        let t = Top::try_parse_from([
+            "policy",
+            "propose",
+            "--policy",
+            "pkg",
+            "--observation",
+            "obs.safetensors",
+            "--out",
+            "out.safetensors",
+            "--runtime",
+            "tch",
+            "--device",
+            "cuda:1",
+            "--seed",
+            "3",
+        ])
+        .unwrap();
+        match t.cmd {
+            PolicyCmd::Propose(a) => {
+                let o = a.runtime.options();
+                assert_eq!(o.runtime, Some(RuntimeKind::Tch));
+                assert_eq!(o.device, Some(Device::Cuda(1)));
+                assert_eq!(o.seed, Some(3));
+            }
+            other => panic!("{other:?}"),
+        }
+        let t = Top::try_parse_from(["policy", "bench", "--policy", "pkg", "--iterations", "7"])
+            .unwrap();
+        assert!(matches!(
+            t.cmd,
+            PolicyCmd::Bench(BenchArgs {
+                iterations: 7,
+                warmup: 5,
+                ..
+            })
+        ));
+        assert!(
+            Top::try_parse_from(["policy", "bench", "--policy", "p", "--runtime", "onnx"]).is_err()
+        );
+        assert!(
+            Top::try_parse_from(["policy", "bench", "--policy", "p", "--device", "gpu"]).is_err()
+        );
+    }
+}
