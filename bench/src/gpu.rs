@@ -151,6 +151,7 @@ fn time(repeats: usize, mut f: impl FnMut(usize) -> Result<()>) -> Result<f64> {
 /// Timings of one backend on one memory.
 struct Single {
     top_k_ms: f64,
+    host_ms: f64,
     evaluate_ms: f64,
     policy_ms: f64,
 }
@@ -168,6 +169,7 @@ fn single(
         .map(|i| synthetic_query(&memory, 1000 + i as u64))
         .collect();
     let mut out = Vec::new();
+    let mut hits = vec![Vec::new(); repeats + 1];
     let top_k_ms = time(repeats, |i| {
         backend.top_k(
             qs[i].embeddings_f32(),
@@ -175,9 +177,14 @@ fn single(
             candidates_for(16),
             &mut out,
         )?;
+        hits[i] = std::mem::take(&mut out[0]);
         Ok(())
     })?;
     let mut mon = monitor(backend, Mode::Operator)?;
+    let host_ms = time(repeats, |i| {
+        std::hint::black_box(mon.evaluate_with_candidates(&qs[i], i as u64, &hits[i])?);
+        Ok(())
+    })?;
     let evaluate_ms = time(repeats, |i| {
         std::hint::black_box(mon.evaluate(&qs[i], i as u64)?);
         Ok(())
@@ -187,6 +194,7 @@ fn single(
     let policy_ms = median_min_ms(&mut policy).0;
     Ok(Single {
         top_k_ms,
+        host_ms,
         evaluate_ms,
         policy_ms,
     })
@@ -308,17 +316,22 @@ pub fn run(o: &GpuBenchOptions) -> Result<String> {
             );
             row(
                 &mut s,
-                &format!("global evaluation (top-K + f64 rescore + scoring on host), {label}"),
+                &format!("host scoring of the candidates (f64 rescore, SPEC 3.3-3.6), {label}"),
+                gs.host_ms,
+                "".into(),
+                "".into(),
+                cs.as_ref().map(|c| c.host_ms),
+                "".into(),
+                "",
+            );
+            row(
+                &mut s,
+                &format!("global evaluation (top-K + host scoring), {label}"),
                 gs.evaluate_ms,
-                format!(
-                    "host part {:.3} ms",
-                    (gs.evaluate_ms - gs.top_k_ms).max(0.0)
-                ),
+                "".into(),
                 "".into(),
                 cs.as_ref().map(|c| c.evaluate_ms),
-                cs.as_ref().map_or("-".into(), |c| {
-                    format!("host part {:.3} ms", (c.evaluate_ms - c.top_k_ms).max(0.0))
-                }),
+                "".into(),
                 "",
             );
             row(

@@ -455,7 +455,7 @@ impl GpuBackend {
 
     fn check(&self, queries: &[f32], ranges: &[Range<u32>]) -> Result<usize, RetrievalError> {
         let cd = self.memory.views() * self.memory.dim();
-        if queries.is_empty() || queries.len() % cd != 0 {
+        if queries.is_empty() || !queries.len().is_multiple_of(cd) {
             return Err(RetrievalError::QueryShape {
                 found: queries.len(),
                 expected: cd,
@@ -1001,9 +1001,9 @@ impl RetrievalBackend for GpuBackend {
         k: usize,
         out: &mut Vec<Vec<Hit>>,
     ) -> Result<(), RetrievalError> {
-        let all = [0..self.memory.len() as u32];
+        let all = 0..self.memory.len() as u32;
         let ranges: &[Range<u32>] = match scope {
-            Scope::All => &all,
+            Scope::All => std::slice::from_ref(&all),
             Scope::Ranges(r) => r,
         };
         let nq = self.check(queries, ranges)?;

@@ -243,7 +243,8 @@ mod tests {
     #[test]
     fn scan_plan_covers_every_entry_once_and_runs_by_chunk() {
         let g0 = [0u32..10, 12..30];
-        let g1 = [25u32..26];
+        let one = 25u32..26;
+        let g1 = [one];
         let g2: [Range<u32>; 0] = [];
         let groups: Vec<&[Range<u32>]> = vec![&g0, &g1, &g2];
         let plan = ScanPlan::new(groups.into_iter(), 8, &[8, 8, 8, 8], 3);

@@ -304,7 +304,8 @@ fn device_loss_is_an_error() {
     let err = g.top_k(&q32, Scope::All, 8, &mut out).unwrap_err();
     assert!(matches!(err, RetrievalError::Backend { .. }), "{err}");
     assert!(err.to_string().contains("lost"), "{err}");
-    let segments = [0..10u32];
+    let segment = 0..10u32;
+    let segments = [segment];
     assert!(g.top_k_per_segment(&q32, &segments, 4, &mut out).is_err());
     let grown = Arc::new(
         memory
