@@ -17,9 +17,10 @@
 //!   lists; the merge kernel as above.
 //! - Everything of one call is recorded in one command buffer and one submission.
 //!
-//! Per-group action distances (SPEC section 3, steps 3-6) stay on the host: they need the
-//! `K = 16` neighbours' `H_r x A` actions only, a few microseconds of CPU work against the
-//! ~0.1 ms of a device round trip (see BENCHMARKS.md).
+//! The f64 rescoring of the candidates and the per-group action distances (SPEC section 3,
+//! steps 3-6) stay on the host: they touch `2K = 32` candidates and `K = 16` neighbours' actions,
+//! about 0.2 ms, the same behind either backend (measured in BENCHMARKS.md), while moving them
+//! to the device would add an upload of the action rows and save at most that.
 //!
 //! # Failures
 //!
