@@ -242,10 +242,13 @@ impl RetrievalBackend for FallbackBackend {
     }
 
     fn sync(&mut self, memory: Arc<Memory>) -> Result<(), RetrievalError> {
+        let old = self.primary.memory();
+        let same_shape = memory.views() == old.views() && memory.dim() == old.dim();
         match self.primary.sync(memory.clone()) {
-            // The CPU backend is built over the new memory directly.
-            Err(e) => self.switch(e, memory),
-            ok => ok,
+            // The CPU backend is built over the new memory directly; a memory of another shape
+            // is the caller's error, whichever backend runs.
+            Err(e) if same_shape => self.switch(e, memory),
+            other => other,
         }
     }
 }
