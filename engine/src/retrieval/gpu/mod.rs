@@ -343,6 +343,19 @@ enum Op {
 }
 
 impl Recording {
+    /// Empties the recording, keeping its allocations for the next call.
+    fn clear(&mut self) {
+        self.params.clear();
+        self.queries.clear();
+        self.tasks.clear();
+        self.groups.clear();
+        self.ops.clear();
+        self.lists_hits = 0;
+        self.lists2_hits = 0;
+        self.merged_hits = 0;
+        self.scores_bytes = 0;
+    }
+
     fn push_params<T: Pod>(&mut self, p: &T) -> u32 {
         let slot = (self.params.len() as u64 / PARAMS_STRIDE) as u32;
         let bytes = bytemuck::bytes_of(p);
@@ -570,7 +583,7 @@ impl GpuBackend {
     /// Records the scan path for `nq` queries over `groups` of ranges; result list
     /// `q * groups + g` holds query `q`'s best `k` of group `g`.
     fn record_scan(&mut self, queries: &[f32], nq: usize, groups: &[&[Range<u32>]], k: u32) {
-        self.rec = Recording::default();
+        self.rec.clear();
         self.push_queries(queries);
         let count: usize = groups
             .iter()
@@ -583,7 +596,7 @@ impl GpuBackend {
             &self.resident.caps(),
             self.task_entries(count),
         );
-        self.rec.tasks = plan.tasks.clone();
+        self.rec.tasks.extend_from_slice(&plan.tasks);
         let lpq = plan.lists_per_query;
         self.rec.lists_hits = nq as u64 * lpq as u64 * k as u64;
         let max_x = self.ctx.limits.max_compute_workgroups_per_dimension;
@@ -623,7 +636,7 @@ impl GpuBackend {
     /// Records the batched path for `nq` queries over `ranges`; result list `q` holds query
     /// `q`'s best `k`.
     fn record_gemm(&mut self, queries: &[f32], nq: usize, ranges: &[Range<u32>], k: u32) {
-        self.rec = Recording::default();
+        self.rec.clear();
         self.push_queries(queries);
         let count: u64 = ranges.iter().map(|r| (r.end - r.start) as u64).sum();
         let score_cap = self

@@ -54,7 +54,7 @@ fn conformance_default_options() {
     conformance::run_small(&mut |m| gpu(m, &options), 64);
 }
 
-/// The whole suite, its d = 1024 cases included: about 3 minutes on lavapipe with 2 cores,
+/// The whole suite, its d = 1024 cases included: about 2 minutes on lavapipe with 2 cores,
 /// so not in CI (`cargo test -p engine -- --ignored conformance_full`); on a hardware GPU it
 /// takes seconds. [`agrees_with_the_cpu_backend`] covers d = 1024 in CI.
 #[test]
@@ -63,7 +63,12 @@ fn conformance_full() {
     if !have_gpu() {
         return;
     }
-    for options in [GpuOptions::default(), tiny(false)] {
+    // Chunks of 4 MiB: the d = 1024 cases need more than tiny()'s 64 KiB for 64 entries.
+    let small = GpuOptions {
+        max_chunk_bytes: Some(4 << 20),
+        ..tiny(false)
+    };
+    for options in [small, GpuOptions::default()] {
         conformance::run_all(&mut |m| gpu(m, &options));
     }
 }
