@@ -160,7 +160,9 @@ pub fn median_min_ms(times: &mut [Duration]) -> (f64, f64) {
 }
 
 /// Streaming read bandwidth with `threads` threads over a `bytes`-byte buffer, GB/s (best of
-/// several passes, so it is the achievable peak the scans are compared with).
+/// several passes, so it is the achievable peak the scans are compared with). Each thread
+/// sums its part with the widest loads the CPU has (AVX-512 or AVX2), four accumulators deep,
+/// so the probe is limited by memory, not by instructions.
 pub fn read_bandwidth(bytes: usize, threads: usize) -> f64 {
     use rayon::prelude::*;
     let words = bytes / 8;
@@ -169,28 +171,89 @@ pub fn read_bandwidth(bytes: usize, threads: usize) -> f64 {
         .build()
         .expect("thread pool");
     let buf: Vec<u64> = pool.install(|| (0..words).into_par_iter().map(|i| i as u64).collect());
-    let chunk = words.div_ceil(threads * 8).max(1);
+    let chunk = words.div_ceil(threads * 8).max(32);
     let mut best = 0f64;
-    for _ in 0..6 {
+    for _ in 0..8 {
         let t = Instant::now();
         let x = pool.install(|| {
             buf.par_chunks(chunk)
-                .map(|c| {
-                    let mut acc = [0u64; 8];
-                    for w in c.chunks_exact(8) {
-                        for j in 0..8 {
-                            acc[j] = acc[j].wrapping_add(w[j]);
-                        }
-                    }
-                    acc.iter().fold(0u64, |a, b| a ^ b)
-                })
-                .reduce(|| 0, |a, b| a ^ b)
+                .map(sum_words)
+                .reduce(|| 0, u64::wrapping_add)
         });
         let dt = t.elapsed().as_secs_f64();
         std::hint::black_box(x);
         best = best.max(bytes as f64 / dt / 1e9);
     }
     best
+}
+
+fn sum_words(words: &[u64]) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F is present (checked above); the kernel reads only `words`.
+            return unsafe { sum_avx512(words) };
+        }
+        if is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked above); the kernel reads only `words`.
+            return unsafe { sum_avx2(words) };
+        }
+    }
+    words.iter().fold(0u64, |a, b| a.wrapping_add(*b))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn sum_avx512(words: &[u64]) -> u64 {
+    use std::arch::x86_64::*;
+    let (mut a0, mut a1, mut a2, mut a3) = (
+        _mm512_setzero_si512(),
+        _mm512_setzero_si512(),
+        _mm512_setzero_si512(),
+        _mm512_setzero_si512(),
+    );
+    let mut blocks = words.chunks_exact(32);
+    for b in &mut blocks {
+        let p = b.as_ptr() as *const __m512i;
+        a0 = _mm512_add_epi64(a0, _mm512_loadu_si512(p));
+        a1 = _mm512_add_epi64(a1, _mm512_loadu_si512(p.add(1)));
+        a2 = _mm512_add_epi64(a2, _mm512_loadu_si512(p.add(2)));
+        a3 = _mm512_add_epi64(a3, _mm512_loadu_si512(p.add(3)));
+    }
+    let s = _mm512_add_epi64(_mm512_add_epi64(a0, a1), _mm512_add_epi64(a2, a3));
+    let tail = blocks
+        .remainder()
+        .iter()
+        .fold(0u64, |a, b| a.wrapping_add(*b));
+    (_mm512_reduce_add_epi64(s) as u64).wrapping_add(tail)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sum_avx2(words: &[u64]) -> u64 {
+    use std::arch::x86_64::*;
+    let (mut a0, mut a1, mut a2, mut a3) = (
+        _mm256_setzero_si256(),
+        _mm256_setzero_si256(),
+        _mm256_setzero_si256(),
+        _mm256_setzero_si256(),
+    );
+    let mut blocks = words.chunks_exact(16);
+    for b in &mut blocks {
+        let p = b.as_ptr() as *const __m256i;
+        a0 = _mm256_add_epi64(a0, _mm256_loadu_si256(p));
+        a1 = _mm256_add_epi64(a1, _mm256_loadu_si256(p.add(1)));
+        a2 = _mm256_add_epi64(a2, _mm256_loadu_si256(p.add(2)));
+        a3 = _mm256_add_epi64(a3, _mm256_loadu_si256(p.add(3)));
+    }
+    let s = _mm256_add_epi64(_mm256_add_epi64(a0, a1), _mm256_add_epi64(a2, a3));
+    let mut lanes = [0u64; 4];
+    _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, s);
+    let tail = blocks
+        .remainder()
+        .iter()
+        .fold(0u64, |a, b| a.wrapping_add(*b));
+    lanes.iter().fold(tail, |a, b| a.wrapping_add(*b))
 }
 
 /// faer's f32 GEMM rate on this machine with `threads` threads, GFLOP/s (best of several).
@@ -497,7 +560,7 @@ pub fn run(opts: &BenchOptions) -> Result<Report> {
         .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
         .unwrap_or_default();
     tracing::info!("measuring read bandwidth and GEMM rate ({threads} threads)");
-    let bw = read_bandwidth(1 << 30, threads);
+    let bw = read_bandwidth(2 << 30, threads);
     let gemm = gemm_rate(threads);
     let mut rows = Vec::new();
     let mut backend_name = String::new();

@@ -21,10 +21,12 @@ use super::simd::{score_rows_f16, score_rows_f32, Combine, Isa};
 use super::{Hit, RetrievalBackend, RetrievalError, Scope, TopK};
 use crate::memory::{Memory, ViewRows};
 
-/// Entries per parallel task.
-pub const TASK_ENTRIES: u32 = 4096;
-/// Rows scored per view before their minimum is offered to the selection.
-pub const SUB_ENTRIES: usize = 64;
+/// Entries per parallel task: small enough that 50,000 entries make ~50 tasks (even load on
+/// every thread), large enough that a task reads 2-4 MB per view in one sequential stream.
+pub const TASK_ENTRIES: u32 = 1024;
+/// Rows scored per view before their minimum is offered to the selection (256 rows are a
+/// 0.5-1 MB run per view at D = 1024; shorter runs, such as 64, measured ~10% slower here).
+pub const SUB_ENTRIES: usize = 256;
 /// Below this many bytes of embeddings a search runs on the calling thread (waking the pool
 /// costs more than it saves). Phase-local windows (16 x 40 entries, 2-4 MB at D = 1024) are
 /// above it: read from DRAM they are memory-bound, and two threads fetch twice as fast.

@@ -190,6 +190,22 @@ mod x86 {
         s
     }
 
+    /// Sixteen f16 values widened to f32. (A plain function, not a closure: a closure inside a
+    /// `target_feature` function is compiled without the feature and the intrinsic would not be
+    /// inlined.)
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn load_ph16(p: *const u16) -> __m512 {
+        _mm512_cvtph_ps(_mm256_loadu_si256(p as *const __m256i))
+    }
+
+    /// Eight f16 values widened to f32.
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn load_ph8(p: *const u16) -> __m256 {
+        _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i))
+    }
+
     #[inline]
     #[target_feature(enable = "avx512f")]
     unsafe fn dot_f16_avx512(q: *const f32, x: *const u16, d: usize) -> f32 {
@@ -199,17 +215,16 @@ mod x86 {
             _mm512_setzero_ps(),
             _mm512_setzero_ps(),
         );
-        let load = |p: *const u16| _mm512_cvtph_ps(_mm256_loadu_si256(p as *const __m256i));
         let mut i = 0;
         while i + 64 <= d {
-            a0 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i)), load(x.add(i)), a0);
-            a1 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i + 16)), load(x.add(i + 16)), a1);
-            a2 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i + 32)), load(x.add(i + 32)), a2);
-            a3 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i + 48)), load(x.add(i + 48)), a3);
+            a0 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i)), load_ph16(x.add(i)), a0);
+            a1 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i + 16)), load_ph16(x.add(i + 16)), a1);
+            a2 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i + 32)), load_ph16(x.add(i + 32)), a2);
+            a3 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i + 48)), load_ph16(x.add(i + 48)), a3);
             i += 64;
         }
         while i + 16 <= d {
-            a0 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i)), load(x.add(i)), a0);
+            a0 = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(i)), load_ph16(x.add(i)), a0);
             i += 16;
         }
         let mut s =
@@ -282,17 +297,16 @@ mod x86 {
             _mm256_setzero_ps(),
             _mm256_setzero_ps(),
         );
-        let load = |p: *const u16| _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i));
         let mut i = 0;
         while i + 32 <= d {
-            a0 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i)), load(x.add(i)), a0);
-            a1 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i + 8)), load(x.add(i + 8)), a1);
-            a2 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i + 16)), load(x.add(i + 16)), a2);
-            a3 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i + 24)), load(x.add(i + 24)), a3);
+            a0 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i)), load_ph8(x.add(i)), a0);
+            a1 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i + 8)), load_ph8(x.add(i + 8)), a1);
+            a2 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i + 16)), load_ph8(x.add(i + 16)), a2);
+            a3 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i + 24)), load_ph8(x.add(i + 24)), a3);
             i += 32;
         }
         while i + 8 <= d {
-            a0 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i)), load(x.add(i)), a0);
+            a0 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i)), load_ph8(x.add(i)), a0);
             i += 8;
         }
         let mut s = hsum256(_mm256_add_ps(_mm256_add_ps(a0, a1), _mm256_add_ps(a2, a3)));
