@@ -8,24 +8,12 @@
 
 use std::sync::Arc;
 
-use bench::{synthetic_memory, synthetic_query};
+use bench::{permissive, synthetic_memory, synthetic_query};
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use engine::config::MonitorConfig;
 use engine::memory::Dtype;
-use engine::monitor::{HandoffMonitor as _, Mode, ModeThresholds, Monitor, Thresholds};
+use engine::monitor::{HandoffMonitor as _, Mode, Monitor};
 use engine::retrieval::{candidates_for, CpuBackend, CpuOptions, RetrievalBackend as _, Scope};
-
-fn permissive() -> Thresholds {
-    let m = ModeThresholds {
-        visual_support: -2.0,
-        action_risk: f64::MAX,
-        samples: 0,
-    };
-    Thresholds {
-        policy: m,
-        operator: m,
-    }
-}
 
 fn monitor(memory: &Arc<engine::Memory>, start: Mode) -> Monitor {
     let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).expect("backend");

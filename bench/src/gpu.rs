@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context as _, Result};
 use engine::config::MonitorConfig;
 use engine::memory::{Dtype, Memory};
-use engine::monitor::{HandoffMonitor as _, Mode, ModeThresholds, Monitor, Thresholds};
+use engine::monitor::{HandoffMonitor as _, Mode, Monitor};
 use engine::retrieval::gpu::{copy_bandwidth, GpuBackend, GpuOptions};
 use engine::retrieval::{
     candidates_for, BackendChoice, CpuBackend, CpuOptions, RetrievalBackend, Scope,
@@ -112,18 +112,6 @@ impl GpuBenchOptions {
     }
 }
 
-fn permissive() -> Thresholds {
-    let m = ModeThresholds {
-        visual_support: -2.0,
-        action_risk: f64::MAX,
-        samples: 0,
-    };
-    Thresholds {
-        policy: m,
-        operator: m,
-    }
-}
-
 fn monitor(backend: Box<dyn RetrievalBackend>, start: Mode) -> Result<Monitor> {
     let memory = backend.memory().clone();
     let cfg = MonitorConfig {
@@ -131,7 +119,7 @@ fn monitor(backend: Box<dyn RetrievalBackend>, start: Mode) -> Result<Monitor> {
         chunk_steps: memory.chunk_steps(),
         ..MonitorConfig::default()
     };
-    let mut m = Monitor::new(backend, &cfg, Some(permissive()), start)?;
+    let mut m = Monitor::new(backend, &cfg, Some(crate::permissive()), start)?;
     m.set_switching(false);
     Ok(m)
 }

@@ -400,7 +400,7 @@ fn open(
 }
 
 /// Thresholds that accept everything (the benchmarks time work, not decisions).
-fn permissive() -> Thresholds {
+pub fn permissive() -> Thresholds {
     let m = ModeThresholds {
         visual_support: -2.0,
         action_risk: f64::MAX,

@@ -582,28 +582,12 @@ impl Memory {
 
     /// A summary for `memory info`.
     pub fn summary(&self) -> MemorySummary {
-        let mut tasks: Vec<(Option<String>, u64)> = Vec::new();
-        for t in &self.trajectories {
-            match tasks.iter_mut().find(|(k, _)| *k == t.meta.task) {
-                Some((_, n)) => *n += t.entries,
-                None => tasks.push((t.meta.task.clone(), t.entries)),
-            }
-        }
-        MemorySummary {
-            entries: self.layout.n_entries,
-            trajectories: self.trajectories.len() as u64,
-            views: self.views(),
-            dim: self.dim(),
-            chunk_steps: self.chunk_steps(),
-            action_dim: self.action_dim(),
-            dtype: self.dtype(),
-            shard_entries: self.layout.shard_entries,
-            shards: self.shards(),
-            bytes: self.byte_len() as u64,
-            embedding_bytes: self.layout.data_end - self.layout.embeddings_offset,
-            tasks,
-            sigma: self.sigma.clone(),
-        }
+        summarise(
+            &self.layout,
+            &self.trajectories,
+            &self.sigma,
+            self.byte_len() as u64,
+        )
     }
 
     // ----- building --------------------------------------------------------------------------
@@ -1312,33 +1296,42 @@ impl Image {
                 tmp.as_file().sync_all().map_err(io)?;
                 tmp.persist(&out).map_err(|e| io(e.error))?;
                 // Summary straight from what was written (reopening would re-hash it all).
-                let summary = MemorySummary {
-                    entries: layout.n_entries,
-                    trajectories: infos.len() as u64,
-                    views: layout.views,
-                    dim: layout.dim,
-                    chunk_steps: layout.chunk_steps,
-                    action_dim: layout.action_dim,
-                    dtype: layout.dtype,
-                    shard_entries: layout.shard_entries,
-                    shards: layout.blocks.len() / layout.views,
-                    bytes: layout.data_end + meta.len() as u64,
-                    embedding_bytes: layout.data_end - layout.embeddings_offset,
-                    tasks: {
-                        let mut tasks: Vec<(Option<String>, u64)> = Vec::new();
-                        for t in &infos {
-                            match tasks.iter_mut().find(|(k, _)| *k == t.meta.task) {
-                                Some((_, n)) => *n += t.entries,
-                                None => tasks.push((t.meta.task.clone(), t.entries)),
-                            }
-                        }
-                        tasks
-                    },
-                    sigma,
-                };
+                let summary =
+                    summarise(&layout, &infos, &sigma, layout.data_end + meta.len() as u64);
                 Ok((None, summary))
             }
         }
+    }
+}
+
+/// What `memory info` reports, from the layout and trajectory table.
+fn summarise(
+    layout: &Layout,
+    infos: &[TrajectoryInfo],
+    sigma: &[f64],
+    bytes: u64,
+) -> MemorySummary {
+    let mut tasks: Vec<(Option<String>, u64)> = Vec::new();
+    for t in infos {
+        match tasks.iter_mut().find(|(k, _)| *k == t.meta.task) {
+            Some((_, n)) => *n += t.entries,
+            None => tasks.push((t.meta.task.clone(), t.entries)),
+        }
+    }
+    MemorySummary {
+        entries: layout.n_entries,
+        trajectories: infos.len() as u64,
+        views: layout.views,
+        dim: layout.dim,
+        chunk_steps: layout.chunk_steps,
+        action_dim: layout.action_dim,
+        dtype: layout.dtype,
+        shard_entries: layout.shard_entries,
+        shards: layout.blocks.len() / layout.views.max(1),
+        bytes,
+        embedding_bytes: layout.data_end - layout.embeddings_offset,
+        tasks,
+        sigma: sigma.to_vec(),
     }
 }
 

@@ -135,25 +135,7 @@ impl CpuBackend {
     }
 
     fn check(&self, queries: &[f32], ranges: &[Range<u32>]) -> Result<usize, RetrievalError> {
-        let cd = self.memory.views() * self.memory.dim();
-        if queries.is_empty() || !queries.len().is_multiple_of(cd) {
-            return Err(RetrievalError::QueryShape {
-                found: queries.len(),
-                expected: cd,
-            });
-        }
-        let len = self.memory.len();
-        if let Some(r) = ranges
-            .iter()
-            .find(|r| r.end as usize > len || r.start > r.end)
-        {
-            return Err(RetrievalError::ScopeOutOfBounds {
-                start: r.start,
-                end: r.end,
-                len,
-            });
-        }
-        Ok(queries.len() / cd)
+        super::check_request(&self.memory, queries, ranges)
     }
 
     /// Cuts `ranges` (each tagged with a group) into tasks inside shards.

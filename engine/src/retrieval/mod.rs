@@ -170,6 +170,34 @@ pub trait RetrievalBackend: Send {
     fn sync(&mut self, memory: Arc<Memory>) -> Result<(), RetrievalError>;
 }
 
+/// Checks a request against a memory: queries a whole number of `C x D` vectors, every range
+/// inside the memory. Returns the number of queries. Shared by every backend.
+pub fn check_request(
+    memory: &Memory,
+    queries: &[f32],
+    ranges: &[Range<u32>],
+) -> Result<usize, RetrievalError> {
+    let cd = memory.views() * memory.dim();
+    if queries.is_empty() || !queries.len().is_multiple_of(cd) {
+        return Err(RetrievalError::QueryShape {
+            found: queries.len(),
+            expected: cd,
+        });
+    }
+    let len = memory.len();
+    if let Some(r) = ranges
+        .iter()
+        .find(|r| r.end as usize > len || r.start > r.end)
+    {
+        return Err(RetrievalError::ScopeOutOfBounds {
+            start: r.start,
+            end: r.end,
+            len,
+        });
+    }
+    Ok(queries.len() / cd)
+}
+
 /// How many f32 candidates to request so that f64 rescoring can rank `k` exactly: `2k`, at
 /// least `k + 16`.
 pub fn candidates_for(k: usize) -> usize {
