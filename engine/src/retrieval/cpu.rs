@@ -2,7 +2,7 @@
 //!
 //! Single queries (and small batches): the scope is cut into tasks of at most
 //! [`TASK_ENTRIES`] entries inside one shard; rayon runs the tasks on the backend's own thread
-//! pool; each task scores blocks of [`SUB_ENTRIES`] rows view by view with SIMD kernels
+//! pool (scopes under [`CpuOptions::parallel_min_bytes`] run on the calling thread); each task scores blocks of [`SUB_ENTRIES`] rows view by view with SIMD kernels
 //! (f32 and f16 storage, runtime CPU-feature dispatch) and keeps a bounded top-K per query;
 //! the per-task selections are merged at the end. Buffers live in the backend and are reused,
 //! so a query allocates nothing once the backend is warm.
@@ -27,10 +27,14 @@ pub const TASK_ENTRIES: u32 = 1024;
 /// Rows scored per view before their minimum is offered to the selection (256 rows are a
 /// 0.5-1 MB run per view at D = 1024; shorter runs, such as 64, measured ~10% slower here).
 pub const SUB_ENTRIES: usize = 256;
-/// Below this many bytes of embeddings a search runs on the calling thread (waking the pool
-/// costs more than it saves). Phase-local windows (16 x 40 entries, 2-4 MB at D = 1024) are
-/// above it: read from DRAM they are memory-bound, and two threads fetch twice as fast.
-const PARALLEL_MIN_BYTES: usize = 512 * 1024;
+/// Default of [`CpuOptions::parallel_min_bytes`]. A pool worker that has gone to sleep takes
+/// 0.1-0.2 ms to wake on the project's VM (measured: `install` + `join` after an idle 10 ms),
+/// and a monitor evaluating at 5 Hz with policy inference in between always finds its workers
+/// asleep. Phase-local windows (16 x 40 entries: 3.9 MB f16, 7.9 MB f32 at C = 3, D = 1024)
+/// measured 0.46 / 0.62 ms from DRAM on the calling thread against 0.79 / 1.0 ms on two woken
+/// workers, so scopes below 16 MiB stay on the calling thread; whole-memory scans (300 MB at
+/// 50,000 entries) are memory-bound and two threads halve them.
+pub const PARALLEL_MIN_BYTES: usize = 16 << 20;
 /// Entries per GEMM tile.
 const GEMM_TILE: u32 = 2048;
 /// Queries per GEMM tile.
@@ -45,6 +49,10 @@ pub struct CpuOptions {
     pub isa: Option<Isa>,
     /// Batches of at least this many queries use the GEMM path.
     pub gemm_min_queries: usize,
+    /// Scans that score fewer bytes of embeddings than this (entries x views x width x element
+    /// size x queries) run on the calling thread, even with a pool (see [`PARALLEL_MIN_BYTES`]; lower it on machines where waking a worker is
+    /// cheap, 0 always uses the pool).
+    pub parallel_min_bytes: usize,
 }
 
 impl Default for CpuOptions {
@@ -53,6 +61,7 @@ impl Default for CpuOptions {
             threads: 0,
             isa: None,
             gemm_min_queries: 64,
+            parallel_min_bytes: PARALLEL_MIN_BYTES,
         }
     }
 }
@@ -73,6 +82,7 @@ pub struct CpuBackend {
     threads: usize,
     pool: Option<rayon::ThreadPool>,
     gemm_min_queries: usize,
+    parallel_min_bytes: usize,
     tasks: Vec<Task>,
     partial: Vec<TopK>,
     merged: TopK,
@@ -118,6 +128,7 @@ impl CpuBackend {
             threads,
             pool,
             gemm_min_queries: options.gemm_min_queries.max(1),
+            parallel_min_bytes: options.parallel_min_bytes,
             tasks: Vec::new(),
             partial: Vec::new(),
             merged: TopK::new(0),
@@ -174,10 +185,11 @@ impl CpuBackend {
         let tasks = &self.tasks;
         let partial = &mut self.partial[..n_tasks * nq];
         let entries: usize = tasks.iter().map(|t| (t.end - t.start) as usize).sum();
-        let bytes = entries * memory.views() * memory.dim() * memory.dtype().size();
+        // Bytes scored: every query reads every row of the scope once.
+        let bytes = entries * memory.views() * memory.dim() * memory.dtype().size() * nq;
         let run = |(task, tops): (&Task, &mut [TopK])| scan_task(memory, isa, queries, task, tops);
         match &self.pool {
-            Some(pool) if bytes >= PARALLEL_MIN_BYTES && n_tasks > 1 => pool.install(|| {
+            Some(pool) if bytes >= self.parallel_min_bytes && n_tasks > 1 => pool.install(|| {
                 tasks
                     .par_iter()
                     .zip(partial.par_chunks_mut(nq))
@@ -494,7 +506,7 @@ mod tests {
                 })
                 .collect();
             normalize_ranges(&mut ranges);
-            let mut backend = CpuBackend::new(memory.clone(), CpuOptions { threads, ..CpuOptions::default() }).unwrap();
+            let mut backend = CpuBackend::new(memory.clone(), CpuOptions { threads, parallel_min_bytes: 0, ..CpuOptions::default() }).unwrap();
             let (q32, q64) = synthetic::unit_queries(2, views, dim, seed ^ 0xABCD);
             let cd = views * dim;
             let mut out = Vec::new();
@@ -577,6 +589,7 @@ mod tests {
                     m,
                     CpuOptions {
                         threads: 2,
+                        parallel_min_bytes: 0,
                         ..CpuOptions::default()
                     },
                 )

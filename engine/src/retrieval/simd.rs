@@ -190,6 +190,22 @@ mod x86 {
         s
     }
 
+    /// Lines of the next row prefetched before a row is scored.
+    const PREFETCH_LINES: usize = 4;
+
+    /// Asks for the first lines of the row after the current one. Rows are scanned in order,
+    /// but at D = 1024 an f32 row is one 4 KiB page (an f16 row half of one), and the hardware
+    /// prefetchers stop at page boundaries: without this hint every page starts with a
+    /// full-latency miss, which dominates short scans from DRAM (policy-mode windows).
+    /// A prefetch never faults, whatever the address.
+    #[inline(always)]
+    unsafe fn prefetch_row(p: *const u8, row_bytes: usize) {
+        let lines = row_bytes.div_ceil(64).min(PREFETCH_LINES);
+        for l in 0..lines {
+            _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(l * 64) as *const i8);
+        }
+    }
+
     /// Sixteen f16 values widened to f32. (A plain function, not a closure: a closure inside a
     /// `target_feature` function is compiled without the feature and the intrinsic would not be
     /// inlined.)
@@ -323,11 +339,9 @@ mod x86 {
     pub unsafe fn rows_f32_avx512(q: &[f32], rows: &[f32], out: &mut [f32], combine: Combine) {
         let d = q.len();
         for (r, o) in out.iter_mut().enumerate() {
-            apply(
-                o,
-                dot_f32_avx512(q.as_ptr(), rows.as_ptr().add(r * d), d),
-                combine,
-            );
+            let row = rows.as_ptr().add(r * d);
+            prefetch_row(row.wrapping_add(d) as *const u8, d * 4);
+            apply(o, dot_f32_avx512(q.as_ptr(), row, d), combine);
         }
     }
 
@@ -338,7 +352,9 @@ mod x86 {
         let d = q.len();
         let base = rows.as_ptr() as *const u16;
         for (r, o) in out.iter_mut().enumerate() {
-            apply(o, dot_f16_avx512(q.as_ptr(), base.add(r * d), d), combine);
+            let row = base.add(r * d);
+            prefetch_row(row.wrapping_add(d) as *const u8, d * 2);
+            apply(o, dot_f16_avx512(q.as_ptr(), row, d), combine);
         }
     }
 
@@ -348,11 +364,9 @@ mod x86 {
     pub unsafe fn rows_f32_avx2(q: &[f32], rows: &[f32], out: &mut [f32], combine: Combine) {
         let d = q.len();
         for (r, o) in out.iter_mut().enumerate() {
-            apply(
-                o,
-                dot_f32_avx2(q.as_ptr(), rows.as_ptr().add(r * d), d),
-                combine,
-            );
+            let row = rows.as_ptr().add(r * d);
+            prefetch_row(row.wrapping_add(d) as *const u8, d * 4);
+            apply(o, dot_f32_avx2(q.as_ptr(), row, d), combine);
         }
     }
 
@@ -363,7 +377,9 @@ mod x86 {
         let d = q.len();
         let base = rows.as_ptr() as *const u16;
         for (r, o) in out.iter_mut().enumerate() {
-            apply(o, dot_f16_avx2(q.as_ptr(), base.add(r * d), d), combine);
+            let row = base.add(r * d);
+            prefetch_row(row.wrapping_add(d) as *const u8, d * 2);
+            apply(o, dot_f16_avx2(q.as_ptr(), row, d), combine);
         }
     }
 }
