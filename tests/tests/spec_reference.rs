@@ -50,22 +50,14 @@ fn random_config(rng: &mut Lcg) -> String {
 fn random_configurations_agree_with_the_float64_reference() {
     let work = tempfile::tempdir().unwrap();
     let data = work.path().join("data");
-    make_data(
-        &data,
-        &[
-            "--seed",
-            "424242",
-            "--dim",
-            "24",
-            "--demos",
-            "6",
-            "--calibration",
-            "2",
-            "--steps",
-            "110",
-        ],
-    );
-    let reference = root().join("tests/reference/spec_reference.py");
+    DataSet {
+        seed: 424242,
+        dim: 24,
+        demos: 6,
+        calibration: 2,
+        steps: 110,
+    }
+    .make(&data);
     let demos = expand_paths(&[data.join("demos")]).unwrap();
     let cal_paths = expand_paths(&[data.join("calibration")]).unwrap();
     let rollouts = expand_paths(&[data.join("rollouts")]).unwrap();
@@ -112,8 +104,7 @@ fn random_configurations_agree_with_the_float64_reference() {
         let ref_th_path = work.path().join(format!("ref-th{case}.json"));
         std::fs::write(&th_path, serde_json::to_vec(&th).unwrap()).unwrap();
         run_ok(
-            python()
-                .arg(&reference)
+            reference()
                 .args(["calibrate", "--config"])
                 .arg(&cfg_path)
                 .arg("--out")
@@ -123,25 +114,12 @@ fn random_configurations_agree_with_the_float64_reference() {
                 .arg("--cal")
                 .arg(data.join("calibration")),
         );
-        let want: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&ref_th_path).unwrap()).unwrap();
-        for (mode, got) in [("policy", th.policy), ("operator", th.operator)] {
-            assert_eq!(
-                got.samples as u64,
-                want[mode]["samples"].as_u64().unwrap(),
-                "case {case} {mode}\n{text}"
-            );
-            for (k, v) in [
-                ("visual_support", got.visual_support),
-                ("action_risk", got.action_risk),
-            ] {
-                let w = want[mode][k].as_f64().unwrap();
-                assert!(
-                    (v - w).abs() <= 1e-4 * w.abs().max(1e-9),
-                    "case {case} {mode} {k}: {v} vs {w}\n{text}"
-                );
-            }
-        }
+        assert_same_thresholds(
+            &serde_json::to_value(th).unwrap(),
+            &read_json(&ref_th_path),
+            1e-4,
+            &format!("case {case}\n{text}\n"),
+        );
         // Replays with these thresholds.
         for q in &rollouts {
             let t = Trajectory::load(q, role).unwrap();
@@ -160,8 +138,7 @@ fn random_configurations_agree_with_the_float64_reference() {
                 )
                 .unwrap();
                 let out = run_ok(
-                    python()
-                        .arg(&reference)
+                    reference()
                         .args(["replay", "--config"])
                         .arg(&cfg_path)
                         .arg("--thresholds")
@@ -171,40 +148,12 @@ fn random_configurations_agree_with_the_float64_reference() {
                         .arg("--query")
                         .arg(q),
                 );
-                let want: Vec<serde_json::Value> = String::from_utf8(out)
-                    .unwrap()
-                    .lines()
-                    .map(|l| serde_json::from_str(l).unwrap())
-                    .collect();
-                assert_eq!(
-                    got.len(),
-                    want.len(),
-                    "case {case} {} {start}: event count\n{text}",
-                    q.display()
+                assert_same_events(
+                    &got,
+                    &json_lines(&out.stdout),
+                    1e-4,
+                    &format!("case {case} {} {start}\n{text}\n", q.display()),
                 );
-                for (g, w) in got.iter().zip(&want) {
-                    for (key, wv) in w.as_object().unwrap() {
-                        let gv = &g[key];
-                        match (gv.as_f64(), wv.as_f64()) {
-                            (Some(a), Some(b))
-                                if !["frame", "counter", "group"].contains(&key.as_str()) =>
-                            {
-                                assert!(
-                                    (a - b).abs() <= 1e-4 * b.abs().max(1e-9),
-                                    "case {case} frame {}: {key} {a} vs {b}\n{text}",
-                                    w["frame"]
-                                )
-                            }
-                            _ => assert_eq!(
-                                gv,
-                                wv,
-                                "case {case} {} {start} frame {}: {key}\n{text}",
-                                q.display(),
-                                w["frame"]
-                            ),
-                        }
-                    }
-                }
             }
         }
     }

@@ -3,6 +3,7 @@
 //! data generated fresh for the test, and every bad input the commands must refuse.
 
 mod fixtures;
+mod gpu_backend;
 
 use std::path::Path;
 
@@ -38,39 +39,23 @@ alpha_s_op = 0.25
 alpha_r_op = 0.35
 "#;
 
-fn reference() -> std::process::Command {
-    let mut c = python();
-    c.arg(root().join("tests/reference/spec_reference.py"));
-    c
-}
-
 fn check_against_reference(data: &Path, work: &Path, config_text: &str, label: &str) {
     let cfg = write_config(work, &format!("{label}.toml"), config_text);
     let mem = work.join(format!("{label}.aimem"));
-    run_ok(
-        bin()
-            .args(["memory", "build", "--dtype", "f32", "--config"])
-            .arg(&cfg)
-            .arg("--out")
-            .arg(&mem)
-            .arg(data.join("demos")),
-    );
+    build_memory(&cfg, &mem, "f32", &[data.join("demos")]);
     let info = run_ok(bin().args(["memory", "info", "--json"]).arg(&mem));
     let info: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
     assert_eq!(info["views"], 3);
 
     // Thresholds.
     let th = work.join(format!("{label}-th.json"));
-    run_ok(
-        bin()
-            .args(["calibrate", "--backend", "cpu", "--config"])
-            .arg(&cfg)
-            .arg("--memory")
-            .arg(&mem)
-            .arg("--out")
-            .arg(&th)
-            .arg(data.join("calibration")),
-    );
+    run_ok(&mut calibrate(
+        "cpu",
+        &cfg,
+        &mem,
+        &th,
+        &data.join("calibration"),
+    ));
     let ref_th = work.join(format!("{label}-ref-th.json"));
     run_ok(
         reference()
@@ -83,39 +68,14 @@ fn check_against_reference(data: &Path, work: &Path, config_text: &str, label: &
             .arg("--cal")
             .arg(data.join("calibration")),
     );
-    let got: serde_json::Value = serde_json::from_slice(&std::fs::read(&th).unwrap()).unwrap();
-    let want: serde_json::Value = serde_json::from_slice(&std::fs::read(&ref_th).unwrap()).unwrap();
-    for mode in ["policy", "operator"] {
-        assert_eq!(
-            got[mode]["samples"], want[mode]["samples"],
-            "{label} {mode} samples"
-        );
-        for k in ["visual_support", "action_risk"] {
-            let (a, b) = (
-                got[mode][k].as_f64().unwrap(),
-                want[mode][k].as_f64().unwrap(),
-            );
-            assert!(
-                rel(a, b) <= 1e-4,
-                "{label} {mode} {k}: {a} vs reference {b}"
-            );
-        }
-    }
+    assert_same_thresholds(&read_json(&th), &read_json(&ref_th), 1e-4, label);
 
     // Every replayed event, from both starts, with and without switching.
     for rollout in ["perturbed", "nominal"] {
         for start in ["policy", "operator"] {
             for forced in [false, true] {
                 let q = data.join(format!("rollouts/{rollout}.safetensors"));
-                let mut cmd = bin();
-                cmd.args(["replay", "--backend", "cpu", "--config"])
-                    .arg(&cfg)
-                    .arg("--memory")
-                    .arg(&mem);
-                cmd.arg("--thresholds")
-                    .arg(&th)
-                    .args(["--start", start])
-                    .arg(&q);
+                let mut cmd = replay("cpu", &cfg, &mem, &th, start, &q);
                 let mut rcmd = reference();
                 rcmd.args(["replay", "--config"])
                     .arg(&cfg)
@@ -163,21 +123,14 @@ fn calibrate_and_replay_agree_with_a_float64_evaluation_of_the_spec() {
     let work = tempfile::tempdir().unwrap();
     let data = work.path().join("data");
     // Not the bundled data: another seed, another width, other lengths.
-    make_data(
-        &data,
-        &[
-            "--seed",
-            "9137",
-            "--dim",
-            "96",
-            "--demos",
-            "9",
-            "--calibration",
-            "3",
-            "--steps",
-            "180",
-        ],
-    );
+    DataSet {
+        seed: 9137,
+        dim: 96,
+        demos: 9,
+        calibration: 3,
+        steps: 180,
+    }
+    .make(&data);
     check_against_reference(&data, work.path(), PAPER, "paper");
     check_against_reference(&data, work.path(), VARIANT, "variant");
 }
@@ -186,47 +139,28 @@ fn calibrate_and_replay_agree_with_a_float64_evaluation_of_the_spec() {
 fn f16_storage_stays_close_to_f32() {
     let work = tempfile::tempdir().unwrap();
     let data = work.path().join("data");
-    make_data(
-        &data,
-        &[
-            "--seed",
-            "11",
-            "--dim",
-            "48",
-            "--demos",
-            "6",
-            "--calibration",
-            "2",
-            "--steps",
-            "150",
-        ],
-    );
+    DataSet {
+        seed: 11,
+        dim: 48,
+        demos: 6,
+        calibration: 2,
+        steps: 150,
+    }
+    .make(&data);
     let cfg = write_config(work.path(), "c.toml", PAPER);
     let mut th = Vec::new();
     for dtype in ["f32", "f16"] {
         let mem = work.path().join(format!("{dtype}.aimem"));
-        run_ok(
-            bin()
-                .args(["memory", "build", "--dtype", dtype, "--config"])
-                .arg(&cfg)
-                .arg("--out")
-                .arg(&mem)
-                .arg(data.join("demos")),
-        );
+        build_memory(&cfg, &mem, dtype, &[data.join("demos")]);
         let out = work.path().join(format!("{dtype}.json"));
-        run_ok(
-            bin()
-                .args(["calibrate", "--backend", "cpu", "--config"])
-                .arg(&cfg)
-                .arg("--memory")
-                .arg(&mem)
-                .arg("--out")
-                .arg(&out)
-                .arg(data.join("calibration")),
-        );
-        th.push(
-            serde_json::from_slice::<serde_json::Value>(&std::fs::read(&out).unwrap()).unwrap(),
-        );
+        run_ok(&mut calibrate(
+            "cpu",
+            &cfg,
+            &mem,
+            &out,
+            &data.join("calibration"),
+        ));
+        th.push(read_json(&out));
     }
     for mode in ["policy", "operator"] {
         let (a, b) = (
@@ -245,21 +179,14 @@ fn f16_storage_stays_close_to_f32() {
 fn append_extends_a_memory_to_the_bytes_of_a_full_build() {
     let work = tempfile::tempdir().unwrap();
     let data = work.path().join("data");
-    make_data(
-        &data,
-        &[
-            "--seed",
-            "5",
-            "--dim",
-            "16",
-            "--demos",
-            "5",
-            "--calibration",
-            "1",
-            "--steps",
-            "80",
-        ],
-    );
+    DataSet {
+        seed: 5,
+        dim: 16,
+        demos: 5,
+        calibration: 1,
+        steps: 80,
+    }
+    .make(&data);
     let cfg = write_config(work.path(), "c.toml", PAPER);
     let demos: Vec<_> = {
         let mut v: Vec<_> = std::fs::read_dir(data.join("demos"))
@@ -270,23 +197,9 @@ fn append_extends_a_memory_to_the_bytes_of_a_full_build() {
         v
     };
     let full = work.path().join("full.aimem");
-    run_ok(
-        bin()
-            .args(["memory", "build", "--config"])
-            .arg(&cfg)
-            .arg("--out")
-            .arg(&full)
-            .args(&demos),
-    );
+    build_memory(&cfg, &full, "f32", &demos);
     let part = work.path().join("part.aimem");
-    run_ok(
-        bin()
-            .args(["memory", "build", "--config"])
-            .arg(&cfg)
-            .arg("--out")
-            .arg(&part)
-            .args(&demos[..2]),
-    );
+    build_memory(&cfg, &part, "f32", &demos[..2]);
     run_ok(
         bin()
             .args(["memory", "append", "--memory"])
@@ -314,21 +227,14 @@ fn bad_inputs_are_errors_that_name_the_problem_and_write_nothing() {
     let work = tempfile::tempdir().unwrap();
     let w = work.path();
     let data = w.join("data");
-    make_data(
-        &data,
-        &[
-            "--seed",
-            "3",
-            "--dim",
-            "16",
-            "--demos",
-            "3",
-            "--calibration",
-            "1",
-            "--steps",
-            "80",
-        ],
-    );
+    DataSet {
+        seed: 3,
+        dim: 16,
+        demos: 3,
+        calibration: 1,
+        steps: 80,
+    }
+    .make(&data);
     let cfg = write_config(w, "c.toml", PAPER);
     let out = w.join("m.aimem");
 
@@ -388,30 +294,20 @@ fn bad_inputs_are_errors_that_name_the_problem_and_write_nothing() {
     assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
 
     // A good memory, then a corrupted copy.
-    run_ok(
-        bin()
-            .args(["memory", "build", "--config"])
-            .arg(&cfg)
-            .arg("--out")
-            .arg(&out)
-            .arg(data.join("demos")),
-    );
+    build_memory(&cfg, &out, "f32", &[data.join("demos")]);
     let mut bytes = std::fs::read(&out).unwrap();
     let n = bytes.len();
     bytes[n / 2] ^= 0x40;
     let bad_mem = w.join("bad.aimem");
     std::fs::write(&bad_mem, &bytes).unwrap();
     let th = w.join("th.json");
-    let e = run_err(
-        bin()
-            .args(["calibrate", "--config"])
-            .arg(&cfg)
-            .arg("--memory")
-            .arg(&bad_mem)
-            .arg("--out")
-            .arg(&th)
-            .arg(data.join("calibration")),
-    );
+    let e = run_err(&mut calibrate(
+        "cpu",
+        &cfg,
+        &bad_mem,
+        &th,
+        &data.join("calibration"),
+    ));
     assert!(e.contains("bad.aimem") && e.contains("checksum"), "{e}");
     std::fs::write(&bad_mem, &bytes[..n - 10]).unwrap();
     let e = run_err(bin().args(["memory", "info"]).arg(&bad_mem));
@@ -419,16 +315,7 @@ fn bad_inputs_are_errors_that_name_the_problem_and_write_nothing() {
     assert!(!th.exists());
 
     // Calibration trajectories need proposals; demos have none.
-    let e = run_err(
-        bin()
-            .args(["calibrate", "--config"])
-            .arg(&cfg)
-            .arg("--memory")
-            .arg(&out)
-            .arg("--out")
-            .arg(&th)
-            .arg(data.join("demos")),
-    );
+    let e = run_err(&mut calibrate("cpu", &cfg, &out, &th, &data.join("demos")));
     assert!(e.contains("missing tensor `proposals`"), "{e}");
     assert!(!th.exists());
 
@@ -444,26 +331,14 @@ fn bad_inputs_are_errors_that_name_the_problem_and_write_nothing() {
             .arg(data.join("rollouts/nominal.safetensors"))
             .arg(&nan),
     );
-    run_ok(
-        bin()
-            .args(["calibrate", "--config"])
-            .arg(&cfg)
-            .arg("--memory")
-            .arg(&out)
-            .arg("--out")
-            .arg(&th)
-            .arg(data.join("calibration")),
-    );
-    let e = run_err(
-        bin()
-            .args(["replay", "--start", "policy", "--config"])
-            .arg(&cfg)
-            .arg("--memory")
-            .arg(&out)
-            .arg("--thresholds")
-            .arg(&th)
-            .arg(&nan),
-    );
+    run_ok(&mut calibrate(
+        "cpu",
+        &cfg,
+        &out,
+        &th,
+        &data.join("calibration"),
+    ));
+    let e = run_err(&mut replay("cpu", &cfg, &out, &th, "policy", &nan));
     assert!(
         e.contains("nan.safetensors") && e.contains("[7, 3, 2]"),
         "{e}"
@@ -471,30 +346,12 @@ fn bad_inputs_are_errors_that_name_the_problem_and_write_nothing() {
     // A thresholds file that is not one.
     let bad_th = w.join("bad-th.json");
     std::fs::write(&bad_th, r#"{"policy": {"visual_support": 0.5}}"#).unwrap();
-    let e = run_err(
-        bin()
-            .args(["replay", "--start", "policy", "--config"])
-            .arg(&cfg)
-            .arg("--memory")
-            .arg(&out)
-            .arg("--thresholds")
-            .arg(&bad_th)
-            .arg(data.join("rollouts/nominal.safetensors")),
-    );
+    let nominal = data.join("rollouts/nominal.safetensors");
+    let e = run_err(&mut replay("cpu", &cfg, &out, &bad_th, "policy", &nominal));
     assert!(e.contains("bad-th.json"), "{e}");
     // A task the memory does not have.
-    let e = run_err(
-        bin()
-            .args([
-                "replay", "--start", "policy", "--task", "juggling", "--config",
-            ])
-            .arg(&cfg)
-            .arg("--memory")
-            .arg(&out)
-            .arg("--thresholds")
-            .arg(&th)
-            .arg(data.join("rollouts/nominal.safetensors")),
-    );
+    let e =
+        run_err(replay("cpu", &cfg, &out, &th, "policy", &nominal).args(["--task", "juggling"]));
     assert!(e.contains("juggling") && e.contains("towel_folding"), "{e}");
 }
 
