@@ -469,6 +469,62 @@ fn pair_of(a: [u8; 4], b: [u8; 4]) -> [u8; 8] {
     [a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3]]
 }
 
+// Payload layouts that a command and its feedback share (0x152..0x157 and 0x2A2..0x2A7).
+impl EndPoseXy {
+    fn payload(&self) -> Result<[u8; 8], EncodeError> {
+        Ok(pair_of(um("x_m", self.x_m)?, um("y_m", self.y_m)?))
+    }
+    fn from_payload(b: &[u8; 8]) -> Self {
+        Self {
+            x_m: m_from_um(be_i32(&b[0..4])),
+            y_m: m_from_um(be_i32(&b[4..8])),
+        }
+    }
+}
+
+impl EndPoseZRx {
+    fn payload(&self) -> Result<[u8; 8], EncodeError> {
+        Ok(pair_of(um("z_m", self.z_m)?, mdeg("rx_rad", self.rx_rad)?))
+    }
+    fn from_payload(b: &[u8; 8]) -> Self {
+        Self {
+            z_m: m_from_um(be_i32(&b[0..4])),
+            rx_rad: rad_from_mdeg(be_i32(&b[4..8])),
+        }
+    }
+}
+
+impl EndPoseRyRz {
+    fn payload(&self) -> Result<[u8; 8], EncodeError> {
+        Ok(pair_of(
+            mdeg("ry_rad", self.ry_rad)?,
+            mdeg("rz_rad", self.rz_rad)?,
+        ))
+    }
+    fn from_payload(b: &[u8; 8]) -> Self {
+        Self {
+            ry_rad: rad_from_mdeg(be_i32(&b[0..4])),
+            rz_rad: rad_from_mdeg(be_i32(&b[4..8])),
+        }
+    }
+}
+
+impl JointPairAngles {
+    fn payload(&self) -> Result<[u8; 8], EncodeError> {
+        Ok(pair_of(
+            mdeg("first_rad", self.first_rad)?,
+            mdeg("second_rad", self.second_rad)?,
+        ))
+    }
+    fn from_payload(pair: JointPair, b: &[u8; 8]) -> Self {
+        Self {
+            pair,
+            first_rad: rad_from_mdeg(be_i32(&b[0..4])),
+            second_rad: rad_from_mdeg(be_i32(&b[4..8])),
+        }
+    }
+}
+
 fn motor_1_6(field: &'static str, m: u8) -> Result<u8, EncodeError> {
     allowed_u8(field, m, (1..=6).contains(&m), "1..=6")
 }
@@ -527,25 +583,10 @@ fn encode_base(msg: &Message, mit: MitFormat) -> Result<(u16, [u8; 8]), EncodeEr
                 [c, mv, m.speed_percent, f, m.residence_time_s, i, 0, 0],
             )
         }
-        M::EndPoseTargetXy(p) => (
-            ID_END_POSE_XY,
-            pair_of(um("x_m", p.x_m)?, um("y_m", p.y_m)?),
-        ),
-        M::EndPoseTargetZRx(p) => (
-            ID_END_POSE_XY + 1,
-            pair_of(um("z_m", p.z_m)?, mdeg("rx_rad", p.rx_rad)?),
-        ),
-        M::EndPoseTargetRyRz(p) => (
-            ID_END_POSE_XY + 2,
-            pair_of(mdeg("ry_rad", p.ry_rad)?, mdeg("rz_rad", p.rz_rad)?),
-        ),
-        M::JointTargets(j) => (
-            ID_JOINT_TARGET_12 + j.pair.index() as u16,
-            pair_of(
-                mdeg("first_rad", j.first_rad)?,
-                mdeg("second_rad", j.second_rad)?,
-            ),
-        ),
+        M::EndPoseTargetXy(p) => (ID_END_POSE_XY, p.payload()?),
+        M::EndPoseTargetZRx(p) => (ID_END_POSE_XY + 1, p.payload()?),
+        M::EndPoseTargetRyRz(p) => (ID_END_POSE_XY + 2, p.payload()?),
+        M::JointTargets(j) => (ID_JOINT_TARGET_12 + j.pair.index() as u16, j.payload()?),
         M::MoveCIndex(m) => (
             ID_MOVE_C,
             [
@@ -734,19 +775,10 @@ fn encode_base(msg: &Message, mit: MitFormat) -> Result<(u16, [u8; 8]), EncodeEr
                 ],
             )
         }
-        M::EndPoseXy(p) => (0x2A2, pair_of(um("x_m", p.x_m)?, um("y_m", p.y_m)?)),
-        M::EndPoseZRx(p) => (0x2A3, pair_of(um("z_m", p.z_m)?, mdeg("rx_rad", p.rx_rad)?)),
-        M::EndPoseRyRz(p) => (
-            0x2A4,
-            pair_of(mdeg("ry_rad", p.ry_rad)?, mdeg("rz_rad", p.rz_rad)?),
-        ),
-        M::JointFeedback(j) => (
-            ID_JOINT_FEEDBACK_12 + j.pair.index() as u16,
-            pair_of(
-                mdeg("first_rad", j.first_rad)?,
-                mdeg("second_rad", j.second_rad)?,
-            ),
-        ),
+        M::EndPoseXy(p) => (0x2A2, p.payload()?),
+        M::EndPoseZRx(p) => (0x2A3, p.payload()?),
+        M::EndPoseRyRz(p) => (0x2A4, p.payload()?),
+        M::JointFeedback(j) => (ID_JOINT_FEEDBACK_12 + j.pair.index() as u16, j.payload()?),
         M::GripperFeedback(g) => {
             let w = um("width_m", g.width_m)?;
             let e = (scaled(
@@ -969,23 +1001,10 @@ fn decode_base(id: u32, base: u16, b: &[u8; 8], mit: MitFormat) -> Result<Messag
             residence_time_s: b[4],
             installation: InstallPos::from_u8(b[5]),
         }),
-        0x152 => M::EndPoseTargetXy(EndPoseXy {
-            x_m: m_from_um(be_i32(&b[0..4])),
-            y_m: m_from_um(be_i32(&b[4..8])),
-        }),
-        0x153 => M::EndPoseTargetZRx(EndPoseZRx {
-            z_m: m_from_um(be_i32(&b[0..4])),
-            rx_rad: rad_from_mdeg(be_i32(&b[4..8])),
-        }),
-        0x154 => M::EndPoseTargetRyRz(EndPoseRyRz {
-            ry_rad: rad_from_mdeg(be_i32(&b[0..4])),
-            rz_rad: rad_from_mdeg(be_i32(&b[4..8])),
-        }),
-        0x155..=0x157 => M::JointTargets(JointPairAngles {
-            pair: pair(0x155),
-            first_rad: rad_from_mdeg(be_i32(&b[0..4])),
-            second_rad: rad_from_mdeg(be_i32(&b[4..8])),
-        }),
+        0x152 => M::EndPoseTargetXy(EndPoseXy::from_payload(b)),
+        0x153 => M::EndPoseTargetZRx(EndPoseZRx::from_payload(b)),
+        0x154 => M::EndPoseTargetRyRz(EndPoseRyRz::from_payload(b)),
+        0x155..=0x157 => M::JointTargets(JointPairAngles::from_payload(pair(0x155), b)),
         0x158 => M::MoveCIndex(MoveCIndex {
             point: MoveCPoint::from_u8(b[0]),
         }),
@@ -1033,23 +1052,10 @@ fn decode_base(id: u32, base: u16, b: &[u8; 8], mit: MitFormat) -> Result<Messag
             trajectory_point: b[5],
             err_code: be_u16(&b[6..8]),
         }),
-        0x2A2 => M::EndPoseXy(EndPoseXy {
-            x_m: m_from_um(be_i32(&b[0..4])),
-            y_m: m_from_um(be_i32(&b[4..8])),
-        }),
-        0x2A3 => M::EndPoseZRx(EndPoseZRx {
-            z_m: m_from_um(be_i32(&b[0..4])),
-            rx_rad: rad_from_mdeg(be_i32(&b[4..8])),
-        }),
-        0x2A4 => M::EndPoseRyRz(EndPoseRyRz {
-            ry_rad: rad_from_mdeg(be_i32(&b[0..4])),
-            rz_rad: rad_from_mdeg(be_i32(&b[4..8])),
-        }),
-        0x2A5..=0x2A7 => M::JointFeedback(JointPairAngles {
-            pair: pair(0x2A5),
-            first_rad: rad_from_mdeg(be_i32(&b[0..4])),
-            second_rad: rad_from_mdeg(be_i32(&b[4..8])),
-        }),
+        0x2A2 => M::EndPoseXy(EndPoseXy::from_payload(b)),
+        0x2A3 => M::EndPoseZRx(EndPoseZRx::from_payload(b)),
+        0x2A4 => M::EndPoseRyRz(EndPoseRyRz::from_payload(b)),
+        0x2A5..=0x2A7 => M::JointFeedback(JointPairAngles::from_payload(pair(0x2A5), b)),
         0x2A8 => M::GripperFeedback(GripperFeedback {
             width_m: m_from_um(be_i32(&b[0..4])),
             effort_nm: f64::from(be_i16(&b[4..6])) / 1000.0,
