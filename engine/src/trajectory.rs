@@ -603,28 +603,14 @@ fn shape_of(st: &SafeTensors<'_>, role: Role) -> Result<TrajectoryShape, Traject
         });
     }
     let shape = emb.shape();
-    if shape.len() != 3 {
-        return Err(K::WrongRank {
-            name: "embeddings",
-            found: shape.len(),
-            shape: shape.to_vec(),
-            expected: 3,
-            layout: "[T, C, D]",
-        });
-    }
+    check_dims(
+        "embeddings",
+        shape,
+        "[T, C, D]",
+        None,
+        &[(1, "C"), (2, "D")],
+    )?;
     let (steps, views, dim) = (shape[0], shape[1], shape[2]);
-    if views == 0 {
-        return Err(K::EmptyDimension {
-            name: "embeddings",
-            what: "C",
-        });
-    }
-    if dim == 0 {
-        return Err(K::EmptyDimension {
-            name: "embeddings",
-            what: "D",
-        });
-    }
     let mut action_dim = None;
     let actions = st.tensor("actions").ok();
     if actions.is_none() && role == Role::Memory {
@@ -636,29 +622,7 @@ fn shape_of(st: &SafeTensors<'_>, role: Role) -> Result<TrajectoryShape, Traject
     if let Some(a) = actions {
         check_f32("actions", &a)?;
         let s = a.shape();
-        if s.len() != 2 {
-            return Err(K::WrongRank {
-                name: "actions",
-                found: s.len(),
-                shape: s.to_vec(),
-                expected: 2,
-                layout: "[T, A]",
-            });
-        }
-        if s[0] != steps {
-            return Err(K::Inconsistent {
-                name: "actions",
-                what: "T",
-                found: s[0],
-                expected: steps,
-            });
-        }
-        if s[1] == 0 {
-            return Err(K::EmptyDimension {
-                name: "actions",
-                what: "A",
-            });
-        }
+        check_dims("actions", s, "[T, A]", Some(steps), &[(1, "A")])?;
         action_dim = Some(s[1]);
     }
     let mut horizon = None;
@@ -670,29 +634,7 @@ fn shape_of(st: &SafeTensors<'_>, role: Role) -> Result<TrajectoryShape, Traject
         })?;
         check_f32("proposals", &p)?;
         let s = p.shape();
-        if s.len() != 3 {
-            return Err(K::WrongRank {
-                name: "proposals",
-                found: s.len(),
-                shape: s.to_vec(),
-                expected: 3,
-                layout: "[T, H', A]",
-            });
-        }
-        if s[0] != steps {
-            return Err(K::Inconsistent {
-                name: "proposals",
-                what: "T",
-                found: s[0],
-                expected: steps,
-            });
-        }
-        if s[2] == 0 {
-            return Err(K::EmptyDimension {
-                name: "proposals",
-                what: "A",
-            });
-        }
+        check_dims("proposals", s, "[T, H', A]", Some(steps), &[(2, "A")])?;
         if let Some(a) = action_dim {
             if s[2] != a {
                 return Err(K::Disagrees {
@@ -719,6 +661,42 @@ fn shape_of(st: &SafeTensors<'_>, role: Role) -> Result<TrajectoryShape, Traject
         action_dim,
         horizon,
     })
+}
+
+/// Checks a tensor's rank against `layout` (one axis per comma), its first axis against
+/// `steps` when given, and that each listed axis is not empty.
+fn check_dims(
+    name: &'static str,
+    shape: &[usize],
+    layout: &'static str,
+    steps: Option<usize>,
+    nonempty: &[(usize, &'static str)],
+) -> Result<(), TrajectoryErrorKind> {
+    use TrajectoryErrorKind as K;
+    let rank = layout.split(',').count();
+    if shape.len() != rank {
+        return Err(K::WrongRank {
+            name,
+            found: shape.len(),
+            shape: shape.to_vec(),
+            expected: rank,
+            layout,
+        });
+    }
+    if let Some(steps) = steps {
+        if shape[0] != steps {
+            return Err(K::Inconsistent {
+                name,
+                what: "T",
+                found: shape[0],
+                expected: steps,
+            });
+        }
+    }
+    match nonempty.iter().find(|(axis, _)| shape[*axis] == 0) {
+        Some(&(_, what)) => Err(K::EmptyDimension { name, what }),
+        None => Ok(()),
+    }
 }
 
 fn check_f32(
