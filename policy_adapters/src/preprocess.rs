@@ -171,6 +171,13 @@ fn taps(resize: Resize, input: usize, output: usize) -> Vec<Tap> {
 
 /// Turns `[C, 3, H, W]` camera images into the network's `[C, 3, h, w]` input, reusing its
 /// buffers: the tap tables are rebuilt only when the input size changes.
+///
+/// The resampling is separable: each input row that an output row needs is first resampled
+/// horizontally (once, although up to two output rows use it), then output rows blend two of
+/// those rows. The arithmetic is the one-pass formula's, in the same order
+/// (`top = r0[i0] + (r0[i1] - r0[i0]) * wx`, the same for `bottom`, `v = top + (bottom - top) * wy`),
+/// so results are bit-identical to it for finite pixels; only the gathers are shared and the
+/// blend runs over contiguous rows.
 #[derive(Clone, Debug)]
 pub struct ImagePreprocessor {
     resize: Resize,
@@ -182,7 +189,14 @@ pub struct ImagePreprocessor {
     in_hw: (usize, usize),
     rows: Vec<Tap>,
     cols: Vec<Tap>,
-    plane: Vec<f32>,
+    /// Whether input row `r` is a tap of some output row.
+    needed: Vec<bool>,
+    /// Whether output column `x` is input column `x` (no horizontal resampling).
+    cols_identity: bool,
+    /// The needed input rows of one plane, resampled to `out_w` (`in_h x out_w`).
+    resampled: Vec<f32>,
+    /// `u8 / 255` for every byte value (the same f32 a division gives).
+    scale_u8: [f32; 256],
 }
 
 /// Pixels of a batch of camera images, `[C, 3, H, W]` row-major, RGB.
@@ -214,7 +228,10 @@ impl ImagePreprocessor {
             in_hw: (0, 0),
             rows: Vec::new(),
             cols: Vec::new(),
-            plane: Vec::new(),
+            needed: Vec::new(),
+            cols_identity: false,
+            resampled: Vec::new(),
+            scale_u8: std::array::from_fn(|v| v as f32 / 255.0),
         }
     }
 
@@ -231,13 +248,25 @@ impl ImagePreprocessor {
         if self.in_hw != (in_h, in_w) {
             self.rows = taps(self.resize, in_h, self.out_h);
             self.cols = taps(self.resize, in_w, self.out_w);
+            self.cols_identity = in_w == self.out_w
+                && self
+                    .cols
+                    .iter()
+                    .enumerate()
+                    .all(|(x, t)| t.i0 == x && t.i1 == x && t.w1 == 0.0);
+            self.needed = vec![false; in_h];
+            for t in &self.rows {
+                self.needed[t.i0] = true;
+                self.needed[t.i1] = true;
+            }
             self.in_hw = (in_h, in_w);
         }
+        let (out_h, out_w) = (self.out_h, self.out_w);
         let plane_in = in_h * in_w;
-        let plane_out = self.out_h * self.out_w;
+        let plane_out = out_h * out_w;
         out.clear();
         out.resize(cameras * 3 * plane_out, 0.0);
-        self.plane.resize(plane_in, 0.0);
+        self.resampled.resize(in_h * out_w, 0.0);
         for cam in 0..cameras {
             for c_out in 0..3 {
                 let c_in = match self.order {
@@ -245,26 +274,68 @@ impl ImagePreprocessor {
                     ChannelOrder::Bgr => 2 - c_out,
                 };
                 let start = (cam * 3 + c_in) * plane_in;
-                match pixels {
-                    Pixels::U8(p) => {
-                        for (dst, &src) in self.plane.iter_mut().zip(&p[start..start + plane_in]) {
-                            *dst = f32::from(src) / 255.0;
-                        }
+                // Horizontal pass over the needed input rows.
+                for (r, h) in self.resampled.chunks_exact_mut(out_w).enumerate() {
+                    if !self.needed[r] {
+                        continue;
                     }
-                    Pixels::F32(p) => self.plane.copy_from_slice(&p[start..start + plane_in]),
+                    let row = start + r * in_w..start + (r + 1) * in_w;
+                    let cols = (!self.cols_identity).then_some(&self.cols[..]);
+                    match pixels {
+                        Pixels::U8(p) => resample_row(h, cols, &p[row], &self.scale_u8),
+                        Pixels::F32(p) => resample_row(h, cols, &p[row], &()),
+                    }
                 }
+                // Vertical blend and normalisation.
                 let (m, s) = (self.mean[c_out], self.std[c_out] + EPS);
                 let dst = &mut out[(cam * 3 + c_out) * plane_out..][..plane_out];
-                for (y, ry) in self.rows.iter().enumerate() {
-                    let r0 = &self.plane[ry.i0 * in_w..][..in_w];
-                    let r1 = &self.plane[ry.i1 * in_w..][..in_w];
-                    for (x, cx) in self.cols.iter().enumerate() {
-                        let top = r0[cx.i0] + (r0[cx.i1] - r0[cx.i0]) * cx.w1;
-                        let bottom = r1[cx.i0] + (r1[cx.i1] - r1[cx.i0]) * cx.w1;
-                        let v = top + (bottom - top) * ry.w1;
-                        dst[y * self.out_w + x] = (v - m) / s;
+                for (d, ry) in dst.chunks_exact_mut(out_w).zip(&self.rows) {
+                    let top = &self.resampled[ry.i0 * out_w..][..out_w];
+                    let bottom = &self.resampled[ry.i1 * out_w..][..out_w];
+                    for ((d, &t), &b) in d.iter_mut().zip(top).zip(bottom) {
+                        *d = (t + (b - t) * ry.w1 - m) / s;
                     }
                 }
+            }
+        }
+    }
+}
+
+/// An input element on the `[0, 1]` scale.
+trait Sample: Copy {
+    type Scale;
+    fn value(self, scale: &Self::Scale) -> f32;
+}
+
+impl Sample for u8 {
+    type Scale = [f32; 256];
+    #[inline(always)]
+    fn value(self, scale: &[f32; 256]) -> f32 {
+        scale[usize::from(self)]
+    }
+}
+
+impl Sample for f32 {
+    type Scale = ();
+    #[inline(always)]
+    fn value(self, _: &()) -> f32 {
+        self
+    }
+}
+
+/// One input row resampled to the output width; `None`: the columns are the input's (for
+/// finite values `a + (a - a) * 0` is `a`, so this is the same result without the taps).
+fn resample_row<T: Sample>(out: &mut [f32], cols: Option<&[Tap]>, row: &[T], scale: &T::Scale) {
+    match cols {
+        Some(cols) => {
+            for (o, cx) in out.iter_mut().zip(cols) {
+                let (a, b) = (row[cx.i0].value(scale), row[cx.i1].value(scale));
+                *o = a + (b - a) * cx.w1;
+            }
+        }
+        None => {
+            for (o, &v) in out.iter_mut().zip(row) {
+                *o = v.value(scale);
             }
         }
     }
@@ -273,6 +344,91 @@ impl ImagePreprocessor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The one-pass formula (PyTorch's `align_corners=False` bilinear: source coordinate
+    /// `(o + 0.5) * in / out - 0.5`, clamped at 0; nearest: `floor(o * in / out)`), per output
+    /// pixel, straight from the definition.
+    fn naive(
+        px: &[u8],
+        cams: usize,
+        (ih, iw): (usize, usize),
+        (oh, ow): (usize, usize),
+        (resize, bgr): (Resize, bool),
+        (mean, std): ([f32; 3], [f32; 3]),
+    ) -> Vec<f32> {
+        let src = |o: usize, i: usize, n: usize| -> (usize, usize, f32) {
+            let scale = i as f32 / n as f32;
+            match resize {
+                Resize::None => (o, o, 0.0),
+                Resize::Nearest => {
+                    let k = ((o as f32 * scale).floor() as usize).min(i - 1);
+                    (k, k, 0.0)
+                }
+                Resize::Bilinear => {
+                    let x = ((o as f32 + 0.5) * scale - 0.5).max(0.0);
+                    let k = (x.floor() as usize).min(i - 1);
+                    (k, (k + 1).min(i - 1), x - k as f32)
+                }
+            }
+        };
+        let mut out = Vec::new();
+        for cam in 0..cams {
+            for c in 0..3 {
+                let ci = if bgr { 2 - c } else { c };
+                let at =
+                    |y: usize, x: usize| f32::from(px[((cam * 3 + ci) * ih + y) * iw + x]) / 255.0;
+                for y in 0..oh {
+                    let (y0, y1, wy) = src(y, ih, oh);
+                    for x in 0..ow {
+                        let (x0, x1, wx) = src(x, iw, ow);
+                        let top = at(y0, x0) + (at(y0, x1) - at(y0, x0)) * wx;
+                        let bottom = at(y1, x0) + (at(y1, x1) - at(y1, x0)) * wx;
+                        let v = top + (bottom - top) * wy;
+                        out.push((v - mean[c]) / (std[c] + EPS));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn two_pass_resampling_equals_the_one_pass_formula_bit_for_bit() {
+        let (cams, ih, iw) = (2, 37, 53);
+        let px: Vec<u8> = (0..cams * 3 * ih * iw)
+            .map(|i: usize| (i.wrapping_mul(2_654_435_761) >> 11) as u8)
+            .collect();
+        let (mean, std) = ([0.485, 0.456, 0.406], [0.229, 0.224, 0.225]);
+        for (resize, oh, ow) in [
+            (Resize::Bilinear, 20, 31),
+            (Resize::Bilinear, 64, 80),
+            (Resize::Nearest, 20, 31),
+            (Resize::None, ih, iw),
+        ] {
+            for bgr in [false, true] {
+                let order = if bgr {
+                    ChannelOrder::Bgr
+                } else {
+                    ChannelOrder::Rgb
+                };
+                let mut p = ImagePreprocessor::new(resize, order, mean, std, oh, ow);
+                let mut out = Vec::new();
+                // Twice: the second run reuses the tap tables and buffers.
+                for _ in 0..2 {
+                    p.run(Pixels::U8(&px), cams, ih, iw, &mut out);
+                    let want = naive(&px, cams, (ih, iw), (oh, ow), (resize, bgr), (mean, std));
+                    assert_eq!(out.len(), want.len());
+                    for (i, (a, b)) in out.iter().zip(&want).enumerate() {
+                        assert_eq!(
+                            a.to_bits(),
+                            b.to_bits(),
+                            "{resize:?} {oh}x{ow} bgr={bgr} [{i}]: {a} vs {b}"
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn identity_resize_keeps_pixels() {
