@@ -33,7 +33,7 @@ fn preprocess(c: &mut Criterion) {
             out_h,
             out_w,
         );
-        let mut out = Vec::new();
+        let mut out = vec![0.0; pre.output_len(CAMERAS)];
         group.bench_function(format!("3x{name}"), |b| {
             b.iter(|| {
                 pre.run(Pixels::U8(&pixels), CAMERAS, IN_H, IN_W, &mut out);

@@ -10,6 +10,9 @@ numbers. The modules follow the export contract in policy_adapters/README.md:
 - ACT ``policy``: (images [1,C,3,h,w], state [1,S]) -> (actions [1,H,A], embeddings [1,C,D]);
   the ONNX model uses LeRobot-style tensor names, and the TorchScript module returns a dict.
 - ``encoder``: (images, state) -> (embeddings [1,C,D], cond [1,K]).
+- ``encoder_h2``: the same with an observation history of 2 (``n_obs_steps = 2``): images
+  [1,2,C,3,h,w] and state [1,2,S], oldest first; embeddings of the newest frame, a conditioning
+  vector from both.
 - ``denoiser``: (sample [1,H,A], timestep [1] int64, cond) -> prediction [1,H,A]
   (``denoiser_ft``: the same with a float32 timestep).
 - ``velocity``: (sample, time [1] float32, cond) -> velocity [1,H,A].
@@ -43,6 +46,25 @@ class Encoder(nn.Module):
         emb = torch.tanh(feats.mean(dim=(2, 3))).reshape(b, C, D)
         cond = torch.tanh(self.cond(torch.cat([emb.reshape(b, C * D), state], dim=1)))
         return emb, cond
+
+
+class HistoryEncoder(nn.Module):
+    """Encoder over a history of N observations (oldest first), as Diffusion Policy's: every
+    frame through the same conv features; the conditioning vector sees all frames and states;
+    the embeddings are the newest frame's."""
+
+    def __init__(self, n):
+        super().__init__()
+        self.n = n
+        self.conv = nn.Conv2d(3, D, 3, padding=1)
+        self.cond = nn.Linear(n * (C * D + S), K)
+
+    def forward(self, images, state):
+        b, n = images.shape[0], self.n
+        feats = torch.relu(self.conv(images.reshape(b * n * C, 3, IMG_H, IMG_W)))
+        emb = torch.tanh(feats.mean(dim=(2, 3))).reshape(b, n, C, D)
+        x = torch.cat([emb.reshape(b, n * C * D), state.reshape(b, n * S)], dim=1)
+        return emb[:, -1], torch.tanh(self.cond(x))
 
 
 class ActNet(nn.Module):
@@ -127,6 +149,9 @@ def main():
 
     encoder = Encoder()
     export(encoder, (images, state), "encoder", out_dir, ["images", "state"], ["embeddings", "cond"])
+    history = HistoryEncoder(2)
+    export(history, (torch.rand(1, 2, C, 3, IMG_H, IMG_W), torch.randn(1, 2, S)), "encoder_h2",
+           out_dir, ["images", "state"], ["embeddings", "cond"])
     denoiser = Denoiser()
     export(denoiser, (sample, torch.tensor([7], dtype=torch.int64), cond), "denoiser", out_dir,
            ["sample", "timestep", "cond"], ["prediction"])

@@ -8,6 +8,11 @@ matching integrators) doing the sampling.
         --noise NOISE.safetensors --out OUT.safetensors
     python reference.py --jobs JOBS.json   # a list of {package, runtime, observation, noise, out}
 
+With ``observation.n_obs_steps = n > 1`` the networks take the last n observations, oldest
+first: ``--previous`` lists the observations proposed on before this one (oldest first; a job's
+``previous`` key), and a history shorter than n is padded with copies of its oldest
+observation, as LeRobot's observation queues are filled on the first step.
+
 NOISE holds noise_0, noise_1, ... ([H, A] each): the adapter's Gaussian draws in order
 (x_T or x(0) first, then each step's variance noise). The sampler math here is diffusers' own,
 not a transcription of the Rust code.
@@ -117,10 +122,22 @@ def run_job(a):
     noise = load_file(a.noise)
     draws = iter([noise[f"noise_{i}"] for i in range(len(noise))])
 
-    images = preprocess_images(obs["images"], cfg)
     idx = cfg["observation"].get("state_indices", list(range(28)))
-    state = normalize(obs["state"].astype(np.float32)[idx], cfg["observation"]["state_normalization"])
-    state = state.reshape(1, -1).astype(np.float32)
+
+    def inputs(o):
+        st = normalize(o["state"].astype(np.float32)[idx], cfg["observation"]["state_normalization"])
+        return preprocess_images(o["images"], cfg), st.reshape(1, -1).astype(np.float32)
+
+    n_obs = cfg["observation"].get("n_obs_steps", 1)
+    if n_obs == 1:
+        images, state = inputs(obs)
+    else:
+        seen = [load_file(p) for p in (getattr(a, "previous", None) or [])] + [obs]
+        seen = seen[-n_obs:]
+        seen = [seen[0]] * (n_obs - len(seen)) + seen
+        frames = [inputs(o) for o in seen]
+        images = np.stack([f[0][0] for f in frames])[None]  # [1, n, C, 3, h, w]
+        state = np.stack([f[1][0] for f in frames])[None]  # [1, n, S]
     nets = cfg["networks"]
     s = cfg.get("sampler", {})
     head = cfg["head"]
@@ -187,6 +204,7 @@ def main():
     ap.add_argument("--package")
     ap.add_argument("--runtime", choices=["ort", "tch"])
     ap.add_argument("--observation")
+    ap.add_argument("--previous", nargs="*", default=[])
     ap.add_argument("--noise")
     ap.add_argument("--out")
     a = ap.parse_args()

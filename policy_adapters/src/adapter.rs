@@ -126,8 +126,13 @@ pub struct Policy {
     runtime: RuntimeOptions,
     head: Box<dyn Head>,
     images: ImagePreprocessor,
+    /// The network inputs: `n_obs_steps` preprocessed frames, oldest first.
     image_buf: Vec<f32>,
+    /// `n_obs_steps` selected, normalised states, oldest first.
     state_buf: Vec<f32>,
+    /// Whether the history holds an observation (false after load and `reset`: the next
+    /// observation then fills every slot, as LeRobot's observation queues do).
+    history_filled: bool,
     raw: HeadOutput,
     proposal: Proposal,
     seed: Option<u64>,
@@ -174,8 +179,9 @@ impl Policy {
                 embeddings: Vec::with_capacity(views * config.embedding_dim),
                 actions: Vec::with_capacity(config.proposed_steps * config.action_dim),
             },
-            image_buf: vec![0.0; views * 3 * img.height * img.width],
-            state_buf: vec![0.0; config.state_indices.len()],
+            image_buf: vec![0.0; config.obs_steps * views * 3 * img.height * img.width],
+            state_buf: vec![0.0; config.obs_steps * config.state_indices.len()],
+            history_filled: false,
             raw: HeadOutput::default(),
             images,
             head,
@@ -224,6 +230,38 @@ impl Policy {
     /// The head, described in one line (`diffusion ddim 10 steps`).
     pub fn describe(&self) -> String {
         self.head.describe()
+    }
+
+    /// Preprocesses `obs` into the newest slot of the history, shifting the older ones out
+    /// (with `n_obs_steps = 1` the history is just this observation).
+    fn push_observation(&mut self, obs: &Observation<'_>) {
+        let n = self.config.obs_steps;
+        let frame = self.image_buf.len() / n;
+        let dims = self.state_buf.len() / n;
+        if self.history_filled {
+            self.image_buf.copy_within(frame.., 0);
+            self.state_buf.copy_within(dims.., 0);
+        }
+        let newest = (n - 1) * frame;
+        self.images.run(
+            obs.pixels,
+            obs.cameras,
+            obs.height,
+            obs.width,
+            &mut self.image_buf[newest..],
+        );
+        let state = &mut self.state_buf[(n - 1) * dims..];
+        for (dst, &i) in state.iter_mut().zip(&self.config.state_indices) {
+            *dst = obs.state[i];
+        }
+        self.config.state_normalization.normalize(state);
+        if !self.history_filled {
+            for k in 0..n - 1 {
+                self.image_buf.copy_within(newest.., k * frame);
+                self.state_buf.copy_within((n - 1) * dims.., k * dims);
+            }
+            self.history_filled = true;
+        }
     }
 
     fn check(&self, obs: &Observation<'_>) -> Result<()> {
@@ -276,19 +314,7 @@ impl Policy {
 impl PolicyAdapter for Policy {
     fn propose(&mut self, obs: &Observation<'_>) -> Result<&Proposal> {
         self.check(obs)?;
-        self.images.run(
-            obs.pixels,
-            obs.cameras,
-            obs.height,
-            obs.width,
-            &mut self.image_buf,
-        );
-        for (dst, &i) in self.state_buf.iter_mut().zip(&self.config.state_indices) {
-            *dst = obs.state[i];
-        }
-        self.config
-            .state_normalization
-            .normalize(&mut self.state_buf);
+        self.push_observation(obs);
         self.head.propose(
             HeadInput {
                 images: &self.image_buf,
@@ -319,6 +345,7 @@ impl PolicyAdapter for Policy {
     }
 
     fn reset(&mut self) {
+        self.history_filled = false;
         self.head.reset();
     }
 

@@ -21,6 +21,9 @@ pub const FORMAT_VERSION: u32 = 1;
 /// The file name of the package description inside a package directory.
 pub const PACKAGE_FILE: &str = "policy.toml";
 
+/// The longest observation history a package may ask for (Diffusion Policy uses 2).
+pub const MAX_OBS_STEPS: usize = 16;
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawPackage {
@@ -67,12 +70,18 @@ fn default_device() -> String {
     "cpu".to_string()
 }
 
+fn one() -> usize {
+    1
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawObservation {
     cameras: Vec<String>,
     #[serde(default)]
     state_indices: Option<Vec<usize>>,
+    #[serde(default = "one")]
+    n_obs_steps: usize,
     image: RawImage,
     state_normalization: Normalization,
 }
@@ -197,6 +206,9 @@ pub struct PackageConfig {
     pub cameras: Vec<String>,
     /// Which of the 28 state dimensions the network consumes, in order.
     pub state_indices: Vec<usize>,
+    /// Observations the networks take at once (LeRobot's `n_obs_steps`): the latest and the
+    /// `n_obs_steps - 1` before it, oldest first.
+    pub obs_steps: usize,
     /// Image preprocessing.
     pub image: ImageConfig,
     /// Normalisation of the selected state dimensions.
@@ -304,6 +316,12 @@ impl PackageConfig {
                 ));
             }
         }
+        if !(1..=MAX_OBS_STEPS).contains(&obs.n_obs_steps) {
+            return Err(bad(
+                "observation.n_obs_steps",
+                format!("is {}, expected 1..={MAX_OBS_STEPS}", obs.n_obs_steps),
+            ));
+        }
         obs.state_normalization
             .validate(state_indices.len())
             .map_err(|r| bad("observation.state_normalization", r))?;
@@ -403,6 +421,7 @@ impl PackageConfig {
             threads: raw.runtime.threads,
             cameras: obs.cameras,
             state_indices,
+            obs_steps: obs.n_obs_steps,
             image,
             state_normalization: obs.state_normalization,
             horizon: act.horizon,

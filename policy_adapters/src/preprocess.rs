@@ -235,16 +235,22 @@ impl ImagePreprocessor {
         }
     }
 
+    /// Values [`ImagePreprocessor::run`] writes for `cameras` images.
+    pub fn output_len(&self, cameras: usize) -> usize {
+        cameras * 3 * self.out_h * self.out_w
+    }
+
     /// Writes the network input for `cameras` images of `in_h x in_w` into `out`
-    /// (`cameras * 3 * out_h * out_w` values). The caller has checked the sizes.
+    /// ([`ImagePreprocessor::output_len`] values). The caller has checked the sizes.
     pub fn run(
         &mut self,
         pixels: Pixels<'_>,
         cameras: usize,
         in_h: usize,
         in_w: usize,
-        out: &mut Vec<f32>,
+        out: &mut [f32],
     ) {
+        assert_eq!(out.len(), self.output_len(cameras), "output buffer size");
         if self.in_hw != (in_h, in_w) {
             self.rows = taps(self.resize, in_h, self.out_h);
             self.cols = taps(self.resize, in_w, self.out_w);
@@ -264,8 +270,6 @@ impl ImagePreprocessor {
         let (out_h, out_w) = (self.out_h, self.out_w);
         let plane_in = in_h * in_w;
         let plane_out = out_h * out_w;
-        out.clear();
-        out.resize(cameras * 3 * plane_out, 0.0);
         self.resampled.resize(in_h * out_w, 0.0);
         for cam in 0..cameras {
             for c_out in 0..3 {
@@ -412,7 +416,7 @@ mod tests {
                     ChannelOrder::Rgb
                 };
                 let mut p = ImagePreprocessor::new(resize, order, mean, std, oh, ow);
-                let mut out = Vec::new();
+                let mut out = vec![0.0; p.output_len(cams)];
                 // Twice: the second run reuses the tap tables and buffers.
                 for _ in 0..2 {
                     p.run(Pixels::U8(&px), cams, ih, iw, &mut out);
@@ -441,7 +445,7 @@ mod tests {
             3,
         );
         let px: Vec<u8> = (0..18).map(|i| i as u8 * 10).collect();
-        let mut out = Vec::new();
+        let mut out = vec![0.0; p.output_len(1)];
         p.run(Pixels::U8(&px), 1, 2, 3, &mut out);
         for (o, i) in out.iter().zip(&px) {
             assert!((o - f32::from(*i) / 255.0).abs() < 1e-6);
@@ -452,7 +456,7 @@ mod tests {
     fn bgr_swaps_planes_and_minmax_round_trips() {
         let mut p =
             ImagePreprocessor::new(Resize::None, ChannelOrder::Bgr, [0.0; 3], [1.0; 3], 1, 1);
-        let mut out = Vec::new();
+        let mut out = vec![0.0; p.output_len(1)];
         p.run(Pixels::F32(&[0.1, 0.2, 0.3]), 1, 1, 1, &mut out);
         assert_eq!(out, vec![0.3, 0.2, 0.1]);
         let n = Normalization::MinMax {

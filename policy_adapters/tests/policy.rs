@@ -195,6 +195,83 @@ fn every_head_on_every_runtime_matches_the_independent_reference() {
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
+/// `n_obs_steps = 2`: each proposal sees the previous observation and this one (the first after
+/// loading or `reset` sees this one twice), checked against the reference given the same
+/// sequence, on every runtime.
+#[test]
+fn observation_history_feeds_the_last_n_observations() {
+    let work = tempfile::tempdir().unwrap();
+    let toml = format!(
+        "{}{}\n[sampler]\nscheduler = \"ddim\"\ncond_dim = {K}\nnum_inference_steps = 6\nseed = 11\n",
+        common("diffusion", "bilinear", "rgb").replace("[observation]\n", "[observation]\nn_obs_steps = 2\n"),
+        iterative_networks("denoiser", "denoiser")
+            .replace("encoder.onnx", "encoder_h2.onnx")
+            .replace("encoder.pt", "encoder_h2.pt"),
+    );
+    let pkg = package(&toml);
+    let obs_paths: Vec<_> = (0..3)
+        .map(|i| {
+            let p = work.path().join(format!("obs{i}.safetensors"));
+            write_observation(&p, 12, 15, false, 700 + i);
+            p
+        })
+        .collect();
+    let noise_path = work.path().join("noise.safetensors");
+    write_noise(&noise_path, 11, 8);
+    let mut jobs = Vec::new();
+    let mut checks = Vec::new();
+    for rt in runtimes() {
+        let mut policy = Policy::load(pkg.path(), &opts(rt)).unwrap();
+        // Three proposals in a row, then a reset and the first observation again.
+        let sequence: Vec<(usize, &[std::path::PathBuf])> = vec![
+            (0, &obs_paths[..0]),
+            (1, &obs_paths[..1]),
+            (2, &obs_paths[..2]),
+            (0, &obs_paths[..0]),
+        ];
+        for (k, (i, previous)) in sequence.into_iter().enumerate() {
+            if k == 3 {
+                policy.reset();
+            }
+            let obs = read_observation(&obs_paths[i]).unwrap();
+            policy.reseed(Some(11));
+            let ours = work.path().join(format!("ours{k}_{rt}.safetensors"));
+            write_proposal(&ours, policy.propose(&obs.view()).unwrap()).unwrap();
+            let theirs = work.path().join(format!("ref{k}_{rt}.safetensors"));
+            jobs.push(serde_json::json!({
+                "package": pkg.path(), "runtime": rt.name(), "observation": obs_paths[i],
+                "previous": previous, "noise": noise_path, "out": theirs,
+            }));
+            checks.push((k, rt, ours, theirs));
+        }
+    }
+    let jobs_path = work.path().join("jobs.json");
+    std::fs::write(&jobs_path, serde_json::to_string(&jobs).unwrap()).unwrap();
+    run_script("reference.py", &["--jobs", jobs_path.to_str().unwrap()]);
+    for (k, rt, ours, theirs) in &checks {
+        for (tensor, atol, rtol) in [("embeddings", 1e-5, 1e-5), ("actions", 2e-4, 2e-4)] {
+            let (_, a) = read_f32(ours, tensor);
+            let (_, b) = read_f32(theirs, tensor);
+            let w = worst(&a, &b, atol, rtol);
+            assert!(
+                w <= 1.0,
+                "proposal {k} [{rt}] {tensor}: off by {w:.2}x tolerance\n ours {a:?}\n ref  {b:?}"
+            );
+        }
+    }
+    // The history matters: the second proposal differs from the first although both reseed.
+    let (_, first) = read_f32(&checks[0].2, "actions");
+    let (_, second) = read_f32(&checks[1].2, "actions");
+    assert!(
+        worst(&first, &second, 1e-4, 0.0) > 1.0,
+        "history had no effect"
+    );
+    // And `reset` forgets it: the first observation after the reset gives exactly the first
+    // proposal (without the reset it would be seen after the third observation).
+    let (_, after_reset) = read_f32(&checks[3].2, "actions");
+    assert_eq!(first, after_reset, "reset kept the history");
+}
+
 fn load_err(toml: &str, rt: RuntimeKind) -> PolicyError {
     let dir = package(toml);
     match Policy::load(dir.path(), &opts(rt)) {
@@ -245,6 +322,10 @@ fn package_description_errors_name_the_field() {
         (
             act_toml().replace("std = [0.229, 0.224, 0.225]", "std = [0.229, 0.0, 0.225]"),
             "observation.image.std",
+        ),
+        (
+            act_toml().replace("[observation]\n", "[observation]\nn_obs_steps = 0\n"),
+            "observation.n_obs_steps",
         ),
         (
             act_toml().replace("mean = [0.485, 0.456, 0.406]", "mean = [0.485, 0.456]"),

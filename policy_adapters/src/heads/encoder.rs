@@ -2,8 +2,9 @@
 //! pass over images and state giving the per-view embeddings the monitor reads and the global
 //! conditioning vector the denoiser or velocity network takes.
 //!
-//! Network `encoder`: inputs `images` `[1, C, 3, h, w]`, `state` `[1, S]` (in that order);
-//! outputs `embeddings` `[1, C, D]`, `cond` `[1, cond_dim]`.
+//! Network `encoder`: inputs `images` `[1, C, 3, h, w]`, `state` `[1, S]` (in that order;
+//! `[1, n, C, 3, h, w]` and `[1, n, S]` with an observation history of `n_obs_steps = n`);
+//! outputs `embeddings` `[1, C, D]` (of the newest observation), `cond` `[1, cond_dim]`.
 
 use crate::error::Result;
 use crate::network::{BoundNetwork, DType};

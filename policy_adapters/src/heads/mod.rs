@@ -22,9 +22,9 @@ pub mod flow_matching;
 /// Network inputs for one proposal, already preprocessed and normalised.
 #[derive(Clone, Copy, Debug)]
 pub struct HeadInput<'a> {
-    /// `[1, C, 3, h, w]` images.
+    /// `[1, C, 3, h, w]` images (`[1, n, C, 3, h, w]` with an observation history).
     pub images: &'a [f32],
-    /// `[1, S]` selected, normalised state.
+    /// `[1, S]` selected, normalised state (`[1, n, S]` with an observation history).
     pub state: &'a [f32],
 }
 
@@ -126,20 +126,30 @@ impl HeadContext<'_> {
         self.config.cameras.len()
     }
 
-    /// Shape of the images input, `[1, C, 3, h, w]`.
+    /// Shape of the images input: `[1, C, 3, h, w]`, or `[1, n, C, 3, h, w]` for a package
+    /// with `n_obs_steps = n > 1` (oldest observation first).
     pub fn images_shape(&self) -> Vec<usize> {
-        vec![
-            1,
+        let mut shape = vec![1];
+        if self.config.obs_steps > 1 {
+            shape.push(self.config.obs_steps);
+        }
+        shape.extend([
             self.cameras(),
             3,
             self.config.image.height,
             self.config.image.width,
-        ]
+        ]);
+        shape
     }
 
-    /// Shape of the state input, `[1, S]`.
+    /// Shape of the state input: `[1, S]`, or `[1, n, S]` with `n_obs_steps = n > 1`.
     pub fn state_shape(&self) -> Vec<usize> {
-        vec![1, self.config.state_indices.len()]
+        let mut shape = vec![1];
+        if self.config.obs_steps > 1 {
+            shape.push(self.config.obs_steps);
+        }
+        shape.push(self.config.state_indices.len());
+        shape
     }
 
     /// Shape of an action chunk tensor, `[1, H, A]`.
