@@ -6,13 +6,13 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use policy_adapters::bench::measure;
-use policy_adapters::io::{read_observation, write_proposal};
+use policy_adapters::io::{read_observation, read_observations, write_proposal};
 use policy_adapters::{Device, LoadOptions, Policy, PolicyAdapter, RuntimeKind};
 
 /// Policy commands.
 #[derive(Debug, Subcommand)]
 pub enum PolicyCmd {
-    /// Propose embeddings and an action chunk for one observation.
+    /// Propose embeddings and an action chunk for one observation (or the last of a sequence).
     Propose(ProposeArgs),
     /// Time whole proposals (preprocessing, every network call, sampling): median and p99.
     Bench(BenchArgs),
@@ -41,7 +41,9 @@ pub struct ProposeArgs {
     /// Package directory (or its policy.toml).
     #[arg(long)]
     policy: PathBuf,
-    /// safetensors with `images` [C, 3, H, W] (u8, or f32 on [0, 1]) and `state` [28] f32.
+    /// safetensors with `images` [C, 3, H, W] (u8, or f32 on [0, 1]) and `state` [28] f32; or a
+    /// sequence, `images` [T, C, 3, H, W] and `state` [T, 28], proposed on in order (a package
+    /// with `n_obs_steps > 1` sees the history) of which the last proposal is written.
     #[arg(long)]
     observation: PathBuf,
     /// safetensors to write: `embeddings` [C, D] and `actions` [H, A].
@@ -108,10 +110,16 @@ fn load(path: &std::path::Path, args: &RuntimeArgs) -> anyhow::Result<Policy> {
 
 fn propose(args: ProposeArgs) -> anyhow::Result<()> {
     let mut policy = load(&args.policy, &args.runtime)?;
-    let obs = read_observation(&args.observation)?;
+    let observations = read_observations(&args.observation)?;
     let head = policy.describe();
     let runtime = policy.runtime().kind;
-    let proposal = policy.propose(&obs.view())?;
+    let (last, history) = observations.split_last().expect("at least one observation");
+    for (k, obs) in history.iter().enumerate() {
+        policy
+            .propose(&obs.view())
+            .with_context(|| format!("observation {k} of {}", observations.len()))?;
+    }
+    let proposal = policy.propose(&last.view())?;
     write_proposal(&args.out, proposal)?;
     tracing::info!(
         head = %head,

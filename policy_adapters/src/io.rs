@@ -1,6 +1,7 @@
 //! Observation and proposal files (safetensors), as `autointervene policy propose` reads and
 //! writes them: OBS holds `images` `[C, 3, H, W]` (u8 on 0..=255, or f32 on `[0, 1]`) and
-//! `state` `[28]` f32; OUT holds `embeddings` `[C, D]` and `actions` `[H, A]`, both f32.
+//! `state` `[28]` f32, or a sequence of T observations, `images` `[T, C, 3, H, W]` and `state`
+//! `[T, 28]`; OUT holds `embeddings` `[C, D]` and `actions` `[H, A]`, both f32.
 
 use std::path::Path;
 
@@ -82,8 +83,24 @@ fn f32s(view: &TensorView<'_>) -> Vec<f32> {
         .collect()
 }
 
-/// Reads an observation file.
+/// Reads an observation file holding one observation.
 pub fn read_observation(path: &Path) -> Result<ObservationBuf> {
+    let mut all = read_observations(path)?;
+    if all.len() != 1 {
+        return Err(PolicyError::TensorFile {
+            path: path.to_path_buf(),
+            reason: format!(
+                "holds a sequence of {} observations where one is expected",
+                all.len()
+            ),
+        });
+    }
+    Ok(all.remove(0))
+}
+
+/// Reads an observation file: one observation (`images` `[C, 3, H, W]`, `state` `[28]`), or a
+/// sequence in time order (`images` `[T, C, 3, H, W]`, `state` `[T, 28]`).
+pub fn read_observations(path: &Path) -> Result<Vec<ObservationBuf>> {
     let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
         action: "read",
         path: path.to_path_buf(),
@@ -103,34 +120,68 @@ pub fn read_observation(path: &Path) -> Result<ObservationBuf> {
         .tensor("state")
         .map_err(|_| bad(format!("no tensor `state` (found: {})", names())))?;
     let shape = images.shape();
-    if shape.len() != 4 || shape[1] != 3 {
+    let (steps, image) = match shape.len() {
+        4 => (None, shape),
+        5 => (Some(shape[0]), &shape[1..]),
+        _ => (None, &[][..]),
+    };
+    if image.len() != 4 || image[1] != 3 || steps == Some(0) {
         return Err(bad(format!(
-            "`images` has shape {shape:?}, expected [C, 3, H, W]"
+            "`images` has shape {shape:?}, expected [C, 3, H, W] or [T, C, 3, H, W] with T >= 1"
         )));
     }
-    let pixels = match images.dtype() {
+    let (cameras, height, width) = (image[0], image[2], image[3]);
+    let per_image = cameras * 3 * height * width;
+    if state.dtype() != Dtype::F32 {
+        return Err(bad(format!("`state` is {:?}, expected F32", state.dtype())));
+    }
+    let state_ok = match steps {
+        // A single state may carry unit axes ([1, 28]).
+        None => {
+            let n: usize = state.shape().iter().product();
+            n == STATE_DIM && state.shape().iter().filter(|&&d| d != 1).count() == 1
+        }
+        Some(t) => state.shape() == [t, STATE_DIM],
+    };
+    if !state_ok {
+        let expected = match steps {
+            None => format!("[{STATE_DIM}]"),
+            Some(t) => format!("[{t}, {STATE_DIM}] (one state per image set)"),
+        };
+        return Err(bad(format!(
+            "`state` has shape {:?}, expected {expected}",
+            state.shape()
+        )));
+    }
+    let all = match images.dtype() {
         Dtype::U8 => PixelBuf::U8(images.data().to_vec()),
         Dtype::F32 => PixelBuf::F32(f32s(&images)),
         other => return Err(bad(format!("`images` is {other:?}, expected U8 or F32"))),
     };
-    if state.dtype() != Dtype::F32 {
-        return Err(bad(format!("`state` is {:?}, expected F32", state.dtype())));
+    let states = f32s(&state);
+    let frames = steps.unwrap_or(1);
+    if frames == 1 {
+        return Ok(vec![ObservationBuf {
+            cameras,
+            height,
+            width,
+            pixels: all,
+            state: states,
+        }]);
     }
-    let n: usize = state.shape().iter().product();
-    let squeezed: Vec<usize> = state.shape().iter().copied().filter(|&d| d != 1).collect();
-    if n != STATE_DIM || squeezed.len() != 1 {
-        return Err(bad(format!(
-            "`state` has shape {:?}, expected [{STATE_DIM}]",
-            state.shape()
-        )));
-    }
-    Ok(ObservationBuf {
-        cameras: shape[0],
-        height: shape[2],
-        width: shape[3],
-        pixels,
-        state: f32s(&state),
-    })
+    let range = |k: usize| k * per_image..(k + 1) * per_image;
+    Ok((0..frames)
+        .map(|k| ObservationBuf {
+            cameras,
+            height,
+            width,
+            pixels: match &all {
+                PixelBuf::U8(p) => PixelBuf::U8(p[range(k)].to_vec()),
+                PixelBuf::F32(p) => PixelBuf::F32(p[range(k)].to_vec()),
+            },
+            state: states[k * STATE_DIM..(k + 1) * STATE_DIM].to_vec(),
+        })
+        .collect())
 }
 
 fn le_bytes(v: &[f32]) -> Vec<u8> {

@@ -7,7 +7,7 @@ mod fixtures;
 use std::path::Path;
 
 use fixtures::*;
-use policy_adapters::io::{read_observation, write_proposal};
+use policy_adapters::io::{read_observation, read_observations, write_proposal, PixelBuf};
 use policy_adapters::{LoadOptions, Policy, PolicyAdapter, PolicyError, RuntimeKind};
 
 fn runtimes() -> Vec<RuntimeKind> {
@@ -622,6 +622,65 @@ fn proposal_files_round_trip() {
         read_observation(Path::new("/nonexistent/obs.safetensors")),
         Err(PolicyError::Io { .. })
     ));
+
+    // A sequence file: [T, C, 3, H, W] images and [T, 28] states, read back in order.
+    let frames: Vec<_> = (0..3)
+        .map(|i| {
+            let p = dir.path().join(format!("f{i}.safetensors"));
+            write_observation(&p, 16, 20, false, 40 + i);
+            read_observation(&p).unwrap()
+        })
+        .collect();
+    let write_sequence = |name: &str, states: usize| {
+        let px: Vec<u8> = frames
+            .iter()
+            .flat_map(|f| match &f.pixels {
+                PixelBuf::U8(p) => p.clone(),
+                PixelBuf::F32(_) => unreachable!(),
+            })
+            .collect();
+        let st: Vec<u8> = frames[..states]
+            .iter()
+            .flat_map(|f| f.state.iter().flat_map(|x| x.to_le_bytes()))
+            .collect();
+        let views = vec![
+            (
+                "images",
+                safetensors::tensor::TensorView::new(
+                    safetensors::Dtype::U8,
+                    vec![3, C, 3, 16, 20],
+                    &px,
+                )
+                .unwrap(),
+            ),
+            (
+                "state",
+                safetensors::tensor::TensorView::new(
+                    safetensors::Dtype::F32,
+                    vec![states, 28],
+                    &st,
+                )
+                .unwrap(),
+            ),
+        ];
+        let path = dir.path().join(name);
+        std::fs::write(&path, safetensors::serialize(views, None).unwrap()).unwrap();
+        path
+    };
+    let seq = write_sequence("seq.safetensors", 3);
+    assert_eq!(read_observations(&seq).unwrap(), frames);
+    let e = read_observation(&seq).unwrap_err().to_string();
+    assert!(
+        e.contains("seq.safetensors") && e.contains("sequence of 3"),
+        "{e}"
+    );
+    let e = read_observations(&write_sequence("short.safetensors", 2))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("short.safetensors") && e.contains("[2, 28]"),
+        "{e}"
+    );
 }
 
 /// The worked export script on a randomly initialised LeRobot ACT (no download: pretrained
