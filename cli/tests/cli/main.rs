@@ -4,6 +4,7 @@
 
 mod fixtures;
 mod gpu_backend;
+mod piper;
 
 use std::path::Path;
 
