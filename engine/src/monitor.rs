@@ -223,6 +223,48 @@ pub trait HandoffMonitor: Send {
 const PER_TRAJECTORY_CANDIDATES: usize = 4;
 
 /// The AutoIntervene monitor (see the module docs).
+///
+/// One `evaluate` per scheduled step: retrieval (phase-local windows under policy authority,
+/// the whole memory under operator authority), scoring, smoothing, the decision and the
+/// authority after it.
+///
+/// ```
+/// use std::sync::Arc;
+/// use engine::config::MonitorConfig;
+/// use engine::memory::{BuildOptions, Dtype, Memory};
+/// use engine::monitor::{HandoffMonitor, Mode, ModeThresholds, Monitor, Thresholds};
+/// use engine::query::Query;
+/// use engine::retrieval::{CpuBackend, CpuOptions};
+/// use engine::synthetic::{self, Spec};
+///
+/// // Four demonstrations of 60 steps, C = 3 views of D = 32, A = 14 (synthetic).
+/// let spec = Spec::default();
+/// let demos = synthetic::trajectories(&spec);
+/// let memory = Arc::new(Memory::build(
+///     &demos,
+///     BuildOptions { chunk_steps: 10, dtype: Dtype::F32, shard_entries: None },
+/// )?);
+/// let config = MonitorConfig { views: 3, chunk_steps: 10, k: 4, m: 2, j: 2, b: 8, ..MonitorConfig::default() };
+/// let accept = ModeThresholds { visual_support: 0.5, action_risk: 5.0, samples: 0 };
+/// let thresholds = Thresholds { policy: accept, operator: accept };
+/// let backend = CpuBackend::new(memory.clone(), CpuOptions::default())?;
+/// let mut monitor = Monitor::new(Box::new(backend), &config, Some(thresholds), Mode::Policy)?;
+///
+/// // A proposal that replays a demonstration: what the policy sees, and the actions taken.
+/// let demo = &demos[0];
+/// let actions = demo.actions.as_ref().unwrap();
+/// let mut query = Query::with_shape(3, 32, 10, 14);
+/// query.set(demo.step_embeddings(20), &actions[20 * 14..30 * 14])?;
+/// let e = monitor.evaluate(&query, 20)?;
+/// assert!(e.accepted);
+/// assert_eq!(e.authority, Mode::Policy);
+/// let scores = e.scores.as_ref().unwrap();
+/// // The memory holds this very step: it is a reference, at similarity 1 and distance 0.
+/// let exact = scores.references.iter().find(|r| (r.trajectory, r.u) == (0, 20)).unwrap();
+/// assert!(exact.similarity > 0.999_999 && exact.distance < 1e-9);
+/// assert!(scores.visual_support > 0.5 && scores.action_risk < 5.0);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub struct Monitor {
     memory: Arc<Memory>,
     backend: Box<dyn RetrievalBackend>,

@@ -137,6 +137,38 @@ pub enum RetrievalError {
 ///
 /// To add a backend, implement this trait in one file and run
 /// [`conformance::run_all`] against it.
+///
+/// ```
+/// use std::sync::Arc;
+/// use engine::memory::{BuildOptions, Dtype, Memory};
+/// use engine::retrieval::{CpuBackend, CpuOptions, RetrievalBackend, Scope};
+/// use engine::synthetic::{self, Spec};
+///
+/// let spec = Spec { trajectories: 3, steps: 40, views: 2, dim: 16, ..Spec::default() };
+/// let opts = BuildOptions { chunk_steps: 5, dtype: Dtype::F16, shard_entries: None };
+/// let memory = Arc::new(Memory::build(&synthetic::trajectories(&spec), opts)?);
+/// let mut backend = CpuBackend::new(memory.clone(), CpuOptions::default())?;
+///
+/// // Two queries at once: the stored (normalised) views of entries 7 and 50.
+/// let (c, d) = (memory.views(), memory.dim());
+/// let mut queries = Vec::new();
+/// for entry in [7usize, 50] {
+///     for v in 0..c {
+///         let engine::memory::ViewRows::F16(rows) = memory.block(0, v) else { unreachable!() };
+///         queries.extend(rows[entry * d..(entry + 1) * d].iter().map(|x| x.to_f32()));
+///     }
+/// }
+/// let mut out = Vec::new();
+/// backend.top_k(&queries, Scope::All, 3, &mut out)?;
+/// assert_eq!(out.len(), 2);
+/// assert_eq!((out[0][0].entry, out[1][0].entry), (7, 50)); // each finds itself first
+/// assert!(out[0][0].score > 0.999 && out[0][0].score >= out[0][1].score);
+///
+/// // A subset: entries 0..20 only.
+/// backend.top_k(&queries[..c * d], Scope::Ranges(&[0..20]), 3, &mut out)?;
+/// assert!(out[0].iter().all(|h| h.entry < 20));
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub trait RetrievalBackend: Send {
     /// A short name for logs and benchmark tables (`cpu-avx512`, `gpu-...`).
     fn name(&self) -> String;
