@@ -727,3 +727,76 @@ fn exported_lerobot_act_package_proposes_what_lerobot_predicts() {
         );
     }
 }
+
+/// The Diffusion Policy export script on a randomly initialised LeRobot policy with an
+/// observation history of 2 (pretrained backbone off, a narrow UNet to keep CI fast): the
+/// package must load on every runtime and, fed the same observation sequence and the same
+/// Gaussian draws, propose what LeRobot's own `generate_actions` generates.
+#[test]
+fn exported_lerobot_diffusion_package_proposes_what_lerobot_generates() {
+    require_modules(&["torch", "onnx", "lerobot", "safetensors", "diffusers"]);
+    let work = tempfile::tempdir().unwrap();
+    let pkg = work.path().join("dp");
+    let check = work.path().join("check.safetensors");
+    let noise = work.path().join("noise.safetensors");
+    let (horizon, action_dim, seed) = (16, 14, 3);
+    write_noise_shaped(&noise, seed, 1, horizon, action_dim);
+    run_script(
+        "export_lerobot_diffusion.py",
+        &[
+            "--random-init",
+            "--cameras",
+            "top,wrist",
+            "--image-size",
+            "96x96",
+            "--crop",
+            "84x84",
+            "--down-dims",
+            "32,64",
+            "--n-obs-steps",
+            "2",
+            "--scheduler",
+            "ddim",
+            "--inference-steps",
+            "10",
+            "--seed",
+            &seed.to_string(),
+            "--out",
+            pkg.to_str().unwrap(),
+            "--check",
+            check.to_str().unwrap(),
+            "--noise",
+            noise.to_str().unwrap(),
+        ],
+    );
+    let sequence = read_observations(&check).unwrap();
+    assert_eq!(sequence.len(), 3);
+    let (ashape, expected_actions) = read_f32(&check, "expected_actions");
+    let (eshape, expected_emb) = read_f32(&check, "expected_embeddings");
+    assert_eq!(ashape, vec![8, action_dim]);
+    assert_eq!(eshape[0], 2);
+    for rt in runtimes() {
+        let mut policy = Policy::load(&pkg, &opts(rt)).unwrap_or_else(|e| panic!("{rt}: {e}"));
+        let (last, before) = sequence.split_last().unwrap();
+        for obs in before {
+            policy.propose(&obs.view()).unwrap();
+        }
+        policy.reseed(None);
+        let p = policy.propose(&last.view()).unwrap();
+        assert_eq!((p.horizon(), p.action_dim(), p.views()), (8, action_dim, 2));
+        let wa = worst(p.actions(), &expected_actions, 1e-3, 1e-3);
+        let we = worst(p.embeddings(), &expected_emb, 1e-4, 1e-3);
+        eprintln!("lerobot diffusion [{rt}]: actions {wa:.3}, embeddings {we:.3} of tolerance");
+        assert!(
+            wa <= 1.0 && we <= 1.0,
+            "{rt}: actions {wa}, embeddings {we} x tolerance\n ours {:?}\n lerobot {expected_actions:?}",
+            p.actions()
+        );
+        // Without the history (the last observation alone fills both slots) LeRobot's policy
+        // proposes something else: the comparison above did test the history.
+        policy.reset();
+        policy.reseed(None);
+        let alone = policy.propose(&last.view()).unwrap();
+        assert!(worst(alone.actions(), &expected_actions, 1e-3, 1e-3) > 1.0);
+    }
+}
