@@ -20,30 +20,11 @@ import sys
 import warnings
 
 import torch
-from torch import nn
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from export_lerobot_diffusion import DpDenoiser, DpEncoder  # noqa: E402
 CAMS = ["top", "left_wrist", "right_wrist"]
-
-
-class DpEncoder(nn.Module):
-    def __init__(self, model, n_cams):
-        super().__init__()
-        self.rgb = model.rgb_encoder
-        self.n = n_cams
-
-    def forward(self, images, state):
-        feats = self.rgb(images.reshape(self.n, *images.shape[2:]))  # [C, F]
-        return feats.unsqueeze(0), torch.cat([state, feats.reshape(1, -1)], dim=1)
-
-
-class DpDenoiser(nn.Module):
-    def __init__(self, model):
-        super().__init__()
-        self.unet = model.unet
-
-    def forward(self, sample, timestep, cond):
-        return self.unet(sample, timestep, global_cond=cond)
 
 
 def export(module, args, path, ins, outs):
@@ -77,7 +58,7 @@ def main():
     models = os.path.join(out, "dp_models")
     os.makedirs(models, exist_ok=True)
     images, state = torch.rand(1, 3, 3, h, w), torch.randn(1, s_dim)
-    enc = DpEncoder(model, 3).eval()
+    enc = DpEncoder(model, 3, 1).eval()
     emb, cond = enc(images, state)
     export(enc, (images, state), os.path.join(models, "encoder"), ["images", "state"], ["embeddings", "cond"])
     den = DpDenoiser(model).eval()
