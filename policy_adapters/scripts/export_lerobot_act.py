@@ -137,6 +137,46 @@ def write_atomic(path, text_or_bytes):
     os.replace(tmp, path)
 
 
+STAT_KEYS = {"MEAN_STD": ["mean", "std"], "MIN_MAX": ["min", "max"]}
+
+
+def policy_io(policy, state_indices):
+    """The cameras, the image size, the state and action sizes of a LeRobot policy, and which
+    of the 28 state dims it reads (`state_indices`: comma separated, or None for the first S);
+    exits with a message for what the package format cannot express."""
+    cfg = policy.config
+    cams = list(cfg.image_features)
+    if not cams:
+        sys.exit("the policy has no image features; the monitor needs per-camera embeddings")
+    if cfg.env_state_feature:
+        sys.exit("policies with an environment-state input are not supported by the package format")
+    c, hh, ww = cfg.image_features[cams[0]].shape
+    if any(tuple(cfg.image_features[k].shape) != (c, hh, ww) for k in cams):
+        sys.exit("all cameras must share one input size")
+    state_dim = cfg.robot_state_feature.shape[0]
+    action_dim = cfg.action_feature.shape[0]
+    indices = ([int(i) for i in state_indices.split(",")] if state_indices
+               else list(range(state_dim)))
+    if len(indices) != state_dim or max(indices) >= STATE_DIM:
+        sys.exit(f"--state-indices must name {state_dim} of the {STATE_DIM} state dims")
+    return cams, hh, ww, state_dim, action_dim, indices
+
+
+def image_stats(policy, cams):
+    """The per-channel image mean and std the policy normalises with (one set for all cameras)."""
+    vis_mode = policy.config.normalization_mapping["VISUAL"].value
+    if vis_mode == "IDENTITY":
+        return [0.0] * 3, [1.0] * 3
+    if vis_mode != "MEAN_STD":
+        sys.exit(f"image normalisation {vis_mode} is not supported (mean_std or identity)")
+    vis = buffer(policy.normalize_inputs, cams[0])
+    for k in cams[1:]:
+        other = buffer(policy.normalize_inputs, k)
+        if not (torch.equal(other["mean"], vis["mean"]) and torch.equal(other["std"], vis["std"])):
+            sys.exit("cameras with different image statistics are not supported yet")
+    return [float(x) for x in vis["mean"].reshape(-1)], [float(x) for x in vis["std"].reshape(-1)]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_mutually_exclusive_group(required=True)
@@ -165,36 +205,9 @@ def main():
         policy = ACTPolicy.from_pretrained(a.pretrained)
     policy.eval()
     cfg = policy.config
-    cams = list(cfg.image_features)
-    if not cams:
-        sys.exit("the policy has no image features; the monitor needs per-camera embeddings")
-    if cfg.env_state_feature:
-        sys.exit("policies with an environment-state input are not supported by the package format")
-    c, hh, ww = cfg.image_features[cams[0]].shape
-    if any(tuple(cfg.image_features[k].shape) != (c, hh, ww) for k in cams):
-        sys.exit("all cameras must share one input size")
-    state_dim = cfg.robot_state_feature.shape[0]
-    action_dim = cfg.action_feature.shape[0]
-    indices = ([int(i) for i in a.state_indices.split(",")] if a.state_indices
-               else list(range(state_dim)))
-    if len(indices) != state_dim or max(indices) >= STATE_DIM:
-        sys.exit(f"--state-indices must name {state_dim} of the {STATE_DIM} state dims")
-
+    cams, hh, ww, state_dim, action_dim, indices = policy_io(policy, a.state_indices)
     mapping = cfg.normalization_mapping
-    stat_keys = {"MEAN_STD": ["mean", "std"], "MIN_MAX": ["min", "max"]}
-    vis_mode = mapping["VISUAL"].value
-    if vis_mode == "MEAN_STD":
-        vis = buffer(policy.normalize_inputs, cams[0])
-        img_mean = [float(x) for x in vis["mean"].reshape(-1)]
-        img_std = [float(x) for x in vis["std"].reshape(-1)]
-        for k in cams[1:]:
-            other = buffer(policy.normalize_inputs, k)
-            if not (torch.equal(other["mean"], vis["mean"]) and torch.equal(other["std"], vis["std"])):
-                sys.exit("cameras with different image statistics are not supported yet")
-    elif vis_mode == "IDENTITY":
-        img_mean, img_std = [0.0] * 3, [1.0] * 3
-    else:
-        sys.exit(f"image normalisation {vis_mode} is not supported (mean_std or identity)")
+    img_mean, img_std = image_stats(policy, cams)
 
     os.makedirs(a.out, exist_ok=True)
     wrapper = ActExport(policy.model, len(cams)).eval()
@@ -226,11 +239,11 @@ def main():
         "height": hh, "width": ww, "resize": "bilinear", "channel_order": "rgb",
         "mean": img_mean, "std": img_std})
     text += "\n" + toml_table("observation.state_normalization", norm_section(
-        policy.normalize_inputs, "observation.state", mapping["STATE"], stat_keys))
+        policy.normalize_inputs, "observation.state", mapping["STATE"], STAT_KEYS))
     text += "\n" + toml_table("action", {"horizon": cfg.chunk_size, "dim": action_dim,
                                           "steps": cfg.n_action_steps})
     text += "\n" + toml_table("action.normalization", norm_section(
-        policy.unnormalize_outputs, "action", mapping["ACTION"], stat_keys))
+        policy.unnormalize_outputs, "action", mapping["ACTION"], STAT_KEYS))
     text += "\n" + toml_table("embedding", {"dim": int(emb_dim)})
     text += "\n" + toml_table("networks.policy", files)
     write_atomic(os.path.join(a.out, "policy.toml"), text)

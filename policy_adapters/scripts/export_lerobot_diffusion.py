@@ -38,7 +38,8 @@ import torch
 from torch import nn
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from export_lerobot_act import STATE_DIM, buffer, norm_section, toml_table, toml_value, write_atomic  # noqa: E402
+from export_lerobot_act import (  # noqa: E402
+    STAT_KEYS, STATE_DIM, image_stats, norm_section, policy_io, toml_table, toml_value, write_atomic)
 
 
 class DpEncoder(nn.Module):
@@ -272,29 +273,10 @@ def main():
         policy = DiffusionPolicy.from_pretrained(a.pretrained)
     policy.eval()
     cfg = policy.config
-    cams = list(cfg.image_features)
-    if not cams:
-        sys.exit("the policy has no image features; the monitor needs per-camera embeddings")
-    if cfg.env_state_feature:
-        sys.exit("policies with an environment-state input are not supported by the package format")
-    _, hh, ww = cfg.image_features[cams[0]].shape
-    state_dim = cfg.robot_state_feature.shape[0]
-    action_dim = cfg.action_feature.shape[0]
+    cams, hh, ww, state_dim, action_dim, indices = policy_io(policy, a.state_indices)
     n = cfg.n_obs_steps
-    indices = ([int(i) for i in a.state_indices.split(",")] if a.state_indices
-               else list(range(state_dim)))
-    if len(indices) != state_dim or max(indices) >= STATE_DIM:
-        sys.exit(f"--state-indices must name {state_dim} of the {STATE_DIM} state dims")
-
     mapping = cfg.normalization_mapping
-    stat_keys = {"MEAN_STD": ["mean", "std"], "MIN_MAX": ["min", "max"]}
-    if mapping["VISUAL"].value != "MEAN_STD":
-        sys.exit(f"image normalisation {mapping['VISUAL'].value} is not supported (mean_std)")
-    vis = buffer(policy.normalize_inputs, cams[0])
-    for k in cams[1:]:
-        other = buffer(policy.normalize_inputs, k)
-        if not (torch.equal(other["mean"], vis["mean"]) and torch.equal(other["std"], vis["std"])):
-            sys.exit("cameras with different image statistics are not supported yet")
+    img_mean, img_std = image_stats(policy, cams)
 
     os.makedirs(a.out, exist_ok=True)
     formats = set(a.format.split(","))
@@ -323,14 +305,13 @@ def main():
                                        "state_indices": indices, "n_obs_steps": n})
     text += "\n" + toml_table("observation.image", {
         "height": hh, "width": ww, "resize": "bilinear", "channel_order": "rgb",
-        "mean": [float(x) for x in vis["mean"].reshape(-1)],
-        "std": [float(x) for x in vis["std"].reshape(-1)]})
+        "mean": img_mean, "std": img_std})
     text += "\n" + toml_table("observation.state_normalization", norm_section(
-        policy.normalize_inputs, "observation.state", mapping["STATE"], stat_keys))
+        policy.normalize_inputs, "observation.state", mapping["STATE"], STAT_KEYS))
     text += "\n" + toml_table("action", {"horizon": cfg.horizon, "dim": action_dim,
                                           "offset": n - 1, "steps": cfg.n_action_steps})
     text += "\n" + toml_table("action.normalization", norm_section(
-        policy.unnormalize_outputs, "action", mapping["ACTION"], stat_keys))
+        policy.unnormalize_outputs, "action", mapping["ACTION"], STAT_KEYS))
     text += "\n" + toml_table("embedding", {"dim": int(emb.shape[-1])})
     text += "\n" + toml_table("networks.encoder", enc_files)
     text += "\n" + toml_table("networks.denoiser", den_files)
