@@ -214,7 +214,7 @@ def check(policy, cams, indices, hh, ww, noise_path, out_path):
     def next_draw(shape):
         return next(draws).reshape(shape).to(torch.float32)
 
-    real_randn = torch.randn
+    saved = (torch.randn, ddpm_mod.randn_tensor, ddim_mod.randn_tensor)
     torch.randn = lambda *args, size=None, **kw: next_draw(size if size is not None else args)
     ddpm_mod.randn_tensor = lambda shape, **_: next_draw(shape)
     ddim_mod.randn_tensor = lambda shape, **_: next_draw(shape)
@@ -226,7 +226,7 @@ def check(policy, cams, indices, hh, ww, noise_path, out_path):
             policy.diffusion.rgb_encoder.register_forward_hook(lambda _m, _i, out: feats.append(out))
             policy.diffusion._prepare_global_conditioning(batch)
     finally:
-        torch.randn = real_randn
+        torch.randn, ddpm_mod.randn_tensor, ddim_mod.randn_tensor = saved
     emb = feats[0].reshape(n, len(cams), -1)[-1]
     save_file({
         "images": images.numpy(),
