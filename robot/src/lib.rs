@@ -11,15 +11,19 @@
 
 #![warn(missing_docs)]
 
+pub mod camera;
 pub mod clock;
 pub mod driver;
+pub mod environment;
 pub mod frame;
 pub mod jsonl;
 pub mod kinematics;
+pub mod operator;
 pub mod protocol;
 pub mod rig;
 pub mod safety;
-mod secs;
+#[doc(hidden)]
+pub mod secs;
 pub mod sim_arm;
 
 pub use frame::{CanFrame, FrameError, TimedFrame};
