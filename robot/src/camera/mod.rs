@@ -5,6 +5,15 @@
 //! A [`CameraSource`] is polled by the control thread once per policy step (30 Hz). Capture
 //! itself (a device's read loop, a renderer) may run elsewhere; `capture` only hands over the
 //! newest complete frame of each camera and never waits for the next one on real hardware.
+//!
+//! Submodules: [`decode`] (YUYV and Motion-JPEG to RGB), [`capture`] (one capture thread per
+//! camera into a latest-frame slot, behind any [`capture::FrameGrabber`]) and, on Linux,
+//! [`v4l2`] (`V4l2Cameras`: UVC/V4L2 devices by path, and `list_devices` for `/dev/video*`).
+
+pub mod capture;
+pub mod decode;
+#[cfg(target_os = "linux")]
+pub mod v4l2;
 
 use std::time::Duration;
 
