@@ -7,3 +7,4 @@
 #![warn(missing_docs)]
 
 pub mod record;
+pub mod recording;
