@@ -1,7 +1,11 @@
 //! The operator's commands to the intervention loop: take over or hand back at any time
 //! (manual override), e-stop, and the end of an episode with its label. A keyboard on a
 //! terminal, a script in tests, and the simulator's scripted operator all implement
-//! [`OperatorInput`].
+//! [`OperatorInput`]. The terminal keyboard is [`keyboard::KeyboardOperator`].
+
+pub mod keyboard;
+
+pub use keyboard::KeyboardOperator;
 
 use crate::rig::Authority;
 use serde::{Deserialize, Serialize};
