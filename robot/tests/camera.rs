@@ -192,12 +192,24 @@ fn corrupt_mjpeg_is_a_bad_frame_not_a_panic() {
     let stripped = strip_dht(&jpeg);
     let mut dec = MjpegDecoder::new();
     let mut out = Vec::new();
-    // Truncated at every 97th byte: errors (or a partial image) but never a panic.
+    // Truncated at every 97th byte: an error, never a panic.
     for cut in (0..stripped.len()).step_by(97) {
-        let _ = dec.decode(&stripped[..cut], &mut out);
+        assert!(
+            dec.decode(&stripped[..cut], &mut out).is_err(),
+            "cut at {cut}"
+        );
     }
-    let e = dec.decode(&stripped[..300], &mut out);
-    if let Err(e) = e {
-        assert!(e.to_string().starts_with("bad frame: "), "{e}");
-    }
+    // Cut inside the entropy-coded data (as a frame loses its tail on the bus): refused, not
+    // decoded to a half-grey picture.
+    let e = dec
+        .decode(&stripped[..stripped.len() - 500], &mut out)
+        .unwrap_err();
+    assert!(
+        e.to_string().starts_with("bad frame: truncated JPEG"),
+        "{e}"
+    );
+    // Zero padding after EOI (some drivers' bytesused covers it) is fine.
+    let mut padded = stripped.clone();
+    padded.extend_from_slice(&[0; 64]);
+    assert_eq!(dec.decode(&padded, &mut out).unwrap(), (160, 120));
 }

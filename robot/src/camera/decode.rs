@@ -305,6 +305,15 @@ impl MjpegDecoder {
     ) -> Result<(usize, usize), CameraError> {
         let bad = |reason: String| CameraError::BadFrame { reason };
         let (sos, has_dht) = scan_header(jpeg).map_err(bad)?;
+        // A frame cut short on the bus would decode to a partly grey image without complaint:
+        // insist on the EOI marker (drivers may pad the buffer with zeros after it).
+        let end = jpeg.iter().rposition(|&b| b != 0).unwrap_or(0);
+        if end < sos + 2 || jpeg[end - 1..=end] != [0xff, 0xd9] {
+            return Err(bad(format!(
+                "truncated JPEG: no EOI marker at the end of {} bytes",
+                jpeg.len()
+            )));
+        }
         let data: &[u8] = if has_dht {
             jpeg
         } else {
