@@ -6,6 +6,7 @@
 mod engine_cmds;
 mod piper;
 mod policy;
+mod stage2;
 
 use clap::{Parser, Subcommand};
 
@@ -40,6 +41,9 @@ enum Command {
     /// Decode, encode and inspect AgileX PiPER CAN traffic.
     #[command(subcommand)]
     Piper(piper::PiperCmd),
+    /// Intervention segments of recorded rollouts (Stage II).
+    #[command(subcommand)]
+    Segments(stage2::SegmentsCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -59,6 +63,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(args) => engine_cmds::bench(args),
         Command::Policy(cmd) => policy::run(cmd),
         Command::Piper(cmd) => piper::run(cmd),
+        Command::Segments(cmd) => stage2::segments(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

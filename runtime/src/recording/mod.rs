@@ -21,7 +21,7 @@ pub use image::{
     decode_compressed_image, decode_jpeg, encode_compressed_image, encode_jpeg, CompressedImage,
     COMPRESSED_IMAGE_DESCRIPTOR,
 };
-pub use reader::{FrameInfo, FrameSetInfo, Kind, Recording};
+pub use reader::{EncodedFrameSet, FrameInfo, FrameSetInfo, Kind, Recording};
 pub use writer::{Finished, McapSink, RecordingWriter, WriterOptions};
 
 use engine::trajectory::Source;
@@ -31,6 +31,41 @@ use serde::{Deserialize, Serialize};
 pub const PROFILE: &str = "autointervene";
 /// Version of the recording format (MCAP metadata `autointervene`, key `format_version`).
 pub const FORMAT_VERSION: u32 = 1;
+
+/// Expands recording arguments: a directory means every `*.mcap` in it, sorted by file name;
+/// arguments keep their order.
+pub fn expand_paths<P: AsRef<std::path::Path>>(
+    args: &[P],
+) -> Result<Vec<std::path::PathBuf>, RecordingError> {
+    let mut out = Vec::new();
+    for arg in args {
+        let path = arg.as_ref();
+        let io = |source| RecordingError::Io {
+            path: path.display().to_string(),
+            source,
+        };
+        if std::fs::metadata(path).map_err(io)?.is_dir() {
+            let mut files = Vec::new();
+            for entry in std::fs::read_dir(path).map_err(io)? {
+                let p = entry.map_err(io)?.path();
+                if p.extension().is_some_and(|e| e == "mcap") && p.is_file() {
+                    files.push(p);
+                }
+            }
+            if files.is_empty() {
+                return Err(RecordingError::Foreign {
+                    path: path.display().to_string(),
+                    reason: "a directory without *.mcap files".into(),
+                });
+            }
+            files.sort_by(|a, b| a.file_name().cmp(&b.file_name()));
+            out.extend(files);
+        } else {
+            out.push(path.to_path_buf());
+        }
+    }
+    Ok(out)
+}
 
 /// Topic of camera `name`'s images.
 pub fn camera_topic(name: &str) -> String {

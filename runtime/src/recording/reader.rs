@@ -106,6 +106,17 @@ enum Item {
     Record(Record),
     Segment(SegmentInfo),
     Index(FrameSetInfo),
+    Encoded(EncodedFrameSet),
+}
+
+/// One step's camera images as stored: the `/frames` entry and each camera's
+/// `foxglove.CompressedImage` message bytes (copied into segments without re-encoding).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EncodedFrameSet {
+    /// The `/frames` entry.
+    pub info: FrameSetInfo,
+    /// The protobuf messages, in camera order.
+    pub messages: Vec<Vec<u8>>,
 }
 
 /// Walks the messages of a recording in file order, decoding JSON channels always and camera
@@ -117,8 +128,10 @@ struct Stream<'a> {
     index: Vec<FrameSetInfo>,
     images: Vec<usize>,
     pending: BTreeMap<usize, Vec<Option<Frame>>>,
+    pending_raw: BTreeMap<usize, Vec<Option<Vec<u8>>>>,
     per_topic: BTreeMap<String, u64>,
     decode: Option<Range<u64>>,
+    raw: bool,
 }
 
 impl<'a> Stream<'a> {
@@ -143,8 +156,10 @@ impl<'a> Stream<'a> {
             index: Vec::new(),
             images: vec![0; cameras.len()],
             pending: BTreeMap::new(),
+            pending_raw: BTreeMap::new(),
             per_topic: BTreeMap::new(),
             decode,
+            raw: false,
         })
     }
 
@@ -171,6 +186,19 @@ impl<'a> Stream<'a> {
         };
         let step = info.step;
         if !self.decode.as_ref().is_some_and(|r| r.contains(&step)) {
+            return Ok(None);
+        }
+        let n = self.cameras.len();
+        if self.raw {
+            let slots = self.pending_raw.entry(k).or_insert_with(|| vec![None; n]);
+            slots[cam] = Some(data.to_vec());
+            if slots.iter().all(Option::is_some) {
+                let slots = self.pending_raw.remove(&k).expect("present");
+                return Ok(Some(Item::Encoded(EncodedFrameSet {
+                    info: self.index[k].clone(),
+                    messages: slots.into_iter().map(|m| m.expect("all some")).collect(),
+                })));
+            }
             return Ok(None);
         }
         let fi = &info.frames[cam];
@@ -200,7 +228,6 @@ impl<'a> Stream<'a> {
             height: h,
             rgb,
         };
-        let n = self.cameras.len();
         let slots = self.pending.entry(k).or_insert_with(|| vec![None; n]);
         slots[cam] = Some(frame);
         if slots.iter().all(Option::is_some) {
@@ -440,6 +467,7 @@ impl Recording {
                     }
                 }
                 Item::Index(i) => rec.frame_sets.push(i),
+                Item::Encoded(_) => unreachable!("images are not copied on open"),
             }
         }
         if starts != 1 || ends != 1 {
@@ -479,6 +507,21 @@ impl Recording {
         let stream = Stream::new(&self.path, &self.map, &self.start.cameras, Some(steps))?;
         Ok(stream.filter_map(|item| match item {
             Ok(Item::Record(Record::Frames(f))) => Some(Ok(f)),
+            Ok(_) => None,
+            Err(e) => Some(Err(e)),
+        }))
+    }
+
+    /// The stored images of the steps in `steps`, not decoded, in order.
+    pub fn encoded_frames(
+        &self,
+        steps: Range<u64>,
+    ) -> Result<impl Iterator<Item = Result<EncodedFrameSet, RecordingError>> + '_, RecordingError>
+    {
+        let mut stream = Stream::new(&self.path, &self.map, &self.start.cameras, Some(steps))?;
+        stream.raw = true;
+        Ok(stream.filter_map(|item| match item {
+            Ok(Item::Encoded(f)) => Some(Ok(f)),
             Ok(_) => None,
             Err(e) => Some(Err(e)),
         }))

@@ -304,6 +304,48 @@ impl RecordingWriter {
         Ok(())
     }
 
+    /// Writes one step's images as stored elsewhere (a segment cut from a recording): the
+    /// `/frames` entry and each camera's `foxglove.CompressedImage` bytes, unchanged.
+    pub fn write_encoded_frames(
+        &mut self,
+        set: &super::EncodedFrameSet,
+    ) -> Result<(), RecordingError> {
+        let cams = &self.start.cameras;
+        if set.messages.len() != cams.len()
+            || set.info.frames.len() != cams.len()
+            || set
+                .info
+                .frames
+                .iter()
+                .zip(cams)
+                .any(|(f, c)| &f.camera != c)
+        {
+            return Err(self.err(format!(
+                "step {}: images of cameras {:?} for cameras {cams:?}",
+                set.info.step,
+                set.info
+                    .frames
+                    .iter()
+                    .map(|f| &f.camera)
+                    .collect::<Vec<_>>()
+            )));
+        }
+        let time = set
+            .info
+            .frames
+            .iter()
+            .map(|f| f.time)
+            .max()
+            .unwrap_or(self.last_time);
+        self.json_message(self.channels.frames, time, &set.info)?;
+        for (k, msg) in set.messages.iter().enumerate() {
+            self.proto.clear();
+            self.proto.extend_from_slice(msg);
+            self.raw_message(self.channels.cameras[k], set.info.frames[k].time)?;
+        }
+        Ok(())
+    }
+
     /// Writes one record. `EpisodeStart` and `EpisodeEnd` are refused: they are
     /// [`create`](Self::create)'s and [`finish`](Self::finish)'s.
     pub fn write(&mut self, record: &Record) -> Result<(), RecordingError> {
