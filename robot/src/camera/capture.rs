@@ -98,8 +98,12 @@ impl ThreadedCameras {
         grabbers: Vec<(String, G)>,
         settings: CaptureSettings,
     ) -> Result<Self, CameraError> {
-        let mut cameras = Vec::with_capacity(grabbers.len());
-        let names: Vec<String> = grabbers.iter().map(|(n, _)| n.clone()).collect();
+        // Built in place so that, should a later thread fail to start, dropping it stops the
+        // threads already running.
+        let mut this = ThreadedCameras {
+            names: grabbers.iter().map(|(n, _)| n.clone()).collect(),
+            cameras: Vec::with_capacity(grabbers.len()),
+        };
         for (name, grabber) in grabbers {
             let shared = Arc::new(Shared {
                 slot: Mutex::new(Slot::default()),
@@ -114,13 +118,13 @@ impl ThreadedCameras {
                     camera: name.clone(),
                     reason: format!("cannot start the capture thread: {e}"),
                 })?;
-            cameras.push(Camera {
+            this.cameras.push(Camera {
                 name,
                 shared,
                 thread: Some(thread),
             });
         }
-        Ok(ThreadedCameras { names, cameras })
+        Ok(this)
     }
 
     /// Waits until every camera has published a frame, or one fails, or `timeout` passes (a

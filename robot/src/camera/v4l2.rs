@@ -498,8 +498,15 @@ impl Drop for V4l2Grabber {
                 return;
             }
         }
-        // SAFETY: the stream is dropped exactly once, here, and not used afterwards.
-        unsafe { ManuallyDrop::drop(&mut self.stream) };
+        // Unmapping (VIDIOC_REQBUFS 0) panics in `v4l` on errors too: contain it to this camera.
+        let stream = &mut self.stream;
+        let released = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            // SAFETY: the stream is dropped exactly once, here, and not used afterwards.
+            unsafe { ManuallyDrop::drop(stream) }
+        }));
+        if released.is_err() {
+            tracing::warn!(camera = %self.name, "releasing the V4L2 buffers failed");
+        }
     }
 }
 
