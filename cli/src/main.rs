@@ -44,6 +44,9 @@ enum Command {
     /// Intervention segments of recorded rollouts (Stage II).
     #[command(subcommand)]
     Segments(stage2::SegmentsCmd),
+    /// Plan the next adaptation round (Stage II).
+    #[command(subcommand)]
+    Adapt(stage2::AdaptCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -64,6 +67,7 @@ fn main() -> std::process::ExitCode {
         Command::Policy(cmd) => policy::run(cmd),
         Command::Piper(cmd) => piper::run(cmd),
         Command::Segments(cmd) => stage2::segments(cmd),
+        Command::Adapt(cmd) => stage2::adapt(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

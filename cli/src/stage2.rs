@@ -6,10 +6,130 @@
 use std::io::Write as _;
 use std::path::PathBuf;
 
-use anyhow::{Context as _, Result};
+use anyhow::{bail, Context as _, Result};
 use clap::Subcommand;
+use runtime::adapt::{Examples, Item, Manifest};
 use runtime::recording::{expand_paths, Recording};
 use runtime::segments::{ExtractOptions, Extraction};
+
+/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
+pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir)
+        .with_context(|| format!("cannot write in {}", dir.display()))?;
+    tmp.write_all(bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+fn parse_fraction(s: &str) -> Result<f64, String> {
+    let v = match s.split_once('/') {
+        Some((a, b)) => {
+            let a: f64 = a
+                .trim()
+                .parse()
+                .map_err(|_| format!("{s:?} is not a fraction"))?;
+            let b: f64 = b
+                .trim()
+                .parse()
+                .map_err(|_| format!("{s:?} is not a fraction"))?;
+            a / b
+        }
+        None => s.parse().map_err(|_| format!("{s:?} is not a number"))?,
+    };
+    if !(0.0..=1.0).contains(&v) {
+        return Err(format!("{s} is outside [0, 1]"));
+    }
+    Ok(v)
+}
+
+/// `autointervene adapt ...`
+#[derive(Debug, Subcommand)]
+pub enum AdaptCmd {
+    /// Write the next round's training manifest: D(k+1) = D(k) + the new intervention segments,
+    /// with per-example sampling weights lambda_mix / N_old for D(k) and
+    /// (1 - lambda_mix) / N_new for the segments (the paper's adaptation section; the
+    /// derivation is in `runtime::adapt` and docs/recording.md).
+    Plan {
+        /// The manifest to write (JSON, whole or not at all).
+        #[arg(long, value_name = "MANIFEST.json")]
+        out: PathBuf,
+        /// The previous round's manifest: its trajectories are D(k).
+        #[arg(long, value_name = "MANIFEST.json")]
+        previous: Option<PathBuf>,
+        /// Recordings (demonstrations, earlier segments) that form D(k) (with --previous: added
+        /// to it). Files or directories.
+        #[arg(long, num_args = 1.., value_name = "RECORDING")]
+        base: Vec<PathBuf>,
+        /// The new intervention segments ΔD(k) (files or directories).
+        #[arg(long, num_args = 1.., value_name = "SEGMENT")]
+        segments: Vec<PathBuf>,
+        /// Sampling weight of D(k), a number or a fraction such as 2/3.
+        #[arg(long, default_value = "2/3", value_parser = parse_fraction)]
+        lambda_mix: f64,
+        /// Count only full H-step chunks as examples (default: every step, chunks padded).
+        #[arg(long, value_name = "H")]
+        full_windows: Option<u64>,
+    },
+}
+
+pub fn adapt(cmd: AdaptCmd) -> Result<()> {
+    match cmd {
+        AdaptCmd::Plan {
+            out,
+            previous,
+            base,
+            segments,
+            lambda_mix,
+            full_windows,
+        } => {
+            let (round, mut old) = match &previous {
+                Some(p) => {
+                    let m = Manifest::load(p)?;
+                    (m.round + 1, m.items())
+                }
+                None => (1, Vec::new()),
+            };
+            if previous.is_none() && base.is_empty() {
+                bail!("D(k) is empty: give --previous MANIFEST or --base RECORDING...");
+            }
+            if !base.is_empty() {
+                for p in expand_paths(&base)? {
+                    old.push(Item::read(&p)?);
+                }
+            }
+            let mut new = Vec::new();
+            if !segments.is_empty() {
+                for p in expand_paths(&segments)? {
+                    new.push(Item::read(&p)?);
+                }
+            }
+            let examples = match full_windows {
+                Some(h) => Examples::FullWindows { horizon: h },
+                None => Examples::EveryStep,
+            };
+            let m = runtime::adapt::plan(round, &old, &new, lambda_mix, examples)?;
+            write_atomic(&out, &m.to_json())?;
+            tracing::info!(
+                "wrote {} (round {}): D(k) {} trajectories, {} examples, weight {:.6}; new {} segments, {} examples, weight {:.6}",
+                out.display(),
+                m.round,
+                m.previous.trajectories,
+                m.previous.examples,
+                m.previous.weight,
+                m.new.trajectories,
+                m.new.examples,
+                m.new.weight
+            );
+            Ok(())
+        }
+    }
+}
 
 /// `autointervene segments ...`
 #[derive(Debug, Subcommand)]

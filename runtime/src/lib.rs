@@ -6,6 +6,7 @@
 
 #![warn(missing_docs)]
 
+pub mod adapt;
 pub mod record;
 pub mod recording;
 pub mod segments;
