@@ -38,6 +38,30 @@ pub struct Proposal {
 }
 
 impl Proposal {
+    /// A zero proposal of the given shape, for adapters outside this crate (scripted policies
+    /// in tests and benchmarks); fill it through [`Proposal::embeddings_mut`] and
+    /// [`Proposal::actions_mut`].
+    pub fn zeros(views: usize, embedding_dim: usize, horizon: usize, action_dim: usize) -> Self {
+        Proposal {
+            views,
+            embedding_dim,
+            horizon,
+            action_dim,
+            embeddings: vec![0.0; views * embedding_dim],
+            actions: vec![0.0; horizon * action_dim],
+        }
+    }
+
+    /// `[C, D]` embeddings to fill.
+    pub fn embeddings_mut(&mut self) -> &mut [f32] {
+        &mut self.embeddings
+    }
+
+    /// `[H, A]` actions to fill.
+    pub fn actions_mut(&mut self) -> &mut [f32] {
+        &mut self.actions
+    }
+
     /// `[C, D]` embeddings, row-major.
     pub fn embeddings(&self) -> &[f32] {
         &self.embeddings
