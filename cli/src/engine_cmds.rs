@@ -108,15 +108,22 @@ pub struct ReplayArgs {
     /// Thresholds from `autointervene calibrate`.
     #[arg(long, value_name = "THRESH.json")]
     pub thresholds: PathBuf,
-    /// Who controls the robot at the first recorded step.
+    /// Who controls the robot at the first recorded step (required for a trajectory file; a
+    /// recording's default is the authority it started with).
     #[arg(long, value_parser = parse_mode)]
-    pub start: Mode,
+    pub start: Option<Mode>,
     /// Disable authority switching (counters still count).
     #[arg(long)]
     pub forced: bool,
+    /// Recordings only: let the replayed decisions set the mode of the next evaluation instead
+    /// of putting the monitor into each evaluation's recorded mode.
+    #[arg(long)]
+    pub free: bool,
     #[command(flatten)]
     pub retrieval: RetrievalArgs,
-    /// The recorded trajectory to replay (with `embeddings` and `proposals`).
+    /// What to replay: a trajectory file (with `embeddings` and `proposals`), replayed on the
+    /// SPEC's schedule, or a recording (`.mcap`, docs/recording.md), whose recorded proposals
+    /// are evaluated at the recorded evaluation steps.
     #[arg(value_name = "QUERY")]
     pub trajectory: PathBuf,
 }
@@ -351,14 +358,78 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     Ok(())
 }
 
+/// Whether `path` is an MCAP file (by its magic), i.e. a recording rather than a trajectory.
+fn is_recording(path: &Path) -> bool {
+    let mut magic = [0u8; 8];
+    std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
+        .is_ok()
+        && &magic == b"\x89MCAP0\r\n"
+}
+
+fn replay_recording(args: ReplayArgs) -> Result<()> {
+    let rec = runtime::recording::Recording::open(&args.trajectory)?;
+    let start = args.start.unwrap_or(match rec.start.start {
+        robot::rig::Authority::Policy => Mode::Policy,
+        robot::rig::Authority::Operator => Mode::Operator,
+    });
+    let thresholds = Thresholds::load(&args.thresholds)?;
+    let (_config, memory, mut monitor) = open_monitor(
+        &args.config,
+        &args.memory,
+        &args.retrieval,
+        Some(thresholds),
+        start,
+    )?;
+    monitor.set_switching(!args.forced);
+    let mut query = monitor.new_query();
+    let stdout = std::io::stdout().lock();
+    let mut out = std::io::BufWriter::new(stdout);
+    let mut write_error: Option<std::io::Error> = None;
+    runtime::recording::replay::replay(
+        &mut monitor,
+        &memory,
+        &rec,
+        start,
+        !args.free,
+        &mut query,
+        &mut |_, e| {
+            if write_error.is_none() {
+                let event = engine::replay::Event::new(e, &memory);
+                let line = serde_json::to_string(&event).expect("events serialise");
+                if let Err(err) = writeln!(out, "{line}") {
+                    write_error = Some(err);
+                }
+            }
+        },
+    )?;
+    if let Some(err) = write_error {
+        return Err(err).context("cannot write to stdout");
+    }
+    out.flush().context("cannot write to stdout")?;
+    Ok(())
+}
+
 pub fn replay(args: ReplayArgs) -> Result<()> {
+    if is_recording(&args.trajectory) {
+        return replay_recording(args);
+    }
+    let Some(start) = args.start else {
+        bail!(
+            "{}: --start policy|operator is required to replay a trajectory file",
+            args.trajectory.display()
+        );
+    };
+    if args.free {
+        bail!("--free applies to recordings only");
+    }
     let thresholds = Thresholds::load(&args.thresholds)?;
     let (config, memory, mut monitor) = open_monitor(
         &args.config,
         &args.memory,
         &args.retrieval,
         Some(thresholds),
-        args.start,
+        start,
     )?;
     monitor.set_switching(!args.forced);
     let trajectory = load_queries(std::slice::from_ref(&args.trajectory), &memory)?.remove(0);
@@ -371,7 +442,7 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
         &memory,
         &trajectory,
         &config.schedule,
-        args.start,
+        start,
         &mut query,
         &mut |e| {
             if write_error.is_none() {

@@ -13,6 +13,7 @@
 
 mod image;
 mod reader;
+pub mod replay;
 pub mod schemas;
 pub mod synthetic;
 mod writer;
