@@ -91,6 +91,69 @@ pub struct SimArmConfig {
     pub driver_feedback: bool,
     /// Torque each joint needs to hold still (stands in for gravity load), N·m.
     pub holding_torque: [f64; 6],
+    /// Physics-driven (the `sim` crate): the joints and the gripper are bodies of a physics
+    /// engine, stepped by [`SimArm::motor_step`]; the firmware's servo law turns its targets
+    /// into motor torques and reports the physics' state. Off: the built-in kinematic model.
+    pub physics: Option<MotorModel>,
+}
+
+/// The motors and servo law of a physics-driven arm (see [`SimArmConfig::physics`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MotorModel {
+    /// Position-loop stiffness per joint, N·m/rad.
+    pub kp: [f64; 6],
+    /// Position-loop damping per joint, N·m·s/rad.
+    pub kd: [f64; 6],
+    /// Largest motor torque per joint, N·m.
+    pub torque_limit: [f64; 6],
+    /// Damping of the e-stop's controlled sink, N·m·s/rad.
+    pub estop_damping: f64,
+    /// Gripper position-loop stiffness, N/m of width.
+    pub gripper_kp: f64,
+    /// Gripper damping, N·s/m.
+    pub gripper_kd: f64,
+    /// Largest gripper (finger) force, N.
+    pub gripper_force_limit: f64,
+}
+
+impl Default for MotorModel {
+    /// Gains for a PiPER-sized arm with reflected motor inertia: J1..J3 stiffer than the
+    /// wrist; torque limits near the PiPER's rated joint torques.
+    fn default() -> Self {
+        MotorModel {
+            kp: [120.0, 160.0, 120.0, 30.0, 30.0, 15.0],
+            kd: [6.0, 8.0, 6.0, 1.2, 1.2, 0.6],
+            torque_limit: [20.0, 30.0, 20.0, 8.0, 8.0, 8.0],
+            estop_damping: 6.0,
+            gripper_kp: 600.0,
+            gripper_kd: 8.0,
+            gripper_force_limit: 20.0,
+        }
+    }
+}
+
+/// What the physics measures of a physics-driven arm before a step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PhysicsSample {
+    /// Joint angles, rad.
+    pub q: [f64; 6],
+    /// Joint velocities, rad/s.
+    pub qd: [f64; 6],
+    /// Torque that holds the arm against gravity (and velocity-dependent forces) now, N·m.
+    pub bias: [f64; 6],
+    /// Gripper width, m.
+    pub gripper_m: f64,
+    /// Gripper opening speed, m/s.
+    pub gripper_speed: f64,
+}
+
+/// What the motors of a physics-driven arm apply over the next physics step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MotorCommand {
+    /// Joint torques, N·m.
+    pub torque: [f64; 6],
+    /// Gripper force, N (positive opens).
+    pub gripper_force: f64,
 }
 
 impl SimArmConfig {
@@ -114,6 +177,7 @@ impl SimArmConfig {
             enable_delay: Duration::from_millis(30),
             driver_feedback: true,
             holding_torque: [0.0, 2.0, 1.0, 0.1, 0.2, 0.0],
+            physics: None,
         }
     }
 
@@ -241,6 +305,9 @@ pub struct SimArm {
     gripper_param: GripperParams,
     end_limits: EndLimits,
     collision: [u8; 6],
+    /// Physics mode: the firmware's planner output (rate-limited toward the target).
+    setpoint: [f64; 6],
+    gripper_setpoint: f64,
 }
 
 const INERTIA: f64 = 0.05;
@@ -298,6 +365,8 @@ impl SimArm {
                 angular_acc_rad_s2: Some(1.5),
             },
             collision: [1; 6],
+            setpoint: q,
+            gripper_setpoint: 0.0,
             cfg,
             port,
         }
@@ -321,6 +390,74 @@ impl SimArm {
     /// The configuration.
     pub fn config(&self) -> &SimArmConfig {
         &self.cfg
+    }
+
+    /// Physics mode ([`SimArmConfig::physics`]): one servo tick of `dt` seconds on the
+    /// physics' measurement `s`. The firmware takes the measured state as its own (what its
+    /// feedback reports), moves its planner setpoint toward the target at the configured speed
+    /// and returns the motor torques for the next physics step: position mode is
+    /// `bias + kp (setpoint - q) + kd (setpoint' - q')`, MIT mode the MIT law, drag-teach
+    /// gravity compensation only, e-stop a damped sink, disabled motors nothing (the arm
+    /// falls), each clamped to the torque limit. Without physics mode it returns zero torques
+    /// and changes nothing.
+    pub fn motor_step(&mut self, s: &PhysicsSample, dt: f64) -> MotorCommand {
+        let Some(m) = self.cfg.physics else {
+            return MotorCommand::default();
+        };
+        let st = &mut self.st;
+        st.q = s.q;
+        st.qd = s.qd;
+        st.gripper = s.gripper_m.clamp(0.0, self.cfg.gripper_stroke_m);
+        let estop = st.status == ArmStatusCode::EmergencyStop;
+        let drag = st.teach == TeachCtrl::StartRecord;
+        let leader = self.cfg.linkage.role == LinkageRole::Leader;
+        let mit_mode = st.mit_flag == MitFlag::Mit
+            && matches!(st.move_mode, MoveMode::Mit | MoveMode::MitV188);
+        let mut out = MotorCommand::default();
+        for j in 0..6 {
+            let position = st.enabled && !estop && !leader && !drag;
+            let tau = if !st.enabled {
+                0.0
+            } else if estop {
+                -m.estop_damping * s.qd[j]
+            } else if leader || drag {
+                s.bias[j]
+            } else if let (true, Some(c)) = (mit_mode, self.mit[j]) {
+                let factor = 1.0 / self.cfg.firmware.mit_torque_factor(j as u8 + 1);
+                c.kp * (c.p - s.q[j]) + c.kd * (c.v - s.qd[j]) + c.t * factor
+            } else {
+                let vmax = match st.mit_flag {
+                    MitFlag::Mit => self.cfg.max_speed[j],
+                    _ => self.cfg.max_speed[j] * f64::from(st.speed_percent.min(100)) / 100.0,
+                };
+                let step = (st.target[j] - self.setpoint[j]).clamp(-vmax * dt, vmax * dt);
+                self.setpoint[j] += step;
+                let v = if dt > 0.0 { step / dt } else { 0.0 };
+                s.bias[j] + m.kp[j] * (self.setpoint[j] - s.q[j]) + m.kd[j] * (v - s.qd[j])
+            };
+            if !position || mit_mode {
+                self.setpoint[j] = s.q[j];
+                st.target[j] = s.q[j];
+            }
+            let lim = m.torque_limit[j].abs();
+            out.torque[j] = if tau.is_finite() {
+                tau.clamp(-lim, lim)
+            } else {
+                0.0
+            };
+            st.torque[j] = out.torque[j];
+        }
+        if st.gripper_enabled && !estop {
+            let step = (st.gripper_target - self.gripper_setpoint).clamp(-0.1 * dt, 0.1 * dt);
+            self.gripper_setpoint += step;
+            let f = m.gripper_kp * (self.gripper_setpoint - s.gripper_m)
+                - m.gripper_kd * s.gripper_speed;
+            out.gripper_force = f.clamp(-m.gripper_force_limit, m.gripper_force_limit);
+        } else {
+            self.gripper_setpoint = st.gripper;
+            st.gripper_target = st.gripper;
+        }
+        out
     }
 
     /// Plug the arm into or out of its bus (a cable fault).
@@ -362,7 +499,11 @@ impl SimArm {
             }
         }
         let last = self.last_t.unwrap_or(now);
-        let mut t = last;
+        let mut t = if self.cfg.physics.is_some() {
+            now
+        } else {
+            last
+        };
         let dt_max = Duration::from_micros(500);
         while t < now {
             let dt = (now - t).min(dt_max);
