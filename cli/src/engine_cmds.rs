@@ -14,6 +14,7 @@ use engine::retrieval::{open_backend, BackendChoice, CpuOptions};
 use engine::trajectory::{expand_paths, Role, Trajectory};
 use engine::Config;
 use indicatif::{ProgressBar, ProgressStyle};
+use runtime::recording::encode::Keep;
 
 /// `autointervene memory ...`
 #[derive(Debug, Subcommand)]
@@ -36,7 +37,13 @@ pub enum MemoryCmd {
         /// Entries per shard (default 2^18, capped so a shard's view block stays under 1 GiB).
         #[arg(long, value_name = "N")]
         shard_entries: Option<u32>,
-        /// Trajectory files or directories.
+        /// Re-encode recordings with this policy package's encoder: the inputs are then
+        /// recordings (.mcap files or directories) of demonstrations and intervention segments,
+        /// each recorded step's frames and state proposed on by the package (its embeddings),
+        /// with the recorded actions.
+        #[arg(long, value_name = "PKG")]
+        policy: Option<PathBuf>,
+        /// Trajectory files or directories (recordings with --policy).
         #[arg(required = true, value_name = "TRAJ")]
         trajectories: Vec<PathBuf>,
     },
@@ -91,7 +98,13 @@ pub struct CalibrateArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub retrieval: RetrievalArgs,
-    /// Held-out calibration trajectories (files or directories) with `proposals`.
+    /// Recompute the calibration proposals with this policy package: the inputs are then
+    /// held-out demonstration recordings (.mcap files or directories), re-encoded and proposed
+    /// on step by step.
+    #[arg(long, value_name = "PKG")]
+    pub policy: Option<PathBuf>,
+    /// Held-out calibration trajectories (files or directories) with `proposals` (recordings
+    /// with --policy).
     #[arg(required = true, value_name = "CAL")]
     pub trajectories: Vec<PathBuf>,
 }
@@ -133,6 +146,17 @@ pub struct ReplayArgs {
 pub struct BenchArgs {
     #[command(flatten)]
     pub options: bench::BenchOptions,
+    /// Instead of retrieval: time the intervention loop's command stream on real time (the
+    /// bench rig's simulated arms on their own threads, a scripted policy whose proposals take
+    /// --policy-latency-ms): step and cycle periods (p50, p99), deadline misses.
+    #[arg(long)]
+    pub loop_timing: bool,
+    /// Wall time of each proposal in the loop-timing benchmark.
+    #[arg(long, default_value_t = 200)]
+    pub policy_latency_ms: u64,
+    /// Seconds the loop-timing benchmark runs.
+    #[arg(long, default_value_t = 20.0)]
+    pub loop_seconds: f64,
 }
 
 fn parse_dtype(s: &str) -> Result<Dtype, String> {
@@ -178,6 +202,47 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             out,
             dtype,
             shard_entries,
+            policy: Some(package),
+            trajectories,
+        } => {
+            let config = Config::load(&config)?;
+            let encoded = encode_recordings(&package, &trajectories, Keep::Memory)?;
+            if let Some(t) = encoded.first() {
+                if t.views != config.monitor.views {
+                    bail!(
+                        "{}: the package gives C = {} views but monitor.views = {}; nothing written",
+                        package.display(),
+                        t.views,
+                        config.monitor.views
+                    );
+                }
+            }
+            let memory = Memory::build(
+                &encoded,
+                BuildOptions {
+                    chunk_steps: config.monitor.chunk_steps,
+                    dtype,
+                    shard_entries,
+                },
+            )?;
+            memory.save(&out)?;
+            let s = memory.summary();
+            tracing::info!(
+                "wrote {}: {} entries from {} recordings re-encoded by {} ({} bytes)",
+                out.display(),
+                s.entries,
+                encoded.len(),
+                package.display(),
+                s.bytes
+            );
+            Ok(())
+        }
+        MemoryCmd::Build {
+            config,
+            out,
+            dtype,
+            shard_entries,
+            policy: None,
             trajectories,
         } => {
             let config = Config::load(&config)?;
@@ -300,6 +365,41 @@ fn open_monitor(
     Ok((config, memory, monitor))
 }
 
+/// Re-encodes recordings with a policy package (`memory build --policy`, `calibrate
+/// --policy`): demonstrations and intervention segments only, successful ones only.
+fn encode_recordings(package: &Path, args: &[PathBuf], keep: Keep) -> Result<Vec<Trajectory>> {
+    let mut policy =
+        policy_adapters::Policy::load(package, &policy_adapters::LoadOptions::default())
+            .with_context(|| format!("cannot load the policy package {}", package.display()))?;
+    let cameras = policy.config().cameras.clone();
+    let paths = runtime::recording::expand_paths(args)?;
+    let progress = bar(paths.len(), "encoding");
+    let mut out = Vec::new();
+    for (i, p) in paths.iter().enumerate() {
+        let rec = runtime::recording::Recording::open(p)?;
+        match rec.kind() {
+            runtime::recording::Kind::Rollout => bail!(
+                "{}: a rollout; only demonstrations and intervention segments (autointervene segments extract) are encoded",
+                p.display()
+            ),
+            _ if !rec.end.outcome.is_success() => {
+                tracing::warn!(
+                    "{}: ended {:?}, not in success: left out",
+                    p.display(),
+                    rec.end.outcome
+                );
+            }
+            _ => out.push(runtime::recording::encode::encode(&rec, &mut policy, &cameras, keep)?),
+        }
+        progress.set_position(i as u64 + 1);
+    }
+    progress.finish_and_clear();
+    if out.is_empty() {
+        bail!("no successful recording to encode");
+    }
+    Ok(out)
+}
+
 fn load_queries(paths: &[PathBuf], memory: &Memory) -> Result<Vec<Trajectory>> {
     let role = Role::Query {
         chunk_steps: memory.chunk_steps(),
@@ -321,8 +421,16 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         None,
         Mode::Policy,
     )?;
-    let paths = expand_paths(&args.trajectories)?;
-    let trajectories = load_queries(&paths, &memory)?;
+    let trajectories = match &args.policy {
+        Some(package) => {
+            let ts = encode_recordings(package, &args.trajectories, Keep::Proposals)?;
+            for t in &ts {
+                engine::replay::check_trajectory(t, &memory)?;
+            }
+            ts
+        }
+        None => load_queries(&expand_paths(&args.trajectories)?, &memory)?,
+    };
     for t in &trajectories {
         if memory.trajectories().iter().any(|m| m.name == t.name) {
             tracing::warn!(
@@ -463,6 +571,19 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
+    if args.loop_timing {
+        let t = runtime::timing::loop_timing(
+            std::time::Duration::from_millis(args.policy_latency_ms),
+            args.loop_seconds,
+        )?;
+        println!("{}", t.table());
+        if let Some(path) = &args.options.json {
+            let mut json = serde_json::to_vec_pretty(&t)?;
+            json.push(b'\n');
+            write_atomic(path, &json)?;
+        }
+        return Ok(());
+    }
     let report = bench::run(&args.options)?;
     let mut stdout = std::io::stdout().lock();
     writeln!(stdout, "{}", report.table())?;

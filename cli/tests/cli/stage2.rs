@@ -155,3 +155,169 @@ fn replay_of_a_recording_scores_its_proposals_as_the_trajectory_replay_does() {
     let e = run_err(&mut cmd);
     assert!(e.contains("cut.mcap") && e.contains("truncated"), "{e}");
 }
+
+fn record(dir: &Path, ep: &runtime::recording::synthetic::SyntheticEpisode) -> std::path::PathBuf {
+    use runtime::record::RecordSink;
+    let (records, _) = ep.records();
+    let mut sink = runtime::recording::McapSink::new(dir, "run", WriterOptions::default()).unwrap();
+    for r in &records {
+        sink.write(r).unwrap();
+    }
+    sink.close().unwrap();
+    sink.path_of(ep.episode)
+}
+
+fn demo(episode: u64, seed: u64) -> runtime::recording::synthetic::SyntheticEpisode {
+    let mut d = runtime::recording::synthetic::SyntheticEpisode::demonstration();
+    d.episode = episode;
+    d.seed = seed;
+    d
+}
+
+fn stage2_package(dir: &Path) -> std::path::PathBuf {
+    let pkg = dir.join("pkg");
+    run_ok(
+        python()
+            .arg(root().join("runtime/tests/stage2_package.py"))
+            .arg("make")
+            .arg(&pkg),
+    );
+    pkg
+}
+
+const STAGE2_CONFIG: &str = "[monitor]\nviews = 2\nchunk_steps = 8\n";
+
+#[test]
+fn memory_build_and_calibrate_re_encode_recordings_as_onnxruntime_does() {
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    let pkg = stage2_package(w);
+    // Memory inputs: two demonstrations and the segments of a rollout; a held-out demo.
+    let demos = w.join("demos");
+    record(&demos, &demo(0, 1));
+    record(&demos, &demo(1, 2));
+    let mut rollout = runtime::recording::synthetic::SyntheticEpisode::rollout();
+    rollout.episode = 7;
+    rollout.seed = 3;
+    let rec = runtime::recording::Recording::open(&record(&w.join("rollouts"), &rollout)).unwrap();
+    let segs = w.join("segments");
+    runtime::segments::extract(&rec, &segs, &Default::default()).unwrap();
+    let cal = w.join("cal");
+    let cal_rec = record(&cal, &demo(2, 4));
+    let cfg = write_config(w, "c.toml", STAGE2_CONFIG);
+    let mem = w.join("m.aimem");
+    run_ok(
+        bin()
+            .args(["memory", "build", "--config"])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(&mem)
+            .arg("--policy")
+            .arg(&pkg)
+            .arg(&demos)
+            .arg(&segs),
+    );
+    let memory = engine::memory::Memory::open(&mem).unwrap();
+    let names: Vec<&str> = memory
+        .trajectories()
+        .iter()
+        .map(|t| t.name.as_str())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "run-000000",
+            "run-000001",
+            "run-000007.seg000010-000025",
+            "run-000007.seg000040-000060"
+        ]
+    );
+    // Every stored embedding against onnxruntime on Pillow-decoded frames (the decoders differ
+    // in the last bit of a few pixels, hence the tolerance), every action against /step.
+    let mut inputs: Vec<std::path::PathBuf> =
+        runtime::recording::expand_paths(&[&demos, &segs]).unwrap();
+    inputs.sort_by(|a, b| a.file_name().cmp(&b.file_name()));
+    let mut worst = 0.0f64;
+    for (i, path) in inputs.iter().enumerate() {
+        let out = run_ok(
+            python()
+                .arg(root().join("runtime/tests/stage2_package.py"))
+                .arg("embed")
+                .arg(&pkg)
+                .arg(path),
+        );
+        let want: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let rec = runtime::recording::Recording::open(path).unwrap();
+        for entry in 0..memory.len() as u32 {
+            let (t, u) = memory.locate(entry);
+            if t != i {
+                continue;
+            }
+            for v in 0..2 {
+                let mut got = vec![0.0f64; 8];
+                memory.embedding_f64(entry, v, &mut got);
+                let w: Vec<f64> = (0..8)
+                    .map(|k| want["embeddings"][u as usize][v * 8 + k].as_f64().unwrap())
+                    .collect();
+                let norm = |x: &[f64]| x.iter().map(|a| a * a).sum::<f64>().sqrt();
+                let (ng, nw) = (norm(&got), norm(&w));
+                for k in 0..8 {
+                    worst = worst.max((got[k] / ng - w[k] / nw).abs());
+                }
+            }
+            let acts = memory.entry_actions(entry);
+            assert_eq!(
+                &acts[..14],
+                &rec.steps[u as usize].action[..],
+                "{path:?} step {u}"
+            );
+        }
+    }
+    assert!(worst < 5e-3, "largest embedding difference {worst}");
+
+    // calibrate --policy on the held-out recording = calibrate on the trajectory that
+    // onnxruntime computes from the same recording.
+    let th = w.join("th.json");
+    run_ok(
+        bin()
+            .args(["calibrate", "--backend", "cpu", "--config"])
+            .arg(&cfg)
+            .arg("--memory")
+            .arg(&mem)
+            .arg("--out")
+            .arg(&th)
+            .arg("--policy")
+            .arg(&pkg)
+            .arg(&cal),
+    );
+    let traj = w.join("cal.safetensors");
+    run_ok(
+        python()
+            .arg(root().join("runtime/tests/stage2_package.py"))
+            .arg("embed")
+            .arg(&pkg)
+            .arg(&cal_rec)
+            .arg(&traj),
+    );
+    let th_ref = w.join("th-ref.json");
+    run_ok(&mut calibrate("cpu", &cfg, &mem, &th_ref, &traj));
+    assert_same_thresholds(
+        &read_json(&th),
+        &read_json(&th_ref),
+        1e-2,
+        "calibrate --policy",
+    );
+    // A rollout is refused: its segments are what a memory takes.
+    let e = run_err(
+        bin()
+            .args(["memory", "build", "--config"])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(w.join("x.aimem"))
+            .arg("--policy")
+            .arg(&pkg)
+            .arg(w.join("rollouts")),
+    );
+    assert!(e.contains("a rollout"), "{e}");
+    assert!(!w.join("x.aimem").exists());
+}

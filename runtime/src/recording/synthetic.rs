@@ -100,7 +100,8 @@ impl SyntheticEpisode {
         ((x >> 40) as f32 / (1u64 << 23) as f32) - 1.0
     }
 
-    /// The frame of camera `c` at step `s`: a gradient that moves with the step.
+    /// The frame of camera `c` at step `s`: a gradient whose blue moves with the step, the camera
+    /// and the seed.
     pub fn frame(&self, c: usize, s: u64, time: Duration) -> Frame {
         let (w, h) = (self.width, self.height);
         let mut rgb = vec![0u8; w * h * 3];
@@ -109,7 +110,7 @@ impl SyntheticEpisode {
                 let p = (y * w + x) * 3;
                 rgb[p] = ((x * 255) / w.max(1)) as u8;
                 rgb[p + 1] = ((y * 255) / h.max(1)) as u8;
-                rgb[p + 2] = ((s as usize * 8 + c * 60) % 256) as u8;
+                rgb[p + 2] = ((s as usize * 8 + c * 60 + self.seed as usize * 37) % 256) as u8;
             }
         }
         Frame {

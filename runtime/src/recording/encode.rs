@@ -1,0 +1,177 @@
+//! Re-encoding a recording with a policy package: every recorded step's camera frames and
+//! state through the package's adapter, giving a trajectory with that encoder's embeddings
+//! (a memory input, each adaptation round) and, on request, its proposals (calibration input).
+//!
+//! Each recording starts a fresh episode for the adapter (`reset`), so a package with an
+//! observation history sees the steps in order, as it would have in the loop. The adapter's
+//! `propose` is the encoder: `policy_adapters` has no encode-only path, and for ACT (one
+//! network pass) there is nothing to save; the iterative heads run their sampler too.
+
+use super::{Kind, Recording, RecordingError};
+use engine::trajectory::{Source, Trajectory, TrajectoryMeta};
+use policy_adapters::{Observation, Pixels, PolicyAdapter};
+
+/// Why a recording could not be re-encoded.
+#[derive(Debug, thiserror::Error)]
+pub enum EncodeError {
+    /// The recording could not be read.
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+    /// The recording does not fit the package, or the package failed.
+    #[error("{path}: {reason}")]
+    Mismatch {
+        /// The recording.
+        path: String,
+        /// Why.
+        reason: String,
+    },
+}
+
+/// What to keep of each proposal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Keep {
+    /// Embeddings and the recorded actions (a memory trajectory).
+    Memory,
+    /// Embeddings, the recorded actions and the proposed chunks (a calibration trajectory).
+    Proposals,
+}
+
+/// Re-encodes `rec` with `policy`, whose cameras are `cameras` (the package's order; the
+/// recording's frames are matched by name). Actions are the recorded `/step` actions.
+pub fn encode(
+    rec: &Recording,
+    policy: &mut dyn PolicyAdapter,
+    cameras: &[String],
+    keep: Keep,
+) -> Result<Trajectory, EncodeError> {
+    let path = rec.path.display().to_string();
+    let bad = |reason: String| EncodeError::Mismatch {
+        path: path.clone(),
+        reason,
+    };
+    let order: Vec<usize> = cameras
+        .iter()
+        .map(|c| {
+            rec.start
+                .cameras
+                .iter()
+                .position(|r| r == c)
+                .ok_or_else(|| {
+                    bad(format!(
+                        "the package's camera {c:?} is not recorded (cameras: {:?})",
+                        rec.start.cameras
+                    ))
+                })
+        })
+        .collect::<Result<_, _>>()?;
+    let steps: std::collections::HashMap<u64, usize> = rec
+        .steps
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.step, i))
+        .collect();
+    policy.reset();
+    let (mut embeddings, mut actions, mut proposals) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut views, mut dim, mut horizon, mut action_dim) = (0, 0, 0, 0);
+    let mut pixels = Vec::new();
+    let mut n = 0usize;
+    let mut last_step = None;
+    for set in rec.frames(0..u64::MAX)? {
+        let set = set?;
+        let Some(&row) = steps.get(&set.step) else {
+            return Err(bad(format!(
+                "frames of step {} without its /step row",
+                set.step
+            )));
+        };
+        if last_step.is_some_and(|l| set.step != l + 1) {
+            return Err(bad(format!(
+                "frames of step {} follow step {} (steps must be consecutive)",
+                set.step,
+                last_step.unwrap_or(0)
+            )));
+        }
+        last_step = Some(set.step);
+        let first = &set.frames[order[0]];
+        let (h, w) = (first.height, first.width);
+        pixels.clear();
+        for &k in &order {
+            let f = &set.frames[k];
+            if (f.height, f.width) != (h, w) {
+                return Err(bad(format!(
+                    "step {}: camera {:?} is {}x{}, camera {:?} {}x{} (the package takes one size)",
+                    set.step,
+                    rec.start.cameras[k],
+                    f.width,
+                    f.height,
+                    rec.start.cameras[order[0]],
+                    w,
+                    h
+                )));
+            }
+            // HWC -> CHW.
+            for c in 0..3 {
+                pixels.extend(f.rgb.iter().skip(c).step_by(3));
+            }
+        }
+        let step = &rec.steps[row];
+        let obs = Observation {
+            cameras: order.len(),
+            height: h,
+            width: w,
+            pixels: Pixels::U8(&pixels),
+            state: &step.state,
+        };
+        let p = policy
+            .propose(&obs)
+            .map_err(|e| bad(format!("step {}: {e}", set.step)))?;
+        if n == 0 {
+            (views, dim, horizon, action_dim) =
+                (p.views(), p.embedding_dim(), p.horizon(), p.action_dim());
+        }
+        embeddings.extend_from_slice(p.embeddings());
+        if keep == Keep::Proposals {
+            proposals.extend_from_slice(p.actions());
+        }
+        actions.extend_from_slice(&step.action);
+        n += 1;
+    }
+    if n == 0 {
+        return Err(bad("no frames to encode".into()));
+    }
+    let a = rec.steps.first().map(|s| s.action.len()).unwrap_or(0);
+    if actions.len() != n * a {
+        return Err(bad("recorded actions of different sizes".into()));
+    }
+    if keep == Keep::Proposals && action_dim != a {
+        return Err(bad(format!(
+            "the package proposes {action_dim}-dim actions, the recording executed {a}-dim ones"
+        )));
+    }
+    let name = rec
+        .path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "recording".into());
+    let meta = TrajectoryMeta {
+        task: Some(rec.start.setup.task.clone()).filter(|t| !t.is_empty()),
+        source: Some(match rec.kind() {
+            Kind::Segment => Source::Intervention,
+            _ => Source::Demo,
+        }),
+        success: Some(rec.end.outcome.is_success()),
+    };
+    let trajectory = Trajectory::from_parts(
+        &name,
+        meta,
+        n,
+        views,
+        dim,
+        a,
+        embeddings,
+        Some(actions),
+        (keep == Keep::Proposals).then_some((horizon, proposals)),
+    )
+    .map_err(|e| bad(e.to_string()))?;
+    Ok(trajectory)
+}
