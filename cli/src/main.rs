@@ -3,6 +3,7 @@
 //! This binary parses arguments and wires the library crates together; every algorithm lives
 //! in `engine`, `policy_adapters` or `robot`. Each command group has its own module.
 
+mod deploy;
 mod engine_cmds;
 mod piper;
 mod policy;
@@ -35,6 +36,8 @@ enum Command {
     Replay(engine_cmds::ReplayArgs),
     /// Benchmark retrieval and scoring on synthetic memories; prints a table.
     Bench(engine_cmds::BenchArgs),
+    /// Deploy a policy on a rig under the monitor: the intervention loop, recorded to MCAP.
+    Deploy(Box<deploy::DeployArgs>),
     /// Run and benchmark deployed policies (ACT, Diffusion Policy, Flow Matching heads).
     #[command(subcommand)]
     Policy(policy::PolicyCmd),
@@ -64,6 +67,7 @@ fn main() -> std::process::ExitCode {
         Command::Calibrate(args) => engine_cmds::calibrate(args),
         Command::Replay(args) => engine_cmds::replay(args),
         Command::Bench(args) => engine_cmds::bench(args),
+        Command::Deploy(args) => deploy::run(*args),
         Command::Policy(cmd) => policy::run(cmd),
         Command::Piper(cmd) => piper::run(cmd),
         Command::Segments(cmd) => stage2::segments(cmd),

@@ -85,7 +85,7 @@ fn parse_device(s: &str) -> Result<Device, String> {
 }
 
 impl RuntimeArgs {
-    fn options(&self) -> LoadOptions {
+    pub(crate) fn options(&self) -> LoadOptions {
         LoadOptions {
             runtime: self.runtime,
             device: self.device,

@@ -74,10 +74,11 @@ pub struct Hardware<C: CameraSource> {
 }
 
 impl<C: CameraSource> Hardware<C> {
-    /// Real time with these cameras, for `task`.
-    pub fn new(cameras: C, task: &str) -> Self {
+    /// Real time on `clock` (the one the rig and the cameras use) with these cameras, for
+    /// `task`.
+    pub fn new(clock: Arc<MonotonicClock>, cameras: C, task: &str) -> Self {
         Hardware {
-            clock: Arc::new(MonotonicClock::new()),
+            clock,
             ticker: None,
             cameras,
             task: task.to_string(),
@@ -93,7 +94,9 @@ impl<C: CameraSource> Environment for Hardware<C> {
         false
     }
     fn advance(&mut self, period: Duration) -> u64 {
-        self.ticker.get_or_insert_with(|| Ticker::new(period)).wait()
+        self.ticker
+            .get_or_insert_with(|| Ticker::new(period))
+            .wait()
     }
     fn cameras(&mut self) -> &mut dyn CameraSource {
         &mut self.cameras

@@ -205,6 +205,43 @@ impl Loop {
         recorder.finish()
     }
 
+    /// Between episodes on a real rig: cycles the rig under operator authority (the followers
+    /// track the leaders, so the operator can reset the scene) until the operator hands control
+    /// back, which starts the next episode (`true`), or ends the run with an end or an e-stop
+    /// (`false`). Nothing is recorded.
+    pub fn wait_for_start(&mut self, parts: &mut Parts<'_>) -> bool {
+        let clock = parts.env.clock();
+        let period = self.cfg.runtime.rig_period();
+        let t0 = clock.now();
+        if parts.rig.authority() != Authority::Operator {
+            let _ = parts.rig.set_authority(Authority::Operator);
+        }
+        let mut cmds = Vec::new();
+        loop {
+            parts.env.advance(period);
+            parts.rig.cycle();
+            let now = clock.now();
+            let view = OperatorView {
+                time: now,
+                episode_time: now.saturating_sub(t0),
+                authority: Authority::Operator,
+                step: 0,
+            };
+            parts.operator.poll(&view, &mut cmds);
+            for c in cmds.drain(..) {
+                match c {
+                    OperatorCommand::HandBack => return true,
+                    OperatorCommand::EStop => {
+                        let _ = parts.rig.emergency_stop();
+                        return false;
+                    }
+                    OperatorCommand::End { .. } => return false,
+                    OperatorCommand::TakeOver => {}
+                }
+            }
+        }
+    }
+
     /// Runs episode `index` to its end and returns its summary once its recording is written.
     pub fn run_episode(
         &mut self,
@@ -314,7 +351,11 @@ impl Loop {
             if ep.end.is_some() {
                 break;
             }
-            let step = ((now.saturating_sub(ep.t0)).as_secs_f64() * ep.hz + 1e-9).floor() as u64;
+            // Step `s` starts at the cycle nearest its time `t0 + s / hz` (the 200 Hz grid
+            // does not divide 30 Hz: starts are up to half a cycle early or late).
+            let half = 0.5 * ep.hz / self.cfg.runtime.rig_hz;
+            let step =
+                ((now.saturating_sub(ep.t0)).as_secs_f64() * ep.hz + half + 1e-9).floor() as u64;
             // Normally one step at a time; after missed cycles every step in between is
             // still started and recorded, so that a recording has one row per step. A step's
             // row is written after this cycle's proposals were requested and collected, so

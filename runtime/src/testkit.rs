@@ -146,6 +146,29 @@ impl CameraSource for BenchCameras {
     }
 }
 
+impl BenchCameras {
+    /// Cameras that render the home pose (for rigs whose joints they cannot see, such as
+    /// arms on their own threads): the images are fixed, their timestamps and `seq` real.
+    pub fn new() -> Self {
+        let mut q = [0.0; 14];
+        q[..7].copy_from_slice(&HOME);
+        q[7..].copy_from_slice(&HOME);
+        BenchCameras {
+            names: CAMERAS.iter().map(|s| s.to_string()).collect(),
+            q,
+            now: Duration::MAX,
+            seq: 0,
+            frozen: Arc::new(Mutex::new(vec![false; 3])),
+        }
+    }
+}
+
+impl Default for BenchCameras {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl BenchEnvironment {
     /// The environment and a rig over its buses (firmware V1.8-6, default rig settings).
     pub fn new() -> (BenchEnvironment, PiperRig) {
@@ -157,13 +180,7 @@ impl BenchEnvironment {
         let rig = PiperRig::new(RigConfig::default(), Box::new(l), Box::new(r), clock);
         let env = BenchEnvironment {
             sim,
-            cameras: BenchCameras {
-                names: CAMERAS.iter().map(|s| s.to_string()).collect(),
-                q: [0.0; 14],
-                now: Duration::ZERO,
-                seq: 0,
-                frozen: Arc::new(Mutex::new(vec![false; 3])),
-            },
+            cameras: BenchCameras::new(),
             outcome_at: None,
             events: Vec::new(),
             t_reset: Duration::ZERO,
