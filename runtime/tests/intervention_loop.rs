@@ -56,6 +56,27 @@ fn run(
     operator: &mut dyn OperatorInput,
     setup: impl FnOnce(&mut BenchEnvironment, &mut PiperRig),
 ) -> Run {
+    let sink = MemorySink::default();
+    let summary = run_into(
+        cfg,
+        thresholds,
+        knobs,
+        operator,
+        setup,
+        Box::new(sink.clone()),
+    );
+    let records = sink.records.lock().unwrap().clone();
+    Run { records, summary }
+}
+
+fn run_into(
+    cfg: DeployConfig,
+    thresholds: Thresholds,
+    knobs: Knobs,
+    operator: &mut dyn OperatorInput,
+    setup: impl FnOnce(&mut BenchEnvironment, &mut PiperRig),
+    sink: Box<dyn RecordSink>,
+) -> EpisodeSummary {
     let memory = memory();
     let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).unwrap();
     let monitor = Monitor::new(
@@ -90,10 +111,9 @@ fn run(
         },
         thresholds: Some(thresholds),
     };
-    let sink = MemorySink::default();
     let (mut env, mut rig) = BenchEnvironment::new();
     setup(&mut env, &mut rig);
-    let mut lp = Loop::new(cfg, Some(deployed), Box::new(sink.clone()), true);
+    let mut lp = Loop::new(cfg, Some(deployed), sink, true);
     let mut parts = Parts {
         env: &mut env,
         rig: &mut rig,
@@ -101,8 +121,7 @@ fn run(
     };
     let summary = lp.run_episode(&mut parts, 0).unwrap();
     lp.finish().unwrap();
-    let records = sink.records.lock().unwrap().clone();
-    Run { records, summary }
+    summary
 }
 
 /// Policy mode accepts everything, operator mode nothing: once the operator has control it
@@ -647,41 +666,8 @@ fn the_monitor_cuts_in_on_a_drifting_policy_and_out_after_the_operator_recovers(
     let th = calibrated(&cfg);
     let knobs = Knobs::default();
     let (k1, k2) = (knobs.clone(), knobs.clone());
-    struct Recovering {
-        script: Script,
-        hands: Arc<std::sync::Mutex<Vec<robot::sim_arm::OperatorHand>>>,
-    }
-    impl OperatorInput for Recovering {
-        fn poll(&mut self, view: &robot::operator::OperatorView, out: &mut Vec<OperatorCommand>) {
-            let hands = self.hands.lock().unwrap();
-            // Back to the pose of 3 s first, then on along the task at the demonstrated pace.
-            let resume = (view.episode_time.as_secs_f64() - 4.0).max(0.0);
-            let target = testkit::reference(3.0 + resume, 1.0);
-            for (side, hand) in hands.iter().enumerate() {
-                if view.authority == Authority::Operator
-                    && view.episode_time > Duration::from_secs(3)
-                {
-                    let o = side * 7;
-                    let q = std::array::from_fn(|j| f64::from(target[o + j]));
-                    hand.grab(q, f64::from(target[o + 6]));
-                } else {
-                    hand.release();
-                }
-            }
-            self.script.poll(view, out);
-        }
-    }
     let hands = Arc::new(std::sync::Mutex::new(Vec::new()));
-    let mut op = Recovering {
-        script: script(
-            vec![
-                (3.0, Box::new(move || k1.set(|k| k.bias[2] = 0.15))),
-                (5.0, Box::new(move || k2.set(|k| k.bias[2] = 0.0))),
-            ],
-            vec![],
-        ),
-        hands: hands.clone(),
-    };
+    let mut op = recovering(&knobs, hands.clone());
     let r = run(cfg, th, knobs.clone(), &mut op, |env, _| {
         *hands.lock().unwrap() = (0..2).map(|s| env.sim().arms[s][1].hand()).collect();
     });
@@ -827,4 +813,136 @@ fn e_stop_latches_and_ends_the_episode() {
     assert_eq!(r.summary.end.outcome, robot::operator::Outcome::Aborted);
     assert!(r.summary.end.time < Duration::from_millis(1100) + Duration::from_secs(1));
     assert!(steps(&r).last().unwrap().step <= 31);
+}
+
+/// The drift scenario's operator: turns a 0.15 rad bias on the policy's left joint 2 on at 3 s
+/// and off at 5 s; whenever it has control after 3 s it pulls both leaders back onto the
+/// demonstrated pose of 3 s and from 4 s on carries on along the task at the demonstrated
+/// pace; it lets go whenever the policy has control.
+struct Recovering {
+    script: Script,
+    hands: Arc<std::sync::Mutex<Vec<robot::sim_arm::OperatorHand>>>,
+}
+
+impl OperatorInput for Recovering {
+    fn poll(&mut self, view: &robot::operator::OperatorView, out: &mut Vec<OperatorCommand>) {
+        let hands = self.hands.lock().unwrap();
+        let resume = (view.episode_time.as_secs_f64() - 4.0).max(0.0);
+        let target = testkit::reference(3.0 + resume, 1.0);
+        for (side, hand) in hands.iter().enumerate() {
+            if view.authority == Authority::Operator && view.episode_time > Duration::from_secs(3) {
+                let o = side * 7;
+                let q = std::array::from_fn(|j| f64::from(target[o + j]));
+                hand.grab(q, f64::from(target[o + 6]));
+            } else {
+                hand.release();
+            }
+        }
+        self.script.poll(view, out);
+    }
+}
+
+fn recovering(
+    knobs: &Knobs,
+    hands: Arc<std::sync::Mutex<Vec<robot::sim_arm::OperatorHand>>>,
+) -> Recovering {
+    let (k1, k2) = (knobs.clone(), knobs.clone());
+    Recovering {
+        script: script(
+            vec![
+                (3.0, Box::new(move || k1.set(|k| k.bias[2] = 0.15))),
+                (5.0, Box::new(move || k2.set(|k| k.bias[2] = 0.0))),
+            ],
+            vec![],
+        ),
+        hands,
+    }
+}
+
+#[test]
+fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_decisions() {
+    // The drift scenario (a cut-in and a cut-out), recorded to MCAP by the real writer.
+    let cfg = config("[runtime]\ntime_limit_s = 8.0\n");
+    let th = calibrated(&cfg);
+    let knobs = Knobs::default();
+    let hands = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let mut op = recovering(&knobs, hands.clone());
+    let dir = tempfile::tempdir().unwrap();
+    let sink = runtime::recording::McapSink::new(dir.path(), "ep", Default::default()).unwrap();
+    let path = sink.path_of(0);
+    let summary = run_into(
+        cfg.clone(),
+        th,
+        knobs,
+        &mut op,
+        |env, _| *hands.lock().unwrap() = (0..2).map(|s| env.sim().arms[s][1].hand()).collect(),
+        Box::new(sink),
+    );
+    let stats = &summary.end.stats;
+    assert_eq!((stats.cut_ins, stats.cut_outs), (1, 1));
+
+    // Python's mcap package: channels and counts against the loop's own tally.
+    let out = integration_tests::run_ok(
+        integration_tests::python()
+            .arg(integration_tests::root().join("runtime/tests/read_recording.py"))
+            .arg(&path),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["invalid"], serde_json::json!([]), "schema violations");
+    let count = |t: &str| v["channels"][t]["count"].as_u64().unwrap_or(0);
+    assert_eq!(count("/step"), stats.steps);
+    assert_eq!(count("/frames"), stats.steps);
+    assert_eq!(count("/command"), stats.cycles);
+    assert_eq!(count("/proposal"), stats.proposals);
+    assert_eq!(count("/evaluation"), stats.evaluations);
+    assert_eq!(count("/fault"), stats.faults);
+    // The episode start's hand-over to the policy, the two monitor switches, and the hold at
+    // the end (the operator keeps the arms between episodes).
+    assert_eq!(count("/authority"), 4);
+    for cam in testkit::CAMERAS {
+        let t = format!("/camera/{cam}");
+        assert_eq!(count(&t), stats.steps, "{t}");
+        assert_eq!(
+            v["images"][&t]["sizes"],
+            serde_json::json!([[testkit::WIDTH, testkit::HEIGHT]])
+        );
+    }
+    assert_eq!(v["episode_end"]["outcome"], "timeout");
+
+    // The Rust reader, and `replay` of the recording: a fresh monitor over the same memory and
+    // thresholds, fed the recorded proposals, makes the recorded decisions with the same scores.
+    let rec = runtime::recording::Recording::open(&path).unwrap();
+    assert_eq!(rec.evaluations.len() as u64, stats.evaluations);
+    let memory = memory();
+    let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).unwrap();
+    let mut monitor = Monitor::new(
+        Box::new(backend),
+        &cfg.engine.monitor,
+        Some(th),
+        Mode::Policy,
+    )
+    .unwrap();
+    let mut query = engine::query::Query::with_shape(3, testkit::DIM, 10, 14);
+    let mut n = 0;
+    runtime::recording::replay::replay(
+        &mut monitor,
+        &memory,
+        &rec,
+        Mode::Policy,
+        true,
+        &mut query,
+        &mut |recorded, again| {
+            n += 1;
+            assert_eq!(recorded.frame, again.step);
+            assert_eq!(recorded.accepted, again.accepted, "step {}", again.step);
+            assert_eq!(recorded.authority, again.authority, "step {}", again.step);
+            assert_eq!(recorded.counter, again.counter, "step {}", again.step);
+            let s = again.scores.as_ref().unwrap();
+            assert_eq!(recorded.visual_support, Some(s.visual_support));
+            assert_eq!(recorded.action_risk, Some(s.action_risk));
+            assert_eq!(recorded.action_risk_smoothed, again.smoothed_risk);
+        },
+    )
+    .unwrap();
+    assert_eq!(n, rec.evaluations.len());
 }
