@@ -7,6 +7,8 @@
 #   scripts/demo.sh            (writes into out/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# The binary includes the simulator, which links libmujoco (from the mujoco wheel, into .venv).
+scripts/setup-mujoco.sh
 cargo build --release -q -p autointervene
 bin=target/release/autointervene
 data=examples/data

@@ -20,13 +20,5 @@ fi
 echo "== pip install -r scripts/requirements-test.txt"
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -r scripts/requirements-test.txt
-# sim: mujoco-rs links libmujoco.so from MUJOCO_DYNAMIC_LINK_DIR (.cargo/config.toml points it
-# at .venv/mujoco-lib); the wheel ships only the versioned library, so link both names.
-_mj=$(ls .venv/lib/python3*/site-packages/mujoco/libmujoco.so.* 2>/dev/null | head -n 1)
-if [ -z "$_mj" ]; then
-  echo "setup-test-env: the mujoco wheel has no libmujoco.so.*" >&2
-  exit 1
-fi
-mkdir -p .venv/mujoco-lib
-ln -sf "$(cd "$(dirname "$_mj")" && pwd)/$(basename "$_mj")" ".venv/mujoco-lib/$(basename "$_mj")"
-ln -sf "$(basename "$_mj")" .venv/mujoco-lib/libmujoco.so
+# sim: libmujoco from the mujoco wheel, linked into .venv/mujoco-lib (MUJOCO_DYNAMIC_LINK_DIR).
+scripts/setup-mujoco.sh
