@@ -665,7 +665,6 @@ fn the_monitor_cuts_in_on_a_drifting_policy_and_out_after_the_operator_recovers(
     let cfg = config("[runtime]\ntime_limit_s = 8.0\n");
     let th = calibrated(&cfg);
     let knobs = Knobs::default();
-    let (k1, k2) = (knobs.clone(), knobs.clone());
     let hands = Arc::new(std::sync::Mutex::new(Vec::new()));
     let mut op = recovering(&knobs, hands.clone());
     let r = run(cfg, th, knobs.clone(), &mut op, |env, _| {
