@@ -78,6 +78,8 @@ pub struct LoopTiming {
     pub faults: u64,
     /// Measured inference latency of the proposals (wall), for reference.
     pub inference: Spread,
+    /// Median number of chunk actions skipped on arrival (latency-aware alignment).
+    pub late_steps_median: f64,
 }
 
 /// Keeps only what timing needs from the records (cycle times, proposal latencies).
@@ -85,6 +87,7 @@ pub struct LoopTiming {
 struct TimingSink {
     cycles: Arc<Mutex<Vec<f64>>>,
     latencies: Arc<Mutex<Vec<f64>>>,
+    late_steps: Arc<Mutex<Vec<f64>>>,
 }
 
 impl RecordSink for TimingSink {
@@ -100,6 +103,11 @@ impl RecordSink for TimingSink {
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .push(p.latency.as_secs_f64()),
+            Record::Evaluation(e) => self
+                .late_steps
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(e.late_steps as f64),
             _ => {}
         }
         Ok(())
@@ -265,6 +273,14 @@ pub fn loop_timing(
         evaluations: s.evaluations,
         faults: s.faults,
         inference: Spread::of(&mut lat),
+        late_steps_median: {
+            let mut v = sink
+                .late_steps
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .clone();
+            engine::calibration::quantile(&mut v, 0.5).unwrap_or(f64::NAN)
+        },
     })
 }
 
@@ -292,6 +308,10 @@ impl LoopTiming {
         t += &format!(
             "deadline misses (a step > 5 ms late): {} of {} steps; cycles missed: {}; proposals {}, evaluations {}, faults {}\n",
             self.deadline_misses, self.step_lateness.n, self.missed_cycles, self.proposals, self.evaluations, self.faults
+        );
+        t += &format!(
+            "chunk actions skipped on arrival (median): {}\n",
+            self.late_steps_median
         );
         t
     }
