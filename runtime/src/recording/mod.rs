@@ -12,6 +12,7 @@
 //! JSON with a JSON Schema ([`schemas`]), so Foxglove opens a recording as it is.
 
 pub mod encode;
+mod cameras;
 mod image;
 mod reader;
 pub mod replay;
@@ -19,6 +20,7 @@ pub mod schemas;
 pub mod synthetic;
 mod writer;
 
+pub use cameras::ReplayCameras;
 pub use image::{
     decode_compressed_image, decode_jpeg, encode_compressed_image, encode_jpeg, CompressedImage,
     COMPRESSED_IMAGE_DESCRIPTOR,
