@@ -22,3 +22,11 @@ echo "== pip install -r scripts/requirements-test.txt"
 .venv/bin/python -m pip install -q -r scripts/requirements-test.txt
 # sim: libmujoco from the mujoco wheel, linked into .venv/mujoco-lib (MUJOCO_DYNAMIC_LINK_DIR).
 scripts/setup-mujoco.sh
+# runtime: LeRobot 0.4.4 as an overlay over .venv (scripts/requirements-lerobot04.txt says why).
+want=$(sha256sum scripts/requirements-lerobot04.txt | cut -d' ' -f1)
+if [ "$(cat .lerobot04/.installed 2>/dev/null)" != "$want" ]; then
+  echo "== pip install --no-deps --target .lerobot04 -r scripts/requirements-lerobot04.txt"
+  rm -rf .lerobot04
+  .venv/bin/python -m pip install -q --no-deps --target .lerobot04 -r scripts/requirements-lerobot04.txt
+  echo "$want" > .lerobot04/.installed
+fi

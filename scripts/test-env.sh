@@ -24,3 +24,5 @@ unset _pa_site
 # loader warns on every device open without a runtime dir.
 export AUTOINTERVENE_REQUIRE_GPU=1
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}"
+# runtime: the LeRobot 0.4.4 overlay (scripts/setup-test-env.sh) for the LeRobot export test.
+export AUTOINTERVENE_LEROBOT04="$root/.lerobot04"

@@ -50,6 +50,9 @@ enum Command {
     /// Plan the next adaptation round (Stage II).
     #[command(subcommand)]
     Adapt(stage2::AdaptCmd),
+    /// Export recordings for training (a LeRobot dataset).
+    #[command(subcommand)]
+    Export(stage2::ExportCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -72,6 +75,7 @@ fn main() -> std::process::ExitCode {
         Command::Piper(cmd) => piper::run(cmd),
         Command::Segments(cmd) => stage2::segments(cmd),
         Command::Adapt(cmd) => stage2::adapt(cmd),
+        Command::Export(cmd) => stage2::export(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

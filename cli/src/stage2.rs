@@ -48,6 +48,76 @@ fn parse_fraction(s: &str) -> Result<f64, String> {
     Ok(v)
 }
 
+/// `autointervene export ...`
+#[derive(Debug, Subcommand)]
+pub enum ExportCmd {
+    /// Write recordings (demonstrations, intervention segments, rollouts) as a LeRobot dataset
+    /// (format v3.0, LeRobot 0.4's `LeRobotDataset`): one episode per recording, camera frames
+    /// as `image` features (the recorded JPEGs), `observation.state`, `action`, and an
+    /// `intervention` column (1 for segments and operator-executed rollout steps, 0 otherwise).
+    Lerobot {
+        /// The dataset directory to create (must not exist; written whole or not at all).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Export the trajectories of an adaptation manifest (`adapt plan`) with its per-frame
+        /// `sample_weight` column, instead of RECORDING arguments.
+        #[arg(long, value_name = "MANIFEST.json", conflicts_with = "recordings")]
+        manifest: Option<PathBuf>,
+        /// `robot_type` in meta/info.json.
+        #[arg(long, default_value = "piper_bimanual")]
+        robot_type: String,
+        /// Recordings (.mcap files or directories), one episode each, in order.
+        #[arg(value_name = "RECORDING", required_unless_present = "manifest")]
+        recordings: Vec<PathBuf>,
+    },
+}
+
+pub fn export(cmd: ExportCmd) -> Result<()> {
+    use runtime::export::lerobot::{ExportInput, ExportOptions};
+    match cmd {
+        ExportCmd::Lerobot {
+            out,
+            manifest,
+            robot_type,
+            recordings,
+        } => {
+            let inputs: Vec<ExportInput> = match &manifest {
+                Some(m) => Manifest::load(m)?
+                    .trajectories
+                    .iter()
+                    .map(|e| ExportInput {
+                        path: e.path.clone(),
+                        sample_weight: Some(e.sample_weight),
+                        valid_examples: Some(e.examples),
+                    })
+                    .collect(),
+                None => expand_paths(&recordings)?
+                    .into_iter()
+                    .map(|path| ExportInput {
+                        path,
+                        sample_weight: None,
+                        valid_examples: None,
+                    })
+                    .collect(),
+            };
+            let options = ExportOptions {
+                robot_type,
+                ..ExportOptions::default()
+            };
+            let s = runtime::export::lerobot::export(&inputs, &out, &options)?;
+            tracing::info!(
+                "wrote {}: {} episodes, {} frames, {} tasks, {} data files",
+                out.display(),
+                s.episodes,
+                s.frames,
+                s.tasks,
+                s.data_files
+            );
+            Ok(())
+        }
+    }
+}
+
 /// `autointervene adapt ...`
 #[derive(Debug, Subcommand)]
 pub enum AdaptCmd {

@@ -18,6 +18,7 @@
 pub mod adapt;
 pub mod config;
 pub mod episode;
+pub mod export;
 pub mod identity;
 pub mod inference;
 pub mod record;

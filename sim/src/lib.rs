@@ -9,6 +9,7 @@ pub mod env;
 pub mod expert;
 pub mod kin;
 pub mod mjcf;
+pub mod snapshot;
 pub mod task;
 pub mod world;
 

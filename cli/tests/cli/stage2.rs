@@ -321,3 +321,194 @@ fn memory_build_and_calibrate_re_encode_recordings_as_onnxruntime_does() {
     assert!(e.contains("a rollout"), "{e}");
     assert!(!w.join("x.aimem").exists());
 }
+
+/// The Python that has LeRobot 0.4.4: the test venv's, with the overlay that
+/// scripts/setup-test-env.sh installs (`AUTOINTERVENE_LEROBOT04`) first on its path.
+fn lerobot04() -> std::process::Command {
+    let overlay = std::env::var_os("AUTOINTERVENE_LEROBOT04")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root().join(".lerobot04"));
+    assert!(
+        overlay.join("lerobot").is_dir(),
+        "{} has no lerobot 0.4.4: run scripts/setup-test-env.sh (it installs the overlay) and \
+         source scripts/test-env.sh",
+        overlay.display()
+    );
+    let mut c = python();
+    c.env("PYTHONPATH", &overlay);
+    c
+}
+
+#[test]
+fn segments_adapt_plan_and_the_lerobot_export_load_and_train_in_lerobot() {
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    let demos = w.join("demos");
+    record(&demos, &demo(0, 1));
+    record(&demos, &demo(1, 2));
+    let mut rollout = runtime::recording::synthetic::SyntheticEpisode::rollout();
+    rollout.episode = 7;
+    rollout.seed = 3;
+    let rollouts = w.join("rollouts");
+    record(&rollouts, &rollout);
+    let mut failed = rollout.clone();
+    failed.episode = 8;
+    failed.outcome = robot::operator::Outcome::Failure;
+    record(&rollouts, &failed);
+    // segments extract: the failed rollout gives none; one JSON line per segment.
+    let segs = w.join("segments");
+    let out = run_ok(
+        bin()
+            .args(["segments", "extract", "--out"])
+            .arg(&segs)
+            .arg(&rollouts),
+    );
+    let lines = json_lines(&out.stdout);
+    let bounds: Vec<(u64, u64)> = lines
+        .iter()
+        .map(|l| {
+            (
+                l["info"]["first_step"].as_u64().unwrap(),
+                l["info"]["end_step"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(bounds, [(10, 25), (40, 60)]);
+    // adapt plan: D(0) = the demonstrations, the two segments new.
+    let manifest = w.join("round1.json");
+    run_ok(
+        bin()
+            .args(["adapt", "plan", "--out"])
+            .arg(&manifest)
+            .arg("--base")
+            .arg(&demos)
+            .arg("--segments")
+            .arg(&segs),
+    );
+    let m = read_json(&manifest);
+    assert_eq!(m["round"], 1);
+    assert_eq!(m["previous"]["examples"], 120);
+    assert_eq!(m["new"]["examples"], 35);
+    // export lerobot --manifest.
+    let ds = w.join("dataset");
+    run_ok(
+        bin()
+            .args(["export", "lerobot", "--out"])
+            .arg(&ds)
+            .arg("--manifest")
+            .arg(&manifest),
+    );
+    for f in [
+        "meta/info.json",
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ] {
+        assert!(ds.join(f).is_file(), "{f}");
+    }
+    // What LeRobot must read back, from the recordings themselves.
+    let (mut intervention, mut weight, mut state, mut action) = (vec![], vec![], vec![], vec![]);
+    let mut means: serde_json::Map<String, serde_json::Value> = serde_json::Map::new();
+    let mut previous = vec![];
+    for (e, t) in m["trajectories"].as_array().unwrap().iter().enumerate() {
+        let rec =
+            runtime::recording::Recording::open(Path::new(t["path"].as_str().unwrap())).unwrap();
+        let seg = rec.kind() == runtime::recording::Kind::Segment;
+        if t["set"] == "previous" {
+            previous.push(e);
+        }
+        for s in &rec.steps {
+            intervention.push(seg as i64);
+            weight.push(t["sample_weight"].as_f64().unwrap());
+            state.push(s.state.clone());
+            action.push(s.action.clone());
+        }
+        for f in rec.frames(0..u64::MAX).unwrap() {
+            let f = f.unwrap();
+            for (c, name) in rec.start.cameras.iter().enumerate() {
+                let px = &f.frames[c].rgb;
+                let mean: Vec<f64> = (0..3)
+                    .map(|k| {
+                        px.iter().skip(k).step_by(3).map(|&x| x as f64).sum::<f64>()
+                            / (px.len() / 3) as f64
+                            / 255.0
+                    })
+                    .collect();
+                means
+                    .entry(name.clone())
+                    .or_insert_with(|| serde_json::json!([]))
+                    .as_array_mut()
+                    .unwrap()
+                    .push(serde_json::json!(mean));
+            }
+        }
+    }
+    let expect = serde_json::json!({
+        "frames": intervention.len(),
+        "episodes": 4,
+        "fps": 30,
+        "cameras": ["top", "wrist_left"],
+        "tasks": ["fold"],
+        "intervention": intervention,
+        "sample_weight": weight,
+        "state": state,
+        "action": action,
+        "image_means": means,
+        "previous_episodes": previous,
+    });
+    let expect_path = w.join("expect.json");
+    std::fs::write(&expect_path, expect.to_string()).unwrap();
+    let out = run_ok(
+        lerobot04()
+            .arg(root().join("runtime/tests/lerobot_check.py"))
+            .arg(&ds)
+            .arg(&expect_path),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    assert_eq!(v["lerobot"], "0.4.4");
+    assert_eq!(v["errors"], serde_json::json!([]), "{v}");
+    // Same JPEGs, two decoders (zune-jpeg here, Pillow there).
+    assert!(v["worst_image_mean_error"].as_f64().unwrap() < 2e-3, "{v}");
+    let pads: Vec<bool> = (0..10).map(|i| i > 0).collect();
+    assert_eq!(v["last_frame_pad"], serde_json::json!(pads));
+    assert!(
+        (v["previous_weight"].as_f64().unwrap() - 2.0 / 3.0).abs() < 1e-12,
+        "{v}"
+    );
+    assert!(
+        (v["previous_draws"].as_f64().unwrap() - 2.0 / 3.0).abs() < 0.01,
+        "{v}"
+    );
+    assert_eq!(v["loss_finite"], true);
+    assert!(v["parameters_changed"].as_u64().unwrap() > 0);
+    assert_eq!(
+        v["policy_inputs"],
+        serde_json::json!([
+            "observation.images.top",
+            "observation.images.wrist_left",
+            "observation.state"
+        ])
+    );
+    // Recordings as arguments (no weights); an existing dataset is never written over.
+    let ds2 = w.join("dataset2");
+    run_ok(
+        bin()
+            .args(["export", "lerobot", "--out"])
+            .arg(&ds2)
+            .arg(&demos)
+            .arg(&segs),
+    );
+    let info = read_json(&ds2.join("meta/info.json"));
+    assert_eq!(info["total_episodes"], 4);
+    assert!(info["features"].get("sample_weight").is_none());
+    assert_eq!(info["features"]["intervention"]["dtype"], "int64");
+    let e = run_err(
+        bin()
+            .args(["export", "lerobot", "--out"])
+            .arg(&ds2)
+            .arg(&demos),
+    );
+    assert!(e.contains("never written over"), "{e}");
+}
