@@ -481,6 +481,20 @@ impl Loop {
 
     /// Any fault or the operator: control to the operator now, a new epoch.
     fn force_operator(&mut self, rig: &mut dyn Rig, ep: &mut Episode, now: Duration, cause: &str) {
+        self.to_operator(rig, ep, now, cause, true);
+    }
+
+    /// Control to the operator. `forced`: not the monitor's own decision, so it is told, a new
+    /// authority epoch begins and the operator's evaluations start with the next step (after
+    /// the monitor's own cut-in, the schedule follows its decision instead).
+    fn to_operator(
+        &mut self,
+        rig: &mut dyn Rig,
+        ep: &mut Episode,
+        now: Duration,
+        cause: &str,
+        forced: bool,
+    ) {
         if rig.authority() != Authority::Operator {
             if let Err(e) = rig.set_authority(Authority::Operator) {
                 // Refusing the operator is not possible for a working rig; an e-stop is the
@@ -492,15 +506,16 @@ impl Loop {
         ep.chunk = None;
         ep.pending = None;
         ep.hold = None;
-        ep.epoch += 1;
         if ep.authority != Authority::Operator {
             ep.authority = Authority::Operator;
             self.record_authority(ep, now, Authority::Operator, cause);
         }
-        if let Some(d) = &self.deployed {
-            // The operator's background evaluations start with the next step.
-            let _ = d.worker.send(Job::Force(Mode::Operator));
-            ep.next_eval = Some(next_step(ep));
+        if forced {
+            ep.epoch += 1;
+            if let Some(d) = &self.deployed {
+                let _ = d.worker.send(Job::Force(Mode::Operator));
+                ep.next_eval = Some(next_step(ep));
+            }
         }
     }
 
@@ -827,7 +842,7 @@ impl Loop {
                 match after {
                     Authority::Operator => {
                         ep.stats.cut_ins += 1;
-                        self.force_operator_from_monitor(rig, ep, now);
+                        self.to_operator(rig, ep, now, "monitor", false);
                         return;
                     }
                     Authority::Policy => {
@@ -858,19 +873,6 @@ impl Loop {
                 ep.hold = None;
             }
         }
-    }
-
-    /// A cut-in decided by the monitor: the worker's monitor has switched already.
-    fn force_operator_from_monitor(&mut self, rig: &mut dyn Rig, ep: &mut Episode, now: Duration) {
-        if let Err(e) = rig.set_authority(Authority::Operator) {
-            self.fault(ep, now, "rig", "set_authority", e.to_string());
-            let _ = rig.emergency_stop();
-        }
-        ep.chunk = None;
-        ep.pending = None;
-        ep.hold = None;
-        ep.authority = Authority::Operator;
-        self.record_authority(ep, now, Authority::Operator, "monitor");
     }
 
     /// Records a finished request; returns its evaluation and chunk when it succeeded.

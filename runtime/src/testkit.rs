@@ -434,3 +434,74 @@ pub fn demonstration(name: &str, steps: usize, speed: f64, horizon: usize) -> Tr
     )
     .expect("a well-formed demonstration")
 }
+
+/// The bench monitor's configuration: the engine's defaults but for a small memory (`H_r` =
+/// 10, K = 4, J = 3, B = 40, M = 2, W = 3), with `extra` TOML appended (e.g. a `[runtime]`
+/// table).
+pub fn config(extra: &str) -> crate::config::DeployConfig {
+    let text = format!(
+        "[monitor]\nviews = 3\nchunk_steps = 10\nk = 4\nj = 3\nb = 40\nm = 2\nw = 3\n{extra}"
+    );
+    crate::config::DeployConfig::parse(&text, "bench config").expect("a valid bench config")
+}
+
+/// A memory of three demonstrations of the reference motion (speeds 0.9, 1.0, 1.1; 330 steps
+/// each) with `H_r` = 10.
+pub fn memory() -> Arc<engine::memory::Memory> {
+    use engine::memory::{BuildOptions, Dtype, Memory};
+    let demos: Vec<_> = [0.9, 1.0, 1.1]
+        .iter()
+        .enumerate()
+        .map(|(i, &s)| demonstration(&format!("demo{i}"), 330, s, 20))
+        .collect();
+    let opts = BuildOptions {
+        chunk_steps: 10,
+        dtype: Dtype::F32,
+        shard_entries: None,
+    };
+    Arc::new(Memory::build(&demos, opts).expect("a well-formed bench memory"))
+}
+
+/// The scripted policy (`horizon` actions, episodes up to `seconds`) under the AutoIntervene
+/// monitor over `memory` with `thresholds`, on its worker thread, ready for the loop.
+pub fn deployed(
+    cfg: &crate::config::DeployConfig,
+    memory: Arc<engine::memory::Memory>,
+    thresholds: engine::monitor::Thresholds,
+    knobs: Knobs,
+    horizon: usize,
+) -> crate::episode::Deployed {
+    use engine::monitor::{Mode, Monitor};
+    use engine::retrieval::{CpuBackend, CpuOptions};
+    let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).expect("cpu backend");
+    let monitor = Monitor::new(
+        Box::new(backend),
+        &cfg.engine.monitor,
+        Some(thresholds),
+        Mode::Policy,
+    )
+    .expect("a monitor over the bench memory");
+    let names = memory
+        .trajectories()
+        .iter()
+        .map(|t| t.name.clone())
+        .collect();
+    let policy = ScriptedPolicy::new(horizon, cfg.runtime.time_limit_s + 5.0, knobs);
+    let worker = crate::inference::Worker::spawn(
+        Box::new(policy),
+        Box::new(monitor),
+        names,
+        Some(thresholds),
+        (memory.views(), memory.chunk_steps(), memory.action_dim()),
+    );
+    let id = |path: &str| crate::record::Identity {
+        path: path.into(),
+        hash: "-".into(),
+    };
+    crate::episode::Deployed {
+        worker,
+        policy: id("scripted"),
+        memory: id("bench"),
+        thresholds: Some(thresholds),
+    }
+}

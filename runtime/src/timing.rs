@@ -6,14 +6,10 @@
 //! started later than one rig period after their deadline. `autointervene bench --loop-timing`
 //! prints it.
 
-use crate::config::DeployConfig;
-use crate::episode::{Deployed, Loop, Parts};
-use crate::inference::Worker;
-use crate::record::{Identity, Record, RecordError, RecordSink};
-use crate::testkit::{self, BenchCameras, Knobs, ScriptedPolicy};
-use engine::memory::{BuildOptions, Dtype, Memory};
-use engine::monitor::{Mode, ModeThresholds, Monitor, Thresholds};
-use engine::retrieval::{CpuBackend, CpuOptions};
+use crate::episode::{Loop, Parts};
+use crate::record::{Record, RecordError, RecordSink};
+use crate::testkit::{self, BenchCameras, Knobs};
+use engine::monitor::{ModeThresholds, Thresholds};
 use robot::clock::{Clock, MonotonicClock};
 use robot::environment::Hardware;
 use robot::operator::SilentOperator;
@@ -152,29 +148,9 @@ pub fn loop_timing(
     let cameras = BenchCameras::new();
     let mut env = Hardware::new(clock.clone(), cameras, "bench");
 
-    let mut cfg = DeployConfig::parse(
-        "[monitor]\nviews = 3\nchunk_steps = 10\nk = 4\nj = 3\nb = 40\nm = 2\nw = 3\n",
-        "loop timing",
-    )
-    .expect("a valid built-in config");
+    let mut cfg = testkit::config("");
     cfg.runtime.time_limit_s = seconds;
     cfg.runtime.camera_stale_s = 1.0;
-    let demos: Vec<_> = [0.9, 1.0, 1.1]
-        .iter()
-        .enumerate()
-        .map(|(i, &s)| testkit::demonstration(&format!("demo{i}"), 300, s, HORIZON))
-        .collect();
-    let memory = Arc::new(
-        Memory::build(
-            &demos,
-            BuildOptions {
-                chunk_steps: 10,
-                dtype: Dtype::F32,
-                shard_entries: None,
-            },
-        )
-        .expect("bench memory"),
-    );
     // Accept everything: the measurement is of timing, not of decisions.
     let all = ModeThresholds {
         visual_support: -1.0,
@@ -185,41 +161,9 @@ pub fn loop_timing(
         policy: all,
         operator: all,
     };
-    let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).expect("cpu backend");
-    let monitor = Monitor::new(
-        Box::new(backend),
-        &cfg.engine.monitor,
-        Some(th),
-        Mode::Policy,
-    )
-    .expect("bench monitor");
     let knobs = Knobs::default();
     knobs.set(|k| k.sleep = latency);
-    let policy = ScriptedPolicy::new(HORIZON, seconds + 5.0, knobs);
-    let names = memory
-        .trajectories()
-        .iter()
-        .map(|t| t.name.clone())
-        .collect();
-    let worker = Worker::spawn(
-        Box::new(policy),
-        Box::new(monitor),
-        names,
-        Some(th),
-        (3, 10, 14),
-    );
-    let deployed = Deployed {
-        worker,
-        policy: Identity {
-            path: "scripted".into(),
-            hash: "-".into(),
-        },
-        memory: Identity {
-            path: "bench".into(),
-            hash: "-".into(),
-        },
-        thresholds: Some(th),
-    };
+    let deployed = testkit::deployed(&cfg, testkit::memory(), th, knobs, HORIZON);
     let sink = TimingSink::default();
     let mut lp = Loop::new(cfg, Some(deployed), Box::new(sink.clone()), false);
     let mut op = SilentOperator;

@@ -3,45 +3,26 @@
 //! memory of reference demonstrations. Expectations come from the SPEC's schedule worked by
 //! hand, from what went over the bus, and from the loop's own tallies against its records.
 
-use engine::memory::{BuildOptions, Dtype, Memory};
+use engine::memory::Memory;
 use engine::monitor::{Mode, ModeThresholds, Monitor, Thresholds};
 use engine::retrieval::{CpuBackend, CpuOptions};
 use robot::operator::{OperatorCommand, OperatorInput, ScriptedOperator, SilentOperator};
 use robot::rig::{Authority, PiperRig};
 use runtime::config::DeployConfig;
-use runtime::episode::{Deployed, EpisodeSummary, Loop, Parts};
-use runtime::inference::Worker;
+use runtime::episode::{EpisodeSummary, Loop, Parts};
 use runtime::record::*;
-use runtime::testkit::{self, BenchEnvironment, Knobs, ScriptedPolicy};
+use runtime::testkit::{self, BenchEnvironment, Knobs};
 use std::sync::Arc;
 use std::time::Duration;
 
 const HORIZON: usize = 20;
 
 fn memory() -> Arc<Memory> {
-    let demos: Vec<_> = [0.9, 1.0, 1.1]
-        .iter()
-        .enumerate()
-        .map(|(i, &s)| testkit::demonstration(&format!("demo{i}"), 330, s, HORIZON))
-        .collect();
-    Arc::new(
-        Memory::build(
-            &demos,
-            BuildOptions {
-                chunk_steps: 10,
-                dtype: Dtype::F32,
-                shard_entries: None,
-            },
-        )
-        .unwrap(),
-    )
+    testkit::memory()
 }
 
 fn config(extra: &str) -> DeployConfig {
-    let text = format!(
-        "[monitor]\nviews = 3\nchunk_steps = 10\nk = 4\nj = 3\nb = 40\nm = 2\nw = 3\n{extra}"
-    );
-    DeployConfig::parse(&text, "test").unwrap()
+    testkit::config(extra)
 }
 
 struct Run {
@@ -77,40 +58,7 @@ fn run_into(
     setup: impl FnOnce(&mut BenchEnvironment, &mut PiperRig),
     sink: Box<dyn RecordSink>,
 ) -> EpisodeSummary {
-    let memory = memory();
-    let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).unwrap();
-    let monitor = Monitor::new(
-        Box::new(backend),
-        &cfg.engine.monitor,
-        Some(thresholds),
-        Mode::Policy,
-    )
-    .unwrap();
-    let names = memory
-        .trajectories()
-        .iter()
-        .map(|t| t.name.clone())
-        .collect();
-    let policy = ScriptedPolicy::new(HORIZON, cfg.runtime.time_limit_s + 5.0, knobs.clone());
-    let worker = Worker::spawn(
-        Box::new(policy),
-        Box::new(monitor),
-        names,
-        Some(thresholds),
-        (3, 10, 14),
-    );
-    let deployed = Deployed {
-        worker,
-        policy: Identity {
-            path: "scripted".into(),
-            hash: "0".into(),
-        },
-        memory: Identity {
-            path: "memory".into(),
-            hash: "0".into(),
-        },
-        thresholds: Some(thresholds),
-    };
+    let deployed = testkit::deployed(&cfg, memory(), thresholds, knobs, HORIZON);
     let (mut env, mut rig) = BenchEnvironment::new();
     setup(&mut env, &mut rig);
     let mut lp = Loop::new(cfg, Some(deployed), sink, true);
@@ -155,44 +103,37 @@ fn loose() -> Thresholds {
     }
 }
 
+/// The records of one kind, in order.
+fn pick<'a, T: ?Sized>(r: &'a Run, f: impl Fn(&'a Record) -> Option<&'a T>) -> Vec<&'a T> {
+    r.records.iter().filter_map(f).collect()
+}
+
 fn evaluations(r: &Run) -> Vec<&EvaluationRecord> {
-    r.records
-        .iter()
-        .filter_map(|r| match r {
-            Record::Evaluation(e) => Some(&**e),
-            _ => None,
-        })
-        .collect()
+    pick(r, |r| match r {
+        Record::Evaluation(e) => Some(&**e),
+        _ => None,
+    })
 }
 
 fn steps(r: &Run) -> Vec<&StepRecord> {
-    r.records
-        .iter()
-        .filter_map(|r| match r {
-            Record::Step(s) => Some(s),
-            _ => None,
-        })
-        .collect()
+    pick(r, |r| match r {
+        Record::Step(s) => Some(s),
+        _ => None,
+    })
 }
 
 fn proposals(r: &Run) -> Vec<&ProposalRecord> {
-    r.records
-        .iter()
-        .filter_map(|r| match r {
-            Record::Proposal(p) => Some(&**p),
-            _ => None,
-        })
-        .collect()
+    pick(r, |r| match r {
+        Record::Proposal(p) => Some(&**p),
+        _ => None,
+    })
 }
 
 fn faults(r: &Run) -> Vec<&FaultRecord> {
-    r.records
-        .iter()
-        .filter_map(|r| match r {
-            Record::Fault(f) => Some(f),
-            _ => None,
-        })
-        .collect()
+    pick(r, |r| match r {
+        Record::Fault(f) => Some(f),
+        _ => None,
+    })
 }
 
 fn authority_changes(r: &Run) -> Vec<(u64, Authority, String)> {
@@ -208,13 +149,10 @@ fn authority_changes(r: &Run) -> Vec<(u64, Authority, String)> {
 }
 
 fn commands(r: &Run) -> Vec<&CommandRecord> {
-    r.records
-        .iter()
-        .filter_map(|r| match r {
-            Record::Command(c) => Some(c),
-            _ => None,
-        })
-        .collect()
+    pick(r, |r| match r {
+        Record::Command(c) => Some(c),
+        _ => None,
+    })
 }
 
 /// The per-cycle bound of the default safety config at 200 Hz (min(0.01 rad, 1.5 rad/s x
@@ -598,41 +536,7 @@ fn run_with_env_script(
         }
     }
     use robot::clock::Clock;
-    let memory = memory();
-    let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).unwrap();
-    let th = sticky();
-    let monitor = Monitor::new(
-        Box::new(backend),
-        &cfg.engine.monitor,
-        Some(th),
-        Mode::Policy,
-    )
-    .unwrap();
-    let names = memory
-        .trajectories()
-        .iter()
-        .map(|t| t.name.clone())
-        .collect();
-    let policy = ScriptedPolicy::new(HORIZON, cfg.runtime.time_limit_s + 5.0, knobs);
-    let worker = Worker::spawn(
-        Box::new(policy),
-        Box::new(monitor),
-        names,
-        Some(th),
-        (3, 10, 14),
-    );
-    let deployed = Deployed {
-        worker,
-        policy: Identity {
-            path: "scripted".into(),
-            hash: "0".into(),
-        },
-        memory: Identity {
-            path: "memory".into(),
-            hash: "0".into(),
-        },
-        thresholds: Some(th),
-    };
+    let deployed = testkit::deployed(&cfg, memory(), sticky(), knobs, HORIZON);
     let sink = MemorySink::default();
     let (env, mut rig) = BenchEnvironment::new();
     let mut env = Timed {
