@@ -481,13 +481,13 @@ impl Loop {
 
     /// Any fault or the operator: control to the operator now, a new epoch.
     fn force_operator(&mut self, rig: &mut dyn Rig, ep: &mut Episode, now: Duration, cause: &str) {
-        self.to_operator(rig, ep, now, cause, true);
+        self.hand_to_operator(rig, ep, now, cause, true);
     }
 
     /// Control to the operator. `forced`: not the monitor's own decision, so it is told, a new
     /// authority epoch begins and the operator's evaluations start with the next step (after
     /// the monitor's own cut-in, the schedule follows its decision instead).
-    fn to_operator(
+    fn hand_to_operator(
         &mut self,
         rig: &mut dyn Rig,
         ep: &mut Episode,
@@ -842,7 +842,7 @@ impl Loop {
                 match after {
                     Authority::Operator => {
                         ep.stats.cut_ins += 1;
-                        self.to_operator(rig, ep, now, "monitor", false);
+                        self.hand_to_operator(rig, ep, now, "monitor", false);
                         return;
                     }
                     Authority::Policy => {

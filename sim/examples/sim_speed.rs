@@ -20,7 +20,11 @@ fn main() {
         }
     }
     let dt = t0.elapsed().as_secs_f64();
-    println!("physics + firmware: {:.0} steps/s ({:.1} x real time)", n as f64 / dt, n as f64 * 0.001 / dt);
+    println!(
+        "physics + firmware: {:.0} steps/s ({:.1} x real time)",
+        n as f64 / dt,
+        n as f64 * 0.001 / dt
+    );
     let mut frames = vec![Frame::default(); 3];
     let t0 = Instant::now();
     let k = 300;
@@ -29,12 +33,23 @@ fn main() {
         env.cameras().capture(now, &mut frames).unwrap();
     }
     let dt = t0.elapsed().as_secs_f64();
-    println!("render: {:.1} captures/s of 3 cameras ({:.1} frames/s, {:.2} ms/frame)", k as f64 / dt, 3.0 * k as f64 / dt, 1000.0 * dt / (3.0 * k as f64));
+    println!(
+        "render: {:.1} captures/s of 3 cameras ({:.1} frames/s, {:.2} ms/frame)",
+        k as f64 / dt,
+        3.0 * k as f64 / dt,
+        1000.0 * dt / (3.0 * k as f64)
+    );
     for capture in [false, true] {
         env.reset(1).unwrap();
         let mut ex = env.expert(ExpertMode::Demo);
         let t0 = Instant::now();
-        let r = sim::run::run_episode(&mut env, &mut rig, &mut ex, Duration::from_secs(60), capture);
+        let r = sim::run::run_episode(
+            &mut env,
+            &mut rig,
+            &mut ex,
+            Duration::from_secs(60),
+            capture,
+        );
         let dt = t0.elapsed().as_secs_f64();
         println!("demo episode (capture {capture}): {:?}, {:.1} s simulated in {:.2} s: real-time factor {:.1}, {} captures", r.outcome, r.duration.as_secs_f64(), dt, r.duration.as_secs_f64() / dt, r.frames);
     }

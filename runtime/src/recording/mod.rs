@@ -11,8 +11,8 @@
 //! Camera frames are `foxglove.CompressedImage` (protobuf, JPEG data); every other channel is
 //! JSON with a JSON Schema ([`schemas`]), so Foxglove opens a recording as it is.
 
-pub mod encode;
 mod cameras;
+pub mod encode;
 mod image;
 mod reader;
 pub mod replay;
