@@ -206,6 +206,65 @@ pub struct Evaluation {
     pub windows_updated: bool,
 }
 
+/// Which parts of the method are in force: the paper's ablations leave out the visual-support
+/// test, the action-risk test, or the phase-local window updates. Everything else (retrieval,
+/// scores, smoothing, counters, switching) is the monitor's own, so an ablation differs from
+/// the full method in exactly the part it names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Ablation {
+    /// Accept only if `s >= theta_s`.
+    pub visual_support: bool,
+    /// Accept only if `r_bar <= theta_r`.
+    pub action_risk: bool,
+    /// Advance the windows every `U_win` executed actions (SPEC section 4).
+    pub window_updates: bool,
+}
+
+impl Default for Ablation {
+    /// The full method.
+    fn default() -> Self {
+        Ablation {
+            visual_support: true,
+            action_risk: true,
+            window_updates: true,
+        }
+    }
+}
+
+impl Ablation {
+    /// The names the command line takes.
+    pub const NAMES: [&'static str; 4] = [
+        "full",
+        "no_visual_support",
+        "no_action_risk",
+        "no_window_updates",
+    ];
+
+    /// The variant of a name in [`Ablation::NAMES`].
+    pub fn parse(name: &str) -> Result<Self, String> {
+        let full = Ablation::default();
+        match name {
+            "full" => Ok(full),
+            "no_visual_support" => Ok(Ablation {
+                visual_support: false,
+                ..full
+            }),
+            "no_action_risk" => Ok(Ablation {
+                action_risk: false,
+                ..full
+            }),
+            "no_window_updates" => Ok(Ablation {
+                window_updates: false,
+                ..full
+            }),
+            _ => Err(format!(
+                "unknown ablation `{name}` (known: {})",
+                Ablation::NAMES.join(", ")
+            )),
+        }
+    }
+}
+
 /// A handoff monitor: a query in, a decision and the authority out. AutoIntervene's
 /// [`Monitor`] implements it; baselines and ablations implement it too (reusing the parts).
 pub trait HandoffMonitor: Send {
@@ -271,6 +330,7 @@ pub struct Monitor {
     config: MonitorConfig,
     thresholds: Option<Thresholds>,
     switching: bool,
+    ablation: Ablation,
     authority: Mode,
     counter: usize,
     history: VecDeque<f64>,
@@ -345,6 +405,7 @@ impl Monitor {
             config: config.clone(),
             thresholds,
             switching: true,
+            ablation: Ablation::default(),
             authority: start,
             counter: 0,
             history: VecDeque::with_capacity(config.w + 1),
@@ -421,6 +482,11 @@ impl Monitor {
     /// Enables or disables authority switching (`--forced`, calibration). Counters still count.
     pub fn set_switching(&mut self, on: bool) {
         self.switching = on;
+    }
+
+    /// Leaves parts of the method out (the paper's ablations); the default is the full method.
+    pub fn set_ablation(&mut self, ablation: Ablation) {
+        self.ablation = ablation;
     }
 
     /// Sets or clears the thresholds (`None`: nothing is accepted, as during calibration).
@@ -633,7 +699,7 @@ impl Monitor {
             self.scorer
                 .score(&self.memory, query.actions(), &self.neighbours, &mut scores);
         let mut updated = false;
-        if scored && mode == Mode::Policy {
+        if scored && mode == Mode::Policy && self.ablation.window_updates {
             if let Some(w) = self.windows.as_mut() {
                 updated = w.update(&scores.references, step, self.config.u_win);
             }
@@ -655,9 +721,11 @@ impl Monitor {
             match &self.thresholds {
                 Some(t) => {
                     let th = t.of(mode);
-                    if scores.visual_support >= th.visual_support
-                        && smoothed.expect("scored") <= th.action_risk
-                    {
+                    let a = self.ablation;
+                    let support_ok =
+                        !a.visual_support || scores.visual_support >= th.visual_support;
+                    let risk_ok = !a.action_risk || smoothed.expect("scored") <= th.action_risk;
+                    if support_ok && risk_ok {
                         Reason::Accepted
                     } else {
                         Reason::Rejected

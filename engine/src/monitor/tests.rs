@@ -392,3 +392,66 @@ fn config_must_fit_the_memory_and_queries_must_fit_the_config() {
     let wrong = Query::new(&[1.0, 0.0, 0.0], &[0.0], 1, 3, 1, 1).unwrap();
     assert!(mon.evaluate(&wrong, 0).is_err());
 }
+
+#[test]
+fn ablations_leave_out_exactly_the_part_they_name() {
+    let ts = [trajectory_a()];
+    let sigma = (35.0f64 / 12.0).sqrt();
+    // Query at 45 deg proposing 0: s = cos 5 deg (K = 2: u = 4 and 5), r = 4 / sigma (M = 1).
+    // Thresholds: s >= cos 3 deg fails; r_bar <= 3 / sigma fails too.
+    let th = thresholds(0.0, 0.0, deg(3.0).cos(), 3.0 / sigma);
+    let cfg = config(2, 1, 1, 16, 40, 6);
+    let decide = |a: Ablation, q: &Query| {
+        let mut mon = monitor(&ts, &cfg, Some(th), Mode::Operator);
+        mon.set_ablation(a);
+        mon.evaluate(q, 0).unwrap().reason
+    };
+    let full = Ablation::default();
+    let no_s = Ablation::parse("no_visual_support").unwrap();
+    let no_r = Ablation::parse("no_action_risk").unwrap();
+    let both_fail = query(45.0, 0.0);
+    assert_eq!(decide(full, &both_fail), Reason::Rejected);
+    assert_eq!(decide(no_s, &both_fail), Reason::Rejected, "r still fails");
+    assert_eq!(decide(no_r, &both_fail), Reason::Rejected, "s still fails");
+    // Proposing 4 at 45 deg: r = 0 passes, s = cos 5 deg fails: only the ablation without the
+    // visual-support test accepts.
+    let s_fails = query(45.0, 4.0);
+    assert_eq!(decide(full, &s_fails), Reason::Rejected);
+    assert_eq!(decide(no_s, &s_fails), Reason::Accepted);
+    assert_eq!(decide(no_r, &s_fails), Reason::Rejected);
+    // Proposing 0 at 40 deg: s = 1 passes, r = 4 / sigma fails: only the ablation without the
+    // action-risk test accepts.
+    let r_fails = query(40.0, 0.0);
+    assert_eq!(decide(full, &r_fails), Reason::Rejected);
+    assert_eq!(decide(no_s, &r_fails), Reason::Rejected);
+    assert_eq!(decide(no_r, &r_fails), Reason::Accepted);
+    assert!(Ablation::parse("bogus")
+        .unwrap_err()
+        .contains("no_window_updates"));
+}
+
+#[test]
+fn without_window_updates_the_windows_stay_where_they_were_initialised() {
+    // Policy mode, J = 1 window of B = 2 on trajectory a; U_win = 1. Queries walk along a:
+    // with updates the window follows the references, without it stays at its start.
+    let ts = [trajectory_a()];
+    let th = thresholds(-1.0, 1e9, -1.0, 1e9);
+    let cfg = config(1, 1, 1, 1, 2, 1);
+    for (updates, expect_last) in [(true, 3), (false, 0)] {
+        let mut mon = monitor(&ts, &cfg, Some(th), Mode::Policy);
+        mon.set_ablation(Ablation {
+            window_updates: updates,
+            ..Ablation::default()
+        });
+        let mut any_update = false;
+        for (step, angle) in [0.0, 10.0, 20.0, 30.0].iter().enumerate() {
+            let e = mon
+                .evaluate(&query(*angle, step as f32), step as u64)
+                .unwrap();
+            any_update |= e.windows_updated;
+        }
+        assert_eq!(any_update, updates);
+        let w = mon.windows().unwrap();
+        assert_eq!(w.windows()[0].u, expect_last, "updates = {updates}");
+    }
+}
