@@ -6,7 +6,7 @@ use robot::environment::Environment;
 use sim::*;
 use std::time::{Duration, Instant};
 fn main() {
-    let mut cfg = SimConfig::new(TaskKind::Transfer);
+    let cfg = SimConfig::new(TaskKind::Transfer);
     let (mut env, mut rig) = build(&cfg).unwrap();
     env.reset(0).unwrap();
     // Physics alone (both followers holding).
@@ -53,5 +53,4 @@ fn main() {
         let dt = t0.elapsed().as_secs_f64();
         println!("demo episode (capture {capture}): {:?}, {:.1} s simulated in {:.2} s: real-time factor {:.1}, {} captures", r.outcome, r.duration.as_secs_f64(), dt, r.duration.as_secs_f64() / dt, r.frames);
     }
-    cfg.render = false;
 }
