@@ -4,12 +4,24 @@
 //! and the recordings are `runtime`.
 
 use anyhow::{bail, Context as _, Result};
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
+use engine::memory::Memory;
+use engine::monitor::{Mode, Monitor, Thresholds};
+use engine::retrieval::{open_backend, BackendChoice, CpuOptions};
+use policy_adapters::{LoadOptions, Policy, PolicyAdapter as _};
 use robot::camera::Frame;
 use robot::environment::Environment as _;
+use robot::operator::Outcome;
+use runtime::config::{DeployConfig, Start};
+use runtime::episode::Deployed;
+use runtime::episode::{Loop, Parts};
+use runtime::inference::Worker;
+use runtime::recording::{McapSink, WriterOptions};
+use sim::HumanDelays;
 use sim::{ExpertMode, PerturbationKind, PerturbationPlan, SimConfig, TaskKind};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Duration;
 
 /// `autointervene sim ...`
@@ -18,6 +30,71 @@ pub enum SimCmd {
     /// Render the three cameras (or one) of a simulated episode at a step, to PNG. The scripted
     /// expert runs the episode up to the step.
     Render(RenderArgs),
+    /// Record expert demonstrations with the intervention loop (operator authority throughout,
+    /// the scripted expert in Demo mode, no policy): one MCAP recording per successful episode
+    /// in DIR/train and DIR/calibration; unsuccessful episodes are deleted and replaced.
+    Demos(DemosArgs),
+    /// One episode of a policy package on the simulated rig under a monitor, recorded to MCAP:
+    /// the AutoIntervene monitor (the scripted expert, in Operator mode, takes the leaders
+    /// whenever the monitor or a fault gives it authority) or the "Human" baseline (monitor
+    /// switching off; the expert as an observer takes over a reaction delay after a failure
+    /// becomes visible and hands back a delay after the state is recovered).
+    Rollout(Box<RolloutArgs>),
+}
+
+/// Who decides the handoffs in a rollout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MonitorKind {
+    /// The AutoIntervene monitor (support and risk against the calibrated thresholds).
+    Autointervene,
+    /// The paper's "Human" baseline: the monitor only scores; the observing expert switches.
+    Human,
+}
+
+/// `sim rollout`
+#[derive(Debug, Args)]
+pub struct RolloutArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Episode index (with the seed, it picks the layout and the perturbation's draw).
+    #[arg(long, default_value_t = 0)]
+    pub episode: u64,
+    /// The policy package (policy.toml and its networks); its cameras are the sim's three, in
+    /// the order overhead, left_wrist, right_wrist.
+    #[arg(long, value_name = "PKG")]
+    pub policy: PathBuf,
+    /// The visual-action memory built with this policy's encoder.
+    #[arg(long, value_name = "MEM")]
+    pub memory: PathBuf,
+    /// Thresholds JSON from `calibrate`.
+    #[arg(long, value_name = "THRESH.json")]
+    pub thresholds: PathBuf,
+    /// Deployment config: the engine's tables and [runtime].
+    #[arg(long, value_name = "CFG")]
+    pub config: PathBuf,
+    /// Directory for the recording (`rollout-EPISODE.mcap`).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Who decides the handoffs.
+    #[arg(long, value_enum, default_value = "autointervene")]
+    pub monitor: MonitorKind,
+    /// Human baseline: seconds from a failure becoming visible to the take-over.
+    #[arg(long, default_value_t = 0.8)]
+    pub reaction_s: f64,
+    /// Human baseline: seconds from the recovery (and the end of the expert's current skill)
+    /// to the hand-back.
+    #[arg(long, default_value_t = 1.5)]
+    pub handback_s: f64,
+    /// Retrieval backend: `auto`, `gpu` or `cpu`.
+    #[arg(long, default_value = "cpu", value_parser = parse_backend)]
+    pub backend: BackendChoice,
+    /// CPU retrieval threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub retrieval_threads: usize,
+}
+
+fn parse_backend(s: &str) -> Result<BackendChoice, String> {
+    s.parse()
 }
 
 fn parse_task(s: &str) -> Result<TaskKind, String> {
@@ -105,12 +182,228 @@ pub struct RenderArgs {
     pub out: PathBuf,
 }
 
+/// `sim demos`
+#[derive(Debug, Args)]
+pub struct DemosArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Successful training demonstrations to keep (DIR/train, episodes 0, 1, ...).
+    #[arg(long, default_value_t = 30)]
+    pub episodes: u64,
+    /// Successful calibration demonstrations to keep (DIR/calibration, episodes
+    /// 100000, 100001, ...: other layouts than the training ones).
+    #[arg(long, default_value_t = 6)]
+    pub calibration: u64,
+    /// Deployment config ([runtime] rates and time limit; `runtime.start` is forced to
+    /// `operator`). Default: the paper's values.
+    #[arg(long, value_name = "CFG")]
+    pub config: Option<PathBuf>,
+    /// Give up after this many episodes per set without enough successes (default: three
+    /// times the number wanted).
+    #[arg(long)]
+    pub max_attempts: Option<u64>,
+    /// The output directory.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+}
+
+/// First episode index of the calibration set.
+pub const CALIBRATION_EPISODES: u64 = 100_000;
+
 /// Runs `sim ...`.
 pub fn run(cmd: SimCmd) -> Result<()> {
     match cmd {
         SimCmd::Render(a) => render(a),
+        SimCmd::Demos(a) => demos(a),
+        SimCmd::Rollout(a) => rollout(*a),
     }
 }
+
+fn deploy_config(path: Option<&Path>) -> Result<DeployConfig> {
+    Ok(match path {
+        Some(p) => DeployConfig::load(p)?,
+        None => DeployConfig::parse("", "defaults")?,
+    })
+}
+
+fn demos(a: DemosArgs) -> Result<()> {
+    a.scene.check()?;
+    let mut cfg = deploy_config(a.config.as_deref())?;
+    cfg.runtime.start = Start::Operator;
+    let (mut env, mut rig) = sim::build(&a.scene.config()).context("building the simulated rig")?;
+    let mut expert = env.expert(ExpertMode::Demo);
+    for (set, wanted, first) in [
+        ("train", a.episodes, 0),
+        ("calibration", a.calibration, CALIBRATION_EPISODES),
+    ] {
+        if wanted == 0 {
+            continue;
+        }
+        let dir = a.out.join(set);
+        let sink = McapSink::new(&dir, DEMO_PREFIX, WriterOptions::default())?;
+        let mut lp = Loop::new(cfg.clone(), None, Box::new(sink), true);
+        let attempts = a.max_attempts.unwrap_or(3 * wanted);
+        let (mut kept, mut tried) = (0, 0);
+        while kept < wanted {
+            if tried >= attempts {
+                lp.finish()?;
+                bail!(
+                    "{set}: only {kept} of {wanted} demonstrations succeeded in {tried} episodes"
+                );
+            }
+            let index = first + tried;
+            tried += 1;
+            let mut parts = Parts {
+                env: &mut env,
+                rig: &mut rig,
+                operator: &mut expert,
+            };
+            let s = lp.run_episode(&mut parts, index)?;
+            let path = dir.join(format!("{DEMO_PREFIX}-{index:06}.mcap"));
+            if s.end.outcome == Outcome::Success {
+                kept += 1;
+                tracing::info!(
+                    "{set} {kept}/{wanted}: {} ({} steps)",
+                    path.display(),
+                    s.end.steps
+                );
+            } else {
+                std::fs::remove_file(&path).with_context(|| {
+                    format!("removing the failed demonstration {}", path.display())
+                })?;
+                tracing::warn!(
+                    "{set}: episode {index} ended {:?} ({}); not kept",
+                    s.end.outcome,
+                    s.end.judged_by
+                );
+            }
+        }
+        lp.finish()?;
+        println!(
+            "{}: {kept} demonstrations ({tried} episodes)",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+fn rollout(a: RolloutArgs) -> Result<()> {
+    a.scene.check()?;
+    let cfg = deploy_config(Some(&a.config))?;
+    for (name, v) in [
+        ("--reaction-s", a.reaction_s),
+        ("--handback-s", a.handback_s),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("{name} {v}: must be a number of seconds >= 0");
+        }
+    }
+    let thresholds = Thresholds::load(&a.thresholds)?;
+    let memory = Arc::new(Memory::open(&a.memory)?);
+    cfg.engine.check_action_dim(memory.action_dim(), "config")?;
+    let selected = open_backend(
+        a.backend,
+        memory.clone(),
+        CpuOptions {
+            threads: a.retrieval_threads,
+            ..CpuOptions::default()
+        },
+    )?;
+    tracing::info!("retrieval: {}", selected.reason);
+    let mut monitor = Monitor::new(
+        selected.backend,
+        &cfg.engine.monitor,
+        Some(thresholds),
+        Mode::Policy,
+    )?;
+    let mode = match a.monitor {
+        MonitorKind::Autointervene => ExpertMode::Operator,
+        MonitorKind::Human => {
+            monitor.set_switching(false);
+            ExpertMode::Human(HumanDelays {
+                reaction: Duration::from_secs_f64(a.reaction_s),
+                handback: Duration::from_secs_f64(a.handback_s),
+            })
+        }
+    };
+    let mut policy = Policy::load(&a.policy, &LoadOptions::default())
+        .with_context(|| format!("loading the policy package {}", a.policy.display()))?;
+    policy.reset();
+    let cameras = policy.config().cameras.clone();
+    let sim_cameras = sim::camera::CAMERA_NAMES;
+    if cameras.len() != sim_cameras.len() {
+        bail!(
+            "the policy sees {} cameras {cameras:?}; the simulated rig has {} ({})",
+            cameras.len(),
+            sim_cameras.len(),
+            sim_cameras.join(", ")
+        );
+    }
+    if cameras.len() != memory.views() {
+        bail!(
+            "the policy sees {} cameras, the memory holds {} views",
+            cameras.len(),
+            memory.views()
+        );
+    }
+    let deployed = Deployed {
+        worker: Worker::spawn(
+            Box::new(policy),
+            Box::new(monitor),
+            memory
+                .trajectories()
+                .iter()
+                .map(|t| t.name.clone())
+                .collect(),
+            Some(thresholds),
+            (memory.views(), memory.chunk_steps(), memory.action_dim()),
+        ),
+        policy: runtime::identity::package(&a.policy)
+            .with_context(|| format!("reading {}", a.policy.display()))?,
+        memory: runtime::identity::memory(&a.memory)
+            .with_context(|| format!("reading {}", a.memory.display()))?,
+        thresholds: Some(thresholds),
+    };
+    let sink = McapSink::new(&a.out, ROLLOUT_PREFIX, WriterOptions::default())?;
+    let (mut env, mut rig) = sim::build(&a.scene.config()).context("building the simulated rig")?;
+    let mut expert = env.expert(mode);
+    let mut lp = Loop::new(cfg, Some(deployed), Box::new(sink), true);
+    let mut parts = Parts {
+        env: &mut env,
+        rig: &mut rig,
+        operator: &mut expert,
+    };
+    let s = lp.run_episode(&mut parts, a.episode)?;
+    lp.finish()?;
+    let st = &s.end.stats;
+    let path = a
+        .out
+        .join(format!("{ROLLOUT_PREFIX}-{:06}.mcap", a.episode));
+    println!(
+        "{}",
+        serde_json::json!({
+            "recording": path.display().to_string(),
+            "task": a.scene.task.name(),
+            "episode": a.episode,
+            "perturbation": a.scene.perturbation.0.map(|p| p.name()),
+            "monitor": format!("{:?}", a.monitor).to_lowercase(),
+            "outcome": s.end.outcome,
+            "judged_by": s.end.judged_by,
+            "steps": s.end.steps,
+            "operator_steps": st.operator_steps,
+            "cut_ins": st.cut_ins,
+            "cut_outs": st.cut_outs,
+            "faults": st.faults,
+        })
+    );
+    Ok(())
+}
+
+/// File-name prefix of rollout recordings.
+pub const ROLLOUT_PREFIX: &str = "rollout";
+
+/// File-name prefix of demonstration recordings.
+pub const DEMO_PREFIX: &str = "demo";
 
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {

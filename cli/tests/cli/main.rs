@@ -5,6 +5,7 @@
 mod fixtures;
 mod gpu_backend;
 mod piper;
+mod simulator;
 mod stage2;
 
 use std::path::Path;

@@ -1,0 +1,353 @@
+//! `autointervene sim`: renders, expert demonstrations recorded by the intervention loop, and
+//! rollouts of a policy package under the monitor, on the MuJoCo rig at small camera sizes.
+
+use super::fixtures::*;
+use robot::operator::Outcome;
+use robot::rig::Authority;
+use runtime::recording::Recording;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+fn png_size(path: &Path) -> (u32, u32) {
+    let b = std::fs::read(path).unwrap();
+    // PNG signature, then the IHDR chunk: length, "IHDR", width and height big-endian.
+    assert_eq!(&b[..8], b"\x89PNG\r\n\x1a\n");
+    assert_eq!(&b[12..16], b"IHDR");
+    let be = |i: usize| u32::from_be_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]);
+    (be(16), be(20))
+}
+
+#[test]
+fn render_writes_the_three_cameras_side_by_side_or_one() {
+    let work = tempfile::tempdir().unwrap();
+    let all = work.path().join("all.png");
+    run_ok(
+        bin()
+            .args([
+                "sim", "render", "--task", "transfer", "--seed", "3", "--step", "30", "--width",
+                "80", "--height", "60", "--out",
+            ])
+            .arg(&all),
+    );
+    assert_eq!(png_size(&all), (240, 60));
+    let one = work.path().join("one.png");
+    run_ok(
+        bin()
+            .args([
+                "sim",
+                "render",
+                "--task",
+                "plant_sorting",
+                "--camera",
+                "overhead",
+                "--width",
+                "80",
+                "--height",
+                "60",
+                "--out",
+            ])
+            .arg(&one),
+    );
+    assert_eq!(png_size(&one), (80, 60));
+    for bad in [
+        vec!["--task", "juggling"],
+        vec!["--task", "transfer", "--perturbation", "earthquake"],
+        vec!["--task", "transfer", "--camera", "ceiling"],
+    ] {
+        let out = bin()
+            .args(["sim", "render"])
+            .args(&bad)
+            .arg("--out")
+            .arg(work.path().join("bad.png"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{bad:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(bad[bad.len() - 1]), "{bad:?}: {err}");
+        assert!(!work.path().join("bad.png").exists());
+    }
+}
+
+fn demos(out: &Path, calibration: u64) {
+    run_ok(
+        bin()
+            .args([
+                "sim",
+                "demos",
+                "--task",
+                "transfer",
+                "--seed",
+                "5",
+                "--episodes",
+                "1",
+                "--width",
+                "48",
+                "--height",
+                "36",
+                "--calibration",
+            ])
+            .arg(calibration.to_string())
+            .arg("--out")
+            .arg(out),
+    );
+}
+
+fn files(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+/// Demonstrations of seed 5 (one training, one calibration episode, 48x36 cameras), made once
+/// per test run and shared.
+fn shared_demos() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::Builder::new()
+            .prefix("sim-demos-")
+            .tempdir()
+            .unwrap()
+            .keep();
+        demos(&dir, 1);
+        dir
+    })
+}
+
+#[test]
+fn demos_are_loop_recordings_of_successful_expert_episodes_and_identical_for_a_seed() {
+    let work = tempfile::tempdir().unwrap();
+    let a = shared_demos();
+    let b = work.path().join("b");
+    assert_eq!(files(&a.join("train")), ["demo-000000.mcap"]);
+    // Calibration episodes are numbered from 100000; with this seed the first one fails (the
+    // expert runs out of time) and only the next, successful one is kept.
+    assert_eq!(files(&a.join("calibration")), ["demo-100001.mcap"]);
+    let rec = Recording::open(&a.join("train/demo-000000.mcap")).unwrap();
+    let cal = Recording::open(&a.join("calibration/demo-100001.mcap")).unwrap();
+    for r in [&rec, &cal] {
+        assert_eq!(r.start.setup.task, "potato_transfer");
+        assert_eq!(r.start.start, Authority::Operator);
+        assert!(r.start.policy.is_none() && r.start.memory.is_none());
+        assert_eq!(r.start.cameras, ["overhead", "left_wrist", "right_wrist"]);
+        assert_eq!(r.end.outcome, Outcome::Success);
+        assert_eq!(r.end.judged_by, "checker");
+        // The channels of an operator-only episode: cameras, frames, steps, commands, world
+        // events, operator inputs; no proposals or evaluations.
+        for topic in [
+            "/camera/overhead",
+            "/camera/left_wrist",
+            "/camera/right_wrist",
+            "/frames",
+            "/step",
+            "/command",
+            "/world",
+            "/episode/start",
+            "/episode/end",
+        ] {
+            assert!(
+                r.counts.get(topic).copied().unwrap_or(0) > 0,
+                "{topic}: {:?}",
+                r.counts
+            );
+        }
+        assert_eq!(r.counts.get("/proposal").copied().unwrap_or(0), 0);
+        assert_eq!(r.counts.get("/evaluation").copied().unwrap_or(0), 0);
+        assert_eq!(r.steps.len() as u64, r.end.steps);
+        assert_eq!(r.frame_sets.len(), r.steps.len());
+        assert!(r.frame_sets[0]
+            .frames
+            .iter()
+            .all(|f| (f.width, f.height) == (48, 36)));
+        // Operator authority throughout: every step executes the leaders' positions.
+        for s in &r.steps {
+            assert_eq!(s.authority, Authority::Operator);
+            assert_eq!(s.action, s.leader);
+            assert_eq!(s.state.len(), 28);
+        }
+        let subtasks: Vec<&str> = r
+            .world
+            .iter()
+            .filter(|e| e.kind == "subtask")
+            .map(|e| e.detail["name"].as_str().unwrap())
+            .collect();
+        assert_eq!(subtasks, ["pick", "handover", "place"]);
+        // The right gripper (state 13) opened fully and, holding the potato, stood at its
+        // 3.5 cm width; the left (state 6) too, after the handover.
+        for g in [6, 13] {
+            let w: Vec<f32> = r.steps.iter().map(|s| s.state[g]).collect();
+            assert!(w.iter().any(|&x| x > 0.055), "gripper {g} never open");
+            let holding = w.iter().filter(|&&x| (x - 0.035).abs() < 0.003).count();
+            assert!(
+                holding > 30,
+                "gripper {g}: {holding} steps at the potato's width"
+            );
+        }
+    }
+    // Another layout for calibration.
+    assert_ne!(rec.start.setup.seed, cal.start.setup.seed);
+    // The same seed again (training set only): the same recording, step for step, bit for bit.
+    demos(&b, 0);
+    assert!(!b.join("calibration").exists());
+    let again = Recording::open(&b.join("train/demo-000000.mcap")).unwrap();
+    assert_eq!(again.steps, rec.steps);
+    assert_eq!(again.world, rec.world);
+    assert_eq!(again.commands, rec.commands);
+}
+
+fn rollout(monitor: &str, runtime: &str, out: &Path) -> Recording {
+    let work = out.parent().unwrap();
+    let pkg = work.join("pkg");
+    if !pkg.exists() {
+        run_ok(
+            python()
+                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim/tests/sim_package.py"))
+                .arg(&pkg),
+        );
+    }
+    let demos = shared_demos();
+    let engine_cfg = write_config(work, "engine.toml", ROLLOUT_ENGINE);
+    let mem = work.join("m.aimem");
+    let th = work.join("thresholds.json");
+    if !mem.exists() {
+        run_ok(
+            bin()
+                .args(["memory", "build", "--config"])
+                .arg(&engine_cfg)
+                .arg("--policy")
+                .arg(&pkg)
+                .arg("--out")
+                .arg(&mem)
+                .arg(demos.join("train")),
+        );
+        run_ok(
+            bin()
+                .args(["calibrate", "--backend", "cpu", "--config"])
+                .arg(&engine_cfg)
+                .arg("--policy")
+                .arg(&pkg)
+                .arg("--memory")
+                .arg(&mem)
+                .arg("--out")
+                .arg(&th)
+                .arg(demos.join("calibration")),
+        );
+    }
+    let cfg = write_config(
+        work,
+        &format!("{monitor}.toml"),
+        &format!("{ROLLOUT_ENGINE}[runtime]\n{runtime}"),
+    );
+    let o = run_ok(
+        bin()
+            .args([
+                "sim",
+                "rollout",
+                "--task",
+                "transfer",
+                "--seed",
+                "5",
+                "--episode",
+                "2",
+                "--perturbation",
+                "box_shift",
+                "--width",
+                "48",
+                "--height",
+                "36",
+                "--monitor",
+                monitor,
+                "--policy",
+            ])
+            .arg(&pkg)
+            .arg("--memory")
+            .arg(&mem)
+            .arg("--thresholds")
+            .arg(&th)
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--out")
+            .arg(out),
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&o.stdout).expect("a JSON summary on stdout");
+    let rec = Recording::open(&out.join("rollout-000002.mcap")).unwrap();
+    assert_eq!(summary["steps"], rec.end.steps);
+    assert_eq!(summary["cut_ins"], rec.end.stats.cut_ins);
+    assert_eq!(summary["monitor"], monitor);
+    assert_eq!(rec.start.start, Authority::Policy);
+    assert!(rec.start.policy.is_some() && rec.start.memory.is_some());
+    assert!(rec.start.thresholds.is_some());
+    rec
+}
+
+const ROLLOUT_ENGINE: &str = "[monitor]\nviews = 3\nchunk_steps = 8\n";
+
+#[test]
+fn a_rollout_runs_a_policy_package_under_the_monitor_and_the_expert_takes_over() {
+    let work = tempfile::tempdir().unwrap();
+    let rec = rollout(
+        "autointervene",
+        "time_limit_s = 6.0\n",
+        &work.path().join("auto"),
+    );
+    // The package's wandering chunks leave the demonstrations' support: the monitor cuts in,
+    // and under operator authority the steps execute the leaders, which the expert moves.
+    assert!(rec.end.stats.cut_ins >= 1, "{:?}", rec.end.stats);
+    let first = rec
+        .evaluations
+        .iter()
+        .find(|e| e.switched && e.authority == engine::monitor::Mode::Operator)
+        .expect("a cut-in evaluation");
+    let cut = rec
+        .authority
+        .iter()
+        .find(|a| a.cause == "monitor" && a.to == Authority::Operator)
+        .expect("the cut-in switch");
+    assert!(cut.step >= first.frame);
+    // The first evaluation under policy authority is after the 1 s warm-up (30 steps).
+    assert_eq!(rec.evaluations[0].frame, 30);
+    let op: Vec<_> = rec
+        .steps
+        .iter()
+        .filter(|s| s.authority == Authority::Operator)
+        .collect();
+    assert!(!op.is_empty());
+    assert!(op
+        .iter()
+        .all(|s| s.action == s.leader && s.proposal.is_none()));
+    let moved = op.windows(2).any(|w| {
+        w[0].leader
+            .iter()
+            .zip(&w[1].leader)
+            .any(|(a, b)| (a - b).abs() > 1e-3)
+    });
+    assert!(moved, "the expert moved the leaders");
+    // Under policy authority the steps execute the package's chunks (or hold for the first
+    // chunk after each return to the policy).
+    assert!(rec
+        .steps
+        .iter()
+        .any(|s| s.authority == Authority::Policy && s.proposal.is_some()));
+}
+
+#[test]
+fn the_human_baseline_leaves_switching_to_the_observer() {
+    let work = tempfile::tempdir().unwrap();
+    let rec = rollout("human", "time_limit_s = 4.0\n", &work.path().join("human"));
+    // Switching is off: the monitor scores but never switches; no failure becomes visible in
+    // 4 s (the box shift waits for the handover), so the observer never takes over.
+    assert!(!rec.evaluations.is_empty());
+    assert!(rec.evaluations.iter().all(|e| !e.switched));
+    assert_eq!(rec.end.stats.cut_ins, 0);
+    assert!(rec.authority.iter().all(|a| a.cause != "monitor"));
+    assert!(rec.operator.is_empty(), "{:?}", rec.operator);
+    assert_eq!(rec.end.outcome, Outcome::Timeout);
+    assert!(rec
+        .steps
+        .iter()
+        .skip(1)
+        .all(|s| s.authority == Authority::Policy));
+}
