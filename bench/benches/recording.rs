@@ -72,9 +72,12 @@ fn recording(c: &mut Criterion) {
             })
             .collect(),
     );
-    let mut writer =
-        RecordingWriter::create(&dir.path().join("bench.mcap"), &start, WriterOptions::default())
-            .unwrap();
+    let mut writer = RecordingWriter::create(
+        &dir.path().join("bench.mcap"),
+        &start,
+        WriterOptions::default(),
+    )
+    .unwrap();
     let mut step = 0u64;
     group.bench_function("step/3x480x640", |b| {
         b.iter(|| {

@@ -112,6 +112,14 @@ pub trait PolicyAdapter: Send {
     /// Proposes embeddings and a chunk for one observation.
     fn propose(&mut self, observation: &Observation<'_>) -> Result<&Proposal>;
 
+    /// The `[C, D]` embeddings `propose` would give for this observation, without the action
+    /// chunk where the head can skip it (re-encoding recordings for a memory). The observation
+    /// joins the history as with `propose`; the noise stream is not advanced. The default
+    /// runs `propose`.
+    fn embed(&mut self, observation: &Observation<'_>) -> Result<&[f32]> {
+        self.propose(observation).map(|p| p.embeddings())
+    }
+
     /// Forgets state carried between proposals (see [`Head::reset`]).
     fn reset(&mut self);
 
@@ -366,6 +374,22 @@ impl PolicyAdapter for Policy {
             });
         }
         Ok(&self.proposal)
+    }
+
+    fn embed(&mut self, obs: &Observation<'_>) -> Result<&[f32]> {
+        self.check(obs)?;
+        self.push_observation(obs);
+        self.head.embed(
+            HeadInput {
+                images: &self.image_buf,
+                state: &self.state_buf,
+            },
+            &mut self.raw,
+        )?;
+        let p = &mut self.proposal;
+        p.embeddings.clear();
+        p.embeddings.extend_from_slice(&self.raw.embeddings);
+        Ok(&self.proposal.embeddings)
     }
 
     fn reset(&mut self) {

@@ -241,6 +241,10 @@ impl Head for Diffusion {
         })
     }
 
+    fn embed(&mut self, input: HeadInput<'_>, out: &mut HeadOutput) -> Result<()> {
+        self.encoder.run(input, &mut out.embeddings)
+    }
+
     fn propose(&mut self, input: HeadInput<'_>, out: &mut HeadOutput) -> Result<()> {
         self.encoder.run(input, &mut out.embeddings)?;
         self.rng.fill_standard_normal(&mut self.sample);

@@ -125,6 +125,10 @@ impl Head for FlowMatching {
         })
     }
 
+    fn embed(&mut self, input: HeadInput<'_>, out: &mut HeadOutput) -> Result<()> {
+        self.encoder.run(input, &mut out.embeddings)
+    }
+
     fn propose(&mut self, input: HeadInput<'_>, out: &mut HeadOutput) -> Result<()> {
         self.encoder.run(input, &mut out.embeddings)?;
         let cond = &self.encoder.cond;

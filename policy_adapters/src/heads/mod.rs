@@ -52,6 +52,15 @@ pub trait Head: Send {
     /// One proposal: fills `out.embeddings` (`C * D` values) and `out.actions` (`H * A`).
     fn propose(&mut self, input: HeadInput<'_>, out: &mut HeadOutput) -> Result<()>;
 
+    /// The embeddings alone (re-encoding recordings for a memory): fills `out.embeddings`
+    /// with what [`propose`](Self::propose) would, and may leave `out.actions` as they were.
+    /// It must not advance the noise stream. The default runs `propose` (right for a head
+    /// whose one network gives both, as ACT's does); heads with a separate observation encoder
+    /// run only that.
+    fn embed(&mut self, input: HeadInput<'_>, out: &mut HeadOutput) -> Result<()> {
+        self.propose(input, out)
+    }
+
     /// Restarts the head's noise stream from `seed`, or from the package's `sampler.seed` when
     /// `None` (a no-op for deterministic heads).
     fn reseed(&mut self, _seed: Option<u64>) {}

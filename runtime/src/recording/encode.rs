@@ -3,9 +3,10 @@
 //! (a memory input, each adaptation round) and, on request, its proposals (calibration input).
 //!
 //! Each recording starts a fresh episode for the adapter (`reset`), so a package with an
-//! observation history sees the steps in order, as it would have in the loop. The adapter's
-//! `propose` is the encoder: `policy_adapters` has no encode-only path, and for ACT (one
-//! network pass) there is nothing to save; the iterative heads run their sampler too.
+//! observation history sees the steps in order, as it would have in the loop. A memory needs
+//! only the embeddings: [`PolicyAdapter::embed`] runs just the observation encoder of the
+//! iterative heads (Diffusion Policy, Flow Matching: no sampler steps) and ACT's one network
+//! pass; calibration needs the proposals too, so it runs `propose`.
 
 use super::{Kind, Recording, RecordingError};
 use engine::trajectory::{Source, Trajectory, TrajectoryMeta};
@@ -122,16 +123,27 @@ pub fn encode(
             pixels: Pixels::U8(&pixels),
             state: &step.state,
         };
-        let p = policy
-            .propose(&obs)
-            .map_err(|e| bad(format!("step {}: {e}", set.step)))?;
-        if n == 0 {
-            (views, dim, horizon, action_dim) =
-                (p.views(), p.embedding_dim(), p.horizon(), p.action_dim());
-        }
-        embeddings.extend_from_slice(p.embeddings());
-        if keep == Keep::Proposals {
-            proposals.extend_from_slice(p.actions());
+        match keep {
+            Keep::Memory => {
+                let e = policy
+                    .embed(&obs)
+                    .map_err(|e| bad(format!("step {}: {e}", set.step)))?;
+                if n == 0 {
+                    (views, dim) = (order.len(), e.len() / order.len());
+                }
+                embeddings.extend_from_slice(e);
+            }
+            Keep::Proposals => {
+                let p = policy
+                    .propose(&obs)
+                    .map_err(|e| bad(format!("step {}: {e}", set.step)))?;
+                if n == 0 {
+                    (views, dim, horizon, action_dim) =
+                        (p.views(), p.embedding_dim(), p.horizon(), p.action_dim());
+                }
+                embeddings.extend_from_slice(p.embeddings());
+                proposals.extend_from_slice(p.actions());
+            }
         }
         actions.extend_from_slice(&step.action);
         n += 1;
