@@ -112,7 +112,7 @@ fn decode(log: PathBuf, mit: MitFormat, iface: Option<String>) -> anyhow::Result
     let reader: Box<dyn BufRead> = if log.as_os_str() == "-" {
         Box::new(BufReader::new(std::io::stdin()))
     } else {
-        let f = std::fs::File::open(&log).with_context(|| format!("opening {}", log.display()))?;
+        let f = fileio::open_input(&log).with_context(|| format!("opening {}", log.display()))?;
         Box::new(BufReader::new(f))
     };
     let out = std::io::stdout();
@@ -130,6 +130,7 @@ fn decode(log: PathBuf, mit: MitFormat, iface: Option<String>) -> anyhow::Result
 }
 
 /// Decode every record of `reader` to one JSON line each on `out`; returns (decoded, errors).
+/// A read error (not a bad line) ends the command with that error.
 fn decode_to(
     reader: impl BufRead,
     name: &str,
@@ -142,6 +143,10 @@ fn decode_to(
         let v = match rec {
             Ok(r) if iface.is_some_and(|f| f != r.iface) => continue,
             Ok(r) => jsonl::decode_record(i + 1, &r, mit),
+            Err(e @ robot::transport::candump::CandumpError::Io { .. }) => {
+                out.flush()?;
+                return Err(e.into());
+            }
             Err(e) => jsonl::log_error(&e),
         };
         if v.get("error").is_some() {
@@ -161,16 +166,20 @@ fn encode(
     mit: MitFormat,
     step_us: u64,
 ) -> anyhow::Result<()> {
+    robot::transport::candump::check_iface(iface).map_err(|e| anyhow::anyhow!("--iface: {e}"))?;
     let reader: Box<dyn BufRead> = match &input {
         Some(p) => Box::new(BufReader::new(
-            std::fs::File::open(p).with_context(|| format!("opening {}", p.display()))?,
+            fileio::open_input(p).with_context(|| format!("opening {}", p.display()))?,
         )),
         None => Box::new(BufReader::new(std::io::stdin())),
     };
     let mut recs = Vec::new();
     let mut n = 0u64;
     for (i, line) in reader.lines().enumerate() {
-        let line = line.context("reading input")?;
+        let line = line.with_context(|| match &input {
+            Some(p) => format!("reading {}", p.display()),
+            None => "reading standard input".to_string(),
+        })?;
         if line.trim().is_empty() {
             continue;
         }

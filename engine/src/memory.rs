@@ -23,7 +23,6 @@
 //! every other section. Loading checks the length, every offset and every checksum, so a
 //! truncated or corrupted file is an error, never garbage scores.
 
-use std::fs::File;
 use std::io::Write as _;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -226,6 +225,34 @@ fn hex(x: u64) -> String {
 
 fn align_up(x: u64) -> u64 {
     x.div_ceil(ALIGN) * ALIGN
+}
+
+fn checked_align_up(x: u64) -> Option<u64> {
+    x.div_ceil(ALIGN).checked_mul(ALIGN)
+}
+
+/// The end of the data sections for these header sizes, in checked arithmetic (`None` when it
+/// does not fit in a u64). Used to check the sizes of a file's header against its length
+/// before the layout (one entry per block) is allocated.
+fn checked_data_end(
+    dtype: Dtype,
+    views: u64,
+    dim: u64,
+    action_dim: u64,
+    shard_entries: u64,
+    n_entries: u64,
+    n_action_rows: u64,
+) -> Option<u64> {
+    let actions_offset = checked_align_up(HEADER_REGION.checked_add(action_dim.checked_mul(8)?)?)?;
+    let actions_bytes = n_action_rows.checked_mul(action_dim)?.checked_mul(4)?;
+    let embeddings_offset = checked_align_up(actions_offset.checked_add(actions_bytes)?)?;
+    let row_bytes = dim.checked_mul(dtype.size() as u64)?;
+    let full = n_entries / shard_entries;
+    let rem = n_entries % shard_entries;
+    let full_block = checked_align_up(shard_entries.checked_mul(row_bytes)?)?;
+    let rem_block = checked_align_up(rem.checked_mul(row_bytes)?)?;
+    let per_view = full.checked_mul(full_block)?.checked_add(rem_block)?;
+    embeddings_offset.checked_add(views.checked_mul(per_view)?)
 }
 
 /// One stored trajectory: where its entries and action rows are.
@@ -961,7 +988,8 @@ impl Memory {
             path: path.to_path_buf(),
             source,
         };
-        let file = File::open(path).map_err(io)?;
+        // A directory, FIFO or device is refused before it is opened (a FIFO would block).
+        let file = fileio::open_input(path).map_err(io)?;
         // SAFETY: the map is read-only; memory files are only ever replaced by rename, never
         // written in place, so the mapped bytes do not change under us.
         let map = unsafe { memmap2::MmapOptions::new().populate().map(&file) }.map_err(io)?;
@@ -1019,6 +1047,38 @@ impl Memory {
         {
             return Err(corrupted("a zero size in the header".into()));
         }
+        // Every size is checked against the file's length before anything is allocated from it.
+        let file_len = bytes.len() as u64;
+        match checked_data_end(
+            dtype,
+            header.views.into(),
+            header.dim.into(),
+            header.action_dim.into(),
+            header.shard_entries.into(),
+            header.n_entries,
+            header.n_action_rows,
+        ) {
+            Some(end) if end <= file_len => {}
+            need => {
+                return Err(corrupted(format!(
+                    "the sizes in the header ({} views, D = {}, A = {}, {} entries, {} action \
+                     rows) need {} bytes but the file has {file_len}",
+                    header.views,
+                    header.dim,
+                    header.action_dim,
+                    header.n_entries,
+                    header.n_action_rows,
+                    need.map_or_else(|| "more than 2^64".to_string(), |n| n.to_string())
+                )))
+            }
+        }
+        // Each trajectory takes at least one entry, and the metadata lists each one.
+        if header.n_trajectories > header.n_entries || header.n_trajectories > header.meta_len {
+            return Err(corrupted(format!(
+                "the header's {} trajectories exceed its {} entries or its {}-byte metadata",
+                header.n_trajectories, header.n_entries, header.meta_len
+            )));
+        }
         let layout = Layout::new(
             dtype,
             header.views as usize,
@@ -1069,6 +1129,11 @@ impl Memory {
                 )));
             }
             let entries = t.steps - h + 1;
+            if t.steps > header.n_action_rows.saturating_sub(r) {
+                return Err(corrupted(
+                    "entry or action-row totals disagree with the header".into(),
+                ));
+            }
             infos.push(TrajectoryInfo {
                 name: t.name.clone(),
                 meta: t.meta.clone(),

@@ -34,6 +34,15 @@ pub enum JsonlError {
         /// Why.
         cause: crate::protocol::EncodeError,
     },
+    /// An interface name that is not valid in a candump log (see
+    /// [`crate::transport::candump::check_iface`]).
+    #[error("line {line}: {reason}")]
+    BadIface {
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// A `t` that is not `SECONDS.MICROS`.
     #[error("line {line}: t = {text:?} is not SECONDS.MICROS")]
     BadTime {
@@ -108,7 +117,7 @@ struct EncodeLine {
 fn parse_time(line: usize, text: &str) -> Result<Duration, JsonlError> {
     let bad = || JsonlError::BadTime {
         line,
-        text: text.to_string(),
+        text: crate::transport::candump::echo(text),
     };
     let (s, us) = text.split_once('.').ok_or_else(bad)?;
     if us.len() != 6 || !us.bytes().all(|b| b.is_ascii_digit()) {
@@ -136,11 +145,10 @@ pub fn encode_line(
         Some(t) => parse_time(line, t)?,
         None => default_time,
     };
-    Ok(LogRecord {
-        time,
-        iface: l.iface.unwrap_or_else(|| default_iface.to_string()),
-        frame,
-    })
+    let iface = l.iface.unwrap_or_else(|| default_iface.to_string());
+    crate::transport::candump::check_iface(&iface)
+        .map_err(|reason| JsonlError::BadIface { line, reason })?;
+    Ok(LogRecord { time, iface, frame })
 }
 
 #[cfg(test)]
@@ -161,6 +169,76 @@ mod tests {
             let back =
                 encode_line(1, &v.to_string(), "x", Duration::ZERO, MitFormat::Legacy).unwrap();
             assert_eq!(back, rec);
+        }
+    }
+
+    #[test]
+    fn interface_names_that_would_break_the_log_are_refused() {
+        let msg = r#"{"type":"joint_targets","pair":"j1_j2","first_rad":0.1,"second_rad":0.2"#;
+        for (iface, why) in [
+            ("", "interface name is empty"),
+            ("can 0", "contains ' '"),
+            ("c0\n(1) c0 1#", "contains '\\n'"),
+        ] {
+            let text = format!("{msg},\"iface\":{}}}", serde_json::Value::from(iface));
+            let e = encode_line(5, &text, "can0", Duration::ZERO, MitFormat::Legacy)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("line 5: interface name") && e.contains(why),
+                "{e}"
+            );
+            // The default interface (`--iface`) is held to the same grammar.
+            let e = encode_line(
+                6,
+                &format!("{msg}}}"),
+                iface,
+                Duration::ZERO,
+                MitFormat::Legacy,
+            )
+            .unwrap_err()
+            .to_string();
+            assert!(e.starts_with("line 6: interface name"), "{e}");
+        }
+    }
+
+    proptest::proptest! {
+        /// encode -> candump line -> decode -> encode gives back the same record, for any
+        /// interface name and time the encoder accepts, on every message kind.
+        #[test]
+        fn encode_decode_round_trip(
+            iface in proptest::prelude::any::<String>(),
+            secs in 0u64..=u64::MAX / 2,
+            micros in 0u32..1_000_000,
+            which in 0usize..3,
+            a in -3.0f64..3.0,
+            b in -3.0f64..3.0,
+        ) {
+            let msgs = [
+                format!(r#"{{"type":"joint_targets","pair":"j1_j2","first_rad":{a},"second_rad":{b}}}"#),
+                format!(r#"{{"type":"joint_targets","pair":"j5_j6","first_rad":{a},"second_rad":{b}}}"#),
+                r#"{"type":"mode_ctrl","ctrl_mode":"can","move_mode":"move_j","speed_percent":50,"mit_mode":"position_velocity"}"#.to_string(),
+            ];
+            let mut v: Value = serde_json::from_str(&msgs[which]).unwrap();
+            v["iface"] = iface.clone().into();
+            v["t"] = format!("{secs}.{micros:06}").into();
+            match encode_line(1, &v.to_string(), "can0", Duration::ZERO, MitFormat::Legacy) {
+                Ok(rec) => {
+                    proptest::prop_assert!(crate::transport::candump::check_iface(&iface).is_ok());
+                    let line = rec.to_line();
+                    proptest::prop_assert!(!line.contains('\n'));
+                    let parsed = parse_line(&line, "p", 1).unwrap();
+                    proptest::prop_assert_eq!(&parsed, &rec);
+                    let d = decode_record(1, &parsed, MitFormat::Legacy);
+                    proptest::prop_assert!(d.get("error").is_none(), "{}", d);
+                    let back = encode_line(1, &d.to_string(), "x", Duration::ZERO, MitFormat::Legacy).unwrap();
+                    proptest::prop_assert_eq!(back, rec);
+                }
+                Err(e) => {
+                    proptest::prop_assert!(matches!(e, JsonlError::BadIface { .. }), "{}", e);
+                    proptest::prop_assert!(crate::transport::candump::check_iface(&iface).is_err());
+                }
+            }
         }
     }
 

@@ -91,3 +91,92 @@ fn status_of_a_simulated_arm_reports_its_firmware_and_fresh_feedback() {
     assert_eq!(status["frames_undecodable"], 0, "{v:#}");
     assert_eq!(status["arms"][0]["stale"], false, "{v:#}");
 }
+
+/// Runs `cmd` to completion within 20 s (a command that blocks or spins fails the test instead
+/// of hanging it); returns (success, stdout, stderr).
+fn run_bounded(cmd: &mut std::process::Command) -> (bool, String, String) {
+    let mut child = cmd
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if start.elapsed() > std::time::Duration::from_secs(20) {
+            child.kill().unwrap();
+            panic!("{cmd:?} did not end within 20 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn special_files_and_bad_interface_names_are_one_clear_error() {
+    let work = tempfile::tempdir().unwrap();
+    let fifo = work.path().join("fifo");
+    assert!(std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    // A directory used to print its read error forever; a FIFO used to block on open.
+    for (input, kind) in [
+        (work.path().to_path_buf(), "a directory"),
+        (fifo.clone(), "a FIFO"),
+    ] {
+        let (ok, stdout, stderr) = run_bounded(bin().args(["piper", "decode"]).arg(&input));
+        assert!(!ok && stdout.is_empty(), "{stdout}");
+        assert!(
+            stderr.contains(&format!("is {kind}, not a regular file")),
+            "{stderr}"
+        );
+        assert_eq!(stderr.lines().count(), 1, "one line: {stderr}");
+        let (ok, _, stderr) = run_bounded(bin().args(["piper", "encode"]).arg(&input));
+        assert!(!ok && stderr.contains(&format!("is {kind}")), "{stderr}");
+    }
+    let jsonl = work.path().join("m.jsonl");
+    std::fs::write(
+        &jsonl,
+        "{\"type\":\"joint_targets\",\"pair\":\"j1_j2\",\"first_rad\":0.1,\"second_rad\":0.2}\n",
+    )
+    .unwrap();
+    let (ok, stdout, stderr) = run_bounded(
+        bin()
+            .args(["piper", "encode", "--iface", "can 0"])
+            .arg(&jsonl),
+    );
+    assert!(!ok && stdout.is_empty(), "{stdout}");
+    assert!(
+        stderr.contains("--iface: interface name \"can 0\" contains ' '"),
+        "{stderr}"
+    );
+    // The output is never renamed over a FIFO or a directory.
+    for out in [fifo.clone(), work.path().to_path_buf()] {
+        let (ok, _, stderr) = run_bounded(
+            bin()
+                .args(["piper", "encode", "--output"])
+                .arg(&out)
+                .arg(&jsonl),
+        );
+        assert!(
+            !ok && stderr.contains("not a regular file; refusing to replace it"),
+            "{stderr}"
+        );
+    }
+    let meta = std::fs::symlink_metadata(&fifo).unwrap();
+    assert!(!meta.is_file(), "the FIFO is still a FIFO");
+    // Nothing but the inputs is left in the directory.
+    let mut names: Vec<_> = std::fs::read_dir(work.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["fifo", "m.jsonl"]);
+}

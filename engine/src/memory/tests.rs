@@ -346,3 +346,100 @@ fn disagreeing_inputs_are_refused_and_nothing_is_written() {
         .collect();
     assert!(left.is_empty(), "files left behind: {left:?}");
 }
+
+/// A header with a valid checksum and absurd sizes is refused from the file length alone, in
+/// checked arithmetic, before any allocation sized by the header (issue 15, class 1).
+#[test]
+fn huge_sizes_with_a_valid_checksum_are_refused_before_allocating() {
+    let ts = synthetic::trajectories(&Spec {
+        trajectories: 2,
+        steps: 30,
+        dim: 8,
+        ..Spec::default()
+    });
+    let m = Memory::build(
+        &ts,
+        BuildOptions {
+            chunk_steps: 4,
+            dtype: Dtype::F32,
+            shard_entries: Some(16),
+        },
+    )
+    .unwrap();
+    let bytes = m.storage.bytes().to_vec();
+    fn edit(f: &dyn Fn(&mut RawHeader)) -> impl FnOnce(&mut Vec<u8>) + '_ {
+        move |b: &mut Vec<u8>| {
+            let mut h: RawHeader = bytemuck::pod_read_unaligned(&b[..HEADER_SIZE]);
+            f(&mut h);
+            h.header_xxh3 = h.checksum();
+            b[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&h));
+        }
+    }
+    type Edit<'a> = (&'a str, &'a dyn Fn(&mut RawHeader));
+    let cases: [Edit; 7] = [
+        ("views", &|h| h.views = u32::MAX),
+        ("entries", &|h| h.n_entries = u64::MAX),
+        ("entries 2^40", &|h| h.n_entries = 1 << 40),
+        ("rows", &|h| h.n_action_rows = u64::MAX / 3),
+        ("dim", &|h| h.dim = u32::MAX),
+        ("shard", &|h| {
+            h.shard_entries = 1;
+            h.n_entries = 1 << 36
+        }),
+        ("trajectories", &|h| h.n_trajectories = u64::MAX),
+    ];
+    for (what, f) in cases {
+        let start = std::time::Instant::now();
+        let e = corrupt_and_open(&bytes, edit(f));
+        assert!(matches!(e, MemoryError::Corrupted { .. }), "{what}: {e}");
+        let text = e.to_string();
+        assert!(
+            text.contains("need") || text.contains("trajectories exceed"),
+            "{what}: {text}"
+        );
+        assert!(text.contains("c.aimem"), "{text}");
+        assert!(start.elapsed().as_secs() < 5, "{what} took too long");
+    }
+    // A directory is one clear error.
+    let dir = tempfile::tempdir().unwrap();
+    let e = Memory::open(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("is a directory, not a regular file"), "{e}");
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+    /// Structure-aware mutation of the header: any field set to any value, with the checksum
+    /// made valid again, is refused or opens a consistent memory; never a panic or an abort.
+    #[test]
+    fn mutated_headers_never_panic(field in 0usize..16, value in proptest::prelude::any::<u64>(), small in proptest::prelude::any::<bool>()) {
+        let ts = synthetic::trajectories(&Spec { trajectories: 2, steps: 12, dim: 4, ..Spec::default() });
+        let m = Memory::build(&ts, BuildOptions { chunk_steps: 3, dtype: Dtype::F32, shard_entries: Some(8) }).unwrap();
+        let mut b = m.storage.bytes().to_vec();
+        let mut h: RawHeader = bytemuck::pod_read_unaligned(&b[..HEADER_SIZE]);
+        let v = if small { value % 64 } else { value };
+        match field {
+            0 => h.views = v as u32,
+            1 => h.dim = v as u32,
+            2 => h.chunk_steps = v as u32,
+            3 => h.action_dim = v as u32,
+            4 => h.shard_entries = v as u32,
+            5 => h.n_entries = v,
+            6 => h.n_trajectories = v,
+            7 => h.n_action_rows = v,
+            8 => h.sigma_offset = v,
+            9 => h.actions_offset = v,
+            10 => h.embeddings_offset = v,
+            11 => h.meta_offset = v,
+            12 => h.meta_len = v,
+            13 => h.dtype = v as u32,
+            14 => h.file_len = v,
+            _ => h.reserved = v as u32,
+        }
+        h.header_xxh3 = h.checksum();
+        b[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&h));
+        let len = b.len();
+        if let Ok(m2) = Memory::from_storage(Storage::Owned(bytemuck::cast_slice::<u8, u64>(&{ let mut v = b.clone(); v.resize(len.div_ceil(8) * 8, 0); v }).to_vec(), len), None, true) {
+            proptest::prop_assert_eq!(m2.trajectories.len(), m.trajectories.len());
+        }
+    }
+}

@@ -6,6 +6,12 @@
 //! error frames (CAN_ERR_FLAG set) are refused with the line number, since PiPER uses neither.
 //! A trailing direction field (`R` / `T`, as python-can's canutils writer adds) is accepted.
 //! Timestamps are kept to the microsecond exactly (parsed as integers, not floats).
+//!
+//! Interface names follow Linux's rules for network interfaces ([`check_iface`]): 1 to 15
+//! printable ASCII characters, no `/`, no whitespace; the reader and the writer check the same
+//! grammar, so whatever [`CandumpWriter`] writes, [`parse_line`] reads back. Lines longer than
+//! [`MAX_LINE`] bytes are refused without being held in memory, errors quote at most
+//! [`ECHO_CHARS`] characters of a line, and the first read error ends a [`CandumpReader`].
 
 use super::{CanTransport, TransportError};
 use crate::frame::{CanFrame, TimedFrame};
@@ -13,6 +19,46 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
+
+/// The longest line read (the longest record is under 100 bytes).
+pub const MAX_LINE: usize = 4096;
+
+/// How much of a bad line an error quotes.
+pub const ECHO_CHARS: usize = 80;
+
+/// The longest interface name (Linux's IFNAMSIZ less the NUL).
+pub const MAX_IFACE: usize = 15;
+
+/// Check an interface name against the candump grammar: 1 to [`MAX_IFACE`] printable ASCII
+/// characters (no whitespace, no control characters), no `/`, not `.` or `..`.
+pub fn check_iface(name: &str) -> Result<(), String> {
+    if name.is_empty() {
+        return Err("interface name is empty".into());
+    }
+    if name.len() > MAX_IFACE {
+        return Err(format!(
+            "interface name {:?} is longer than {MAX_IFACE} bytes",
+            echo(name)
+        ));
+    }
+    if let Some(c) = name.chars().find(|c| !c.is_ascii_graphic() || *c == '/') {
+        return Err(format!(
+            "interface name {name:?} contains {c:?} (allowed: printable ASCII without '/' or spaces)"
+        ));
+    }
+    if name == "." || name == ".." {
+        return Err(format!("interface name {name:?} is not allowed"));
+    }
+    Ok(())
+}
+
+/// At most [`ECHO_CHARS`] characters of `text`, with how much was cut.
+pub fn echo(text: &str) -> String {
+    match text.char_indices().nth(ECHO_CHARS) {
+        None => text.to_string(),
+        Some((i, _)) => format!("{}... ({} bytes in all)", &text[..i], text.len()),
+    }
+}
 
 /// Why a log line could not be read, with where it is.
 #[derive(Debug, thiserror::Error)]
@@ -26,7 +72,7 @@ pub enum CandumpError {
         line: usize,
         /// What is wrong.
         reason: String,
-        /// The line.
+        /// The line, cut to [`ECHO_CHARS`] characters (see [`echo`]).
         text: String,
     },
     /// The file could not be read or written.
@@ -69,11 +115,12 @@ pub fn parse_line(text: &str, file: &str, line: usize) -> Result<LogRecord, Cand
         file: file.to_string(),
         line,
         reason: reason.to_string(),
-        text: text.to_string(),
+        text: echo(text),
     };
     let mut parts = text.split_ascii_whitespace();
     let ts = parts.next().ok_or_else(|| bad("empty line"))?;
     let iface = parts.next().ok_or_else(|| bad("no interface name"))?;
+    check_iface(iface).map_err(|r| bad(&r))?;
     let body = parts.next().ok_or_else(|| bad("no frame"))?;
     // python-can's canutils writer (and can-utils with -x) append the direction, R or T.
     match parts.next() {
@@ -148,17 +195,21 @@ pub fn parse_line(text: &str, file: &str, line: usize) -> Result<LogRecord, Cand
     })
 }
 
-/// Reads records from any line source; blank lines are skipped.
+/// Reads records from any line source; blank lines are skipped. The first read error is the
+/// last item (a directory or a broken device is one error, not an endless stream of them).
 pub struct CandumpReader<R> {
-    lines: std::io::Lines<R>,
+    src: R,
+    buf: Vec<u8>,
+    done: bool,
     file: String,
     line: usize,
 }
 
 impl CandumpReader<BufReader<File>> {
     /// Open a log file.
+    /// Anything but a regular file (a directory, a FIFO, a device) is refused.
     pub fn open(path: &Path) -> Result<Self, CandumpError> {
-        let f = File::open(path).map_err(|source| CandumpError::Io {
+        let f = fileio::open_input(path).map_err(|source| CandumpError::Io {
             file: path.display().to_string(),
             cause: source,
         })?;
@@ -170,10 +221,53 @@ impl<R: BufRead> CandumpReader<R> {
     /// Read from `src`; `name` labels errors.
     pub fn new(src: R, name: &str) -> Self {
         CandumpReader {
-            lines: src.lines(),
+            src,
+            buf: Vec::new(),
+            done: false,
             file: name.to_string(),
             line: 0,
         }
+    }
+
+    /// Read the next line into `self.buf` (without its newline); `Ok(false)` at the end, an
+    /// error for a line over [`MAX_LINE`] bytes (whose rest is skipped without keeping it).
+    fn read_line(&mut self) -> std::io::Result<Result<bool, usize>> {
+        use std::io::Read;
+        self.buf.clear();
+        let n = (&mut self.src)
+            .take(MAX_LINE as u64 + 1)
+            .read_until(b'\n', &mut self.buf)?;
+        if n == 0 {
+            return Ok(Ok(false));
+        }
+        if self.buf.last() == Some(&b'\n') {
+            self.buf.pop();
+            return Ok(Ok(true));
+        }
+        if self.buf.len() <= MAX_LINE {
+            return Ok(Ok(true)); // the last line, without a newline
+        }
+        // Too long: skip to the end of the line, counting.
+        let mut total = self.buf.len();
+        loop {
+            let chunk = self.src.fill_buf()?;
+            if chunk.is_empty() {
+                break;
+            }
+            match chunk.iter().position(|&b| b == b'\n') {
+                Some(i) => {
+                    total += i;
+                    self.src.consume(i + 1);
+                    break;
+                }
+                None => {
+                    let l = chunk.len();
+                    total += l;
+                    self.src.consume(l);
+                }
+            }
+        }
+        Ok(Err(total))
     }
 }
 
@@ -181,16 +275,45 @@ impl<R: BufRead> Iterator for CandumpReader<R> {
     type Item = Result<LogRecord, CandumpError>;
 
     fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
         loop {
             self.line += 1;
-            let text = match self.lines.next()? {
-                Ok(t) => t,
+            let file = self.file.clone();
+            let bad = move |line, reason: String, text: &[u8]| {
+                Some(Err(CandumpError::BadLine {
+                    file: file.clone(),
+                    line,
+                    reason,
+                    text: echo(&String::from_utf8_lossy(
+                        &text[..text.len().min(4 * ECHO_CHARS)],
+                    )),
+                }))
+            };
+            match self.read_line() {
+                Ok(Ok(true)) => {}
+                Ok(Ok(false)) => {
+                    self.done = true;
+                    return None;
+                }
+                Ok(Err(len)) => {
+                    return bad(
+                        self.line,
+                        format!("line of {len} bytes is longer than {MAX_LINE}"),
+                        &self.buf,
+                    )
+                }
                 Err(source) => {
+                    self.done = true;
                     return Some(Err(CandumpError::Io {
                         file: self.file.clone(),
                         cause: source,
-                    }))
+                    }));
                 }
+            }
+            let Ok(text) = std::str::from_utf8(&self.buf) else {
+                return bad(self.line, "line is not UTF-8".into(), &self.buf);
             };
             if text.trim().is_empty() {
                 continue;
@@ -202,9 +325,11 @@ impl<R: BufRead> Iterator for CandumpReader<R> {
 
 /// Writes a log to a temporary name beside `path` and renames it into place on
 /// [`CandumpWriter::finish`], so a crash never leaves half a log under the real name. Dropping
-/// an unfinished writer removes the temporary file.
+/// an unfinished writer removes the temporary file (see [`fileio::AtomicFile`]: only a regular
+/// file is replaced, the usual mode, cleanup on SIGINT/SIGTERM). Records whose interface name
+/// the reader would refuse are refused.
 pub struct CandumpWriter {
-    out: Option<BufWriter<File>>,
+    out: Option<BufWriter<fileio::AtomicFile>>,
     tmp: PathBuf,
     path: PathBuf,
 }
@@ -212,13 +337,11 @@ pub struct CandumpWriter {
 impl CandumpWriter {
     /// Start a log that will appear at `path`.
     pub fn create(path: &Path) -> Result<Self, CandumpError> {
-        let mut name = path.file_name().unwrap_or_default().to_os_string();
-        name.push(format!(".{}.tmp", std::process::id()));
-        let tmp = path.with_file_name(name);
-        let f = File::create(&tmp).map_err(|source| CandumpError::Io {
-            file: tmp.display().to_string(),
+        let f = fileio::AtomicFile::create(path).map_err(|source| CandumpError::Io {
+            file: path.display().to_string(),
             cause: source,
         })?;
+        let tmp = f.tmp_path().to_path_buf();
         Ok(CandumpWriter {
             out: Some(BufWriter::new(f)),
             tmp,
@@ -231,6 +354,10 @@ impl CandumpWriter {
         let out = self.out.as_mut().ok_or_else(|| CandumpError::Io {
             file: self.path.display().to_string(),
             cause: std::io::Error::other("writer already finished"),
+        })?;
+        check_iface(&rec.iface).map_err(|reason| CandumpError::Io {
+            file: self.path.display().to_string(),
+            cause: std::io::Error::new(std::io::ErrorKind::InvalidInput, reason),
         })?;
         writeln!(out, "{}", rec.to_line()).map_err(|source| CandumpError::Io {
             file: self.tmp.display().to_string(),
@@ -248,17 +375,9 @@ impl CandumpWriter {
             let f = out
                 .into_inner()
                 .map_err(|e| io(&self.tmp, e.into_error()))?;
-            f.sync_all().map_err(|e| io(&self.tmp, e))?;
+            f.commit().map_err(|e| io(&self.path, e))?;
         }
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| io(&self.path, e))
-    }
-}
-
-impl Drop for CandumpWriter {
-    fn drop(&mut self) {
-        if self.out.is_some() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+        Ok(())
     }
 }
 
@@ -414,6 +533,144 @@ mod tests {
                 }) => assert_eq!(r, reason, "{text}"),
                 other => panic!("{text}: {other:?}"),
             }
+        }
+    }
+
+    #[test]
+    fn interface_names_follow_the_linux_grammar() {
+        for ok in ["can0", "can_left", "vcan-1.2", "a", "abcdefghijklmno"] {
+            assert_eq!(check_iface(ok), Ok(()), "{ok}");
+        }
+        for (bad, why) in [
+            ("", "interface name is empty"),
+            (
+                "abcdefghijklmnop",
+                "interface name \"abcdefghijklmnop\" is longer than 15 bytes",
+            ),
+            (
+                "can 0",
+                "interface name \"can 0\" contains ' ' (allowed: printable ASCII without '/' or spaces)",
+            ),
+            (
+                "a\nb",
+                "interface name \"a\\nb\" contains '\\n' (allowed: printable ASCII without '/' or spaces)",
+            ),
+            (
+                "a/b",
+                "interface name \"a/b\" contains '/' (allowed: printable ASCII without '/' or spaces)",
+            ),
+            ("..", "interface name \"..\" is not allowed"),
+        ] {
+            assert_eq!(check_iface(bad).unwrap_err(), why);
+        }
+        let e = parse_line("(1.000000) can/0 2A5#00", "log", 3).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("log:3: interface name \"can/0\" contains '/'"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_read_error_ends_the_reader_and_special_files_are_refused() {
+        struct Broken(usize);
+        impl std::io::Read for Broken {
+            fn read(&mut self, _: &mut [u8]) -> std::io::Result<usize> {
+                self.0 += 1;
+                Err(std::io::Error::other("broken"))
+            }
+        }
+        let mut r = CandumpReader::new(BufReader::new(Broken(0)), "dev");
+        assert!(matches!(r.next(), Some(Err(CandumpError::Io { .. }))));
+        assert!(r.next().is_none(), "one error, then the end");
+        let dir = tempfile::tempdir().unwrap();
+        let e = CandumpReader::open(dir.path()).err().unwrap().to_string();
+        assert!(e.ends_with(": is a directory, not a regular file"), "{e}");
+        // Reading a directory opened by hand fails with EISDIR on every read: one error.
+        let f = File::open(dir.path()).unwrap();
+        let n = CandumpReader::new(BufReader::new(f), "d").take(10).count();
+        assert_eq!(n, 1);
+    }
+
+    #[test]
+    fn long_lines_are_refused_without_being_kept_and_errors_quote_a_prefix() {
+        let long = format!(
+            "(1.000000) can0 2A5#{}\n(2.000000) can0 2A5#00\n",
+            "0".repeat(1 << 20)
+        );
+        let mut r = CandumpReader::new(BufReader::new(long.as_bytes()), "big");
+        let e = r.next().unwrap().unwrap_err().to_string();
+        assert!(
+            e.starts_with(
+                "big:1: line of 1048596 bytes is longer than 4096: \"(1.000000) can0 2A5#000"
+            ),
+            "{e}"
+        );
+        assert!(e.len() < 200, "{e}");
+        assert_eq!(r.next().unwrap().unwrap().time, Duration::from_secs(2));
+        assert!(r.next().is_none());
+        let line = format!("(1.000000) can0 2A5#{}", "0".repeat(3000));
+        let e = parse_line(&line, "f", 1).unwrap_err().to_string();
+        assert!(e.contains("... (3020 bytes in all)"), "{e}");
+        assert!(e.len() < 250, "{e}");
+        let e = CandumpReader::new(BufReader::new(&b"\xff\xfe\n"[..]), "u")
+            .next()
+            .unwrap()
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("u:1: line is not UTF-8"), "{e}");
+    }
+
+    #[test]
+    fn writer_refuses_names_its_reader_would_refuse() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bus.log");
+        let mut rec = parse_line("(2.000003) can1 151#0101320000000000", "t", 1).unwrap();
+        rec.iface = "x\n(3) c 1#".into();
+        let mut w = CandumpWriter::create(&path).unwrap();
+        let e = w.write(&rec).unwrap_err().to_string();
+        assert!(e.contains("contains '\\n'"), "{e}");
+    }
+
+    proptest::proptest! {
+        /// Whatever record the writer accepts, the reader reads back unchanged; whatever it
+        /// refuses, the reader refuses too.
+        #[test]
+        fn written_records_read_back(
+            iface in proptest::prelude::any::<String>(),
+            secs in 0u64..=u64::MAX / 2,
+            micros in 0u32..1_000_000,
+            id in 0u32..0x1FFF_FFFF,
+            ext in proptest::prelude::any::<bool>(),
+            rtr in proptest::prelude::any::<bool>(),
+            data in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..=8),
+        ) {
+            let id = if ext { id & 0x1FFF_FFFF } else { id & 0x7FF };
+            let frame = if rtr {
+                CanFrame::with_flags(id, ext, true, &[0u8; 8][..data.len()])
+            } else {
+                CanFrame::with_flags(id, ext, false, &data)
+            }.unwrap();
+            let rec = LogRecord { time: Duration::new(secs, micros * 1000), iface, frame };
+            let line = rec.to_line();
+            match check_iface(&rec.iface) {
+                Ok(()) => {
+                    proptest::prop_assert!(!line.contains('\n'));
+                    proptest::prop_assert_eq!(parse_line(&line, "p", 1).unwrap(), rec);
+                }
+                Err(_) => {
+                    let parsed = parse_line(&line, "p", 1);
+                    proptest::prop_assert!(parsed.is_err() || parsed.unwrap().iface != rec.iface);
+                }
+            }
+        }
+
+        /// The line reader never panics and never yields more items than lines.
+        #[test]
+        fn reader_survives_arbitrary_bytes(bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..2000)) {
+            let lines = bytes.split(|&b| b == b'\n').count();
+            let n = CandumpReader::new(BufReader::new(&bytes[..]), "fuzz").count();
+            proptest::prop_assert!(n <= lines);
         }
     }
 
