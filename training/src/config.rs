@@ -1,0 +1,200 @@
+//! What a training run is asked to do ([`TrainOptions`]) and the network shapes it builds
+//! ([`Architecture`], kept in the package as `training/model.json` so that `--init` can
+//! rebuild the same networks and load their weights).
+
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// The three heads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadKind {
+    /// ACT-style chunk regression (L1).
+    Act,
+    /// Diffusion Policy (DDPM training, epsilon prediction, DDIM inference).
+    Diffusion,
+    /// Rectified-flow Flow Matching (Euler inference).
+    FlowMatching,
+}
+
+impl HeadKind {
+    /// The name `policy.toml` uses (`head = "..."`).
+    pub fn name(self) -> &'static str {
+        match self {
+            HeadKind::Act => "act",
+            HeadKind::Diffusion => "diffusion",
+            HeadKind::FlowMatching => "flow_matching",
+        }
+    }
+
+    /// Parses a head name.
+    pub fn parse(s: &str) -> Option<HeadKind> {
+        match s {
+            "act" => Some(HeadKind::Act),
+            "diffusion" => Some(HeadKind::Diffusion),
+            "flow_matching" => Some(HeadKind::FlowMatching),
+            _ => None,
+        }
+    }
+
+    /// The default peak learning rate (AdamW).
+    pub fn default_lr(self) -> f64 {
+        match self {
+            HeadKind::Act => 3e-4,
+            HeadKind::Diffusion | HeadKind::FlowMatching => 1e-3,
+        }
+    }
+}
+
+impl std::fmt::Display for HeadKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A training run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainOptions {
+    /// Which head.
+    pub head: HeadKind,
+    /// The `adapt plan` manifest (`D(k+1)` with per-example weights).
+    pub manifest: PathBuf,
+    /// The package directory to write.
+    pub out: PathBuf,
+    /// A package trained here to start from (fine-tuning); its architecture is reused.
+    pub init: Option<PathBuf>,
+    /// Seed of the weights, the batches and the noise.
+    pub seed: u64,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Examples per batch.
+    pub batch: usize,
+    /// Peak learning rate (`None`: the head's default).
+    pub lr: Option<f64>,
+    /// Network input size `(height, width)`; camera images are resized to it (bilinear).
+    pub image: (usize, usize),
+    /// Chunk length `H`.
+    pub horizon: usize,
+    /// Embedding dimension `D` per camera.
+    pub embedding_dim: usize,
+    /// Random image shift in pixels (DrQ-style augmentation; 0 = off).
+    pub augment_shift: usize,
+    /// Torch intra-op threads (0: every core).
+    pub threads: usize,
+    /// The Python with torch 2.x, safetensors and onnx.
+    pub python: PathBuf,
+    /// Log the mean loss every this many steps.
+    pub log_every: usize,
+    /// Replace an existing package at `out`.
+    pub force: bool,
+}
+
+impl TrainOptions {
+    /// Defaults for one round on the simulator's cameras: 96x128 input, H = 40, D = 64,
+    /// 2000 steps of 32 examples.
+    pub fn new(head: HeadKind, manifest: PathBuf, out: PathBuf) -> TrainOptions {
+        TrainOptions {
+            head,
+            manifest,
+            out,
+            init: None,
+            seed: 0,
+            steps: 2000,
+            batch: 32,
+            lr: None,
+            image: (96, 128),
+            horizon: 40,
+            embedding_dim: 64,
+            augment_shift: 4,
+            threads: 0,
+            python: std::env::var_os("AUTOINTERVENE_PYTHON")
+                .map(PathBuf::from)
+                .unwrap_or_else(|| PathBuf::from("python3")),
+            log_every: 10,
+            force: false,
+        }
+    }
+}
+
+/// The networks' shapes and sizes (what `train_policy.py` builds).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Architecture {
+    /// The head.
+    pub head: HeadKind,
+    /// Camera names, in package order.
+    pub camera_names: Vec<String>,
+    /// `C`.
+    pub cameras: usize,
+    /// Network input `[height, width]`.
+    pub image: [usize; 2],
+    /// `S` (the whole 28-dim state).
+    pub state_dim: usize,
+    /// `A`.
+    pub action_dim: usize,
+    /// `H`.
+    pub horizon: usize,
+    /// `D`: channels of the backbone's last map, average-pooled per camera.
+    pub embedding_dim: usize,
+    /// Channels of the backbone's first convolution.
+    pub width: usize,
+    /// Spatial-softmax keypoints per camera (Diffusion Policy, Flow Matching).
+    pub keypoints: usize,
+    /// Transformer width.
+    pub d_model: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Feed-forward width.
+    pub ff: usize,
+    /// Encoder blocks (ACT).
+    pub enc_layers: usize,
+    /// Decoder blocks (ACT's decoder; the denoiser / velocity transformer).
+    pub dec_layers: usize,
+}
+
+impl Architecture {
+    /// The default networks for `head` over `cameras`.
+    pub fn new(opts: &TrainOptions, cameras: &[String]) -> Architecture {
+        Architecture {
+            head: opts.head,
+            camera_names: cameras.to_vec(),
+            cameras: cameras.len(),
+            image: [opts.image.0, opts.image.1],
+            state_dim: policy_adapters::STATE_DIM,
+            action_dim: crate::ACTION_DIM,
+            horizon: opts.horizon,
+            embedding_dim: opts.embedding_dim,
+            width: 32,
+            keypoints: 32,
+            d_model: 128,
+            heads: 4,
+            ff: 512,
+            enc_layers: 2,
+            dec_layers: 2,
+        }
+    }
+
+    /// Checks sizes the networks need; `Err` says which.
+    pub fn validate(&self) -> Result<(), String> {
+        let [h, w] = self.image;
+        if h < 8 || w < 8 {
+            return Err(format!("image {h}x{w}: at least 8x8"));
+        }
+        if self.embedding_dim == 0 || self.embedding_dim % 8 != 0 {
+            return Err(format!(
+                "embedding dim {} must be a positive multiple of 8 (GroupNorm groups)",
+                self.embedding_dim
+            ));
+        }
+        if self.horizon == 0 {
+            return Err("horizon must be positive".into());
+        }
+        if self.d_model % self.heads != 0 || self.d_model % 2 != 0 {
+            return Err(format!(
+                "d_model {} must be even and divisible by the {} heads",
+                self.d_model, self.heads
+            ));
+        }
+        Ok(())
+    }
+}
