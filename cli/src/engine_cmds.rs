@@ -147,8 +147,8 @@ pub struct BenchArgs {
     #[command(flatten)]
     pub options: bench::BenchOptions,
     /// Instead of retrieval: time the intervention loop's command stream on real time (the
-    /// bench rig's simulated arms on their own threads, a scripted policy whose proposals take
-    /// --policy-latency-ms): step and cycle periods (p50, p99), deadline misses.
+    /// bench rig's simulated arms on their own threads and a scripted policy of a set proposal
+    /// latency): step and cycle periods (p50, p99), deadline misses.
     #[arg(long)]
     pub loop_timing: bool,
     /// Wall time of each proposal in the loop-timing benchmark.
@@ -245,11 +245,16 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             policy: None,
             trajectories,
         } => {
-            let config = Config::load(&config)?;
+            let config_path = config;
+            let config = Config::load(&config_path)?;
             let paths = expand_paths(&trajectories)?;
             // Every file must agree with the first on C (the build checks that); the first
             // must agree with the config, checked before anything is written.
             let (shape, _) = Trajectory::inspect(&paths[0], Role::Memory)?;
+            if let Some(a) = shape.action_dim {
+                // Groups beyond A would only fail later, at calibrate or replay.
+                config.check_action_dim(a, &config_path.display().to_string())?;
+            }
             if shape.views != config.monitor.views {
                 bail!(
                     "{}: C = {} views but monitor.views = {}; nothing written",
@@ -346,9 +351,16 @@ fn open_monitor(
     thresholds: Option<Thresholds>,
     start: Mode,
 ) -> Result<(Config, Arc<Memory>, Monitor)> {
-    let config = Config::load(config)?;
-    let memory = Arc::new(Memory::open(memory)?);
-    config.check_action_dim(memory.action_dim(), "config")?;
+    let (config_path, memory_path) = (config, memory);
+    let config = Config::load(config_path)?;
+    let memory = Arc::new(Memory::open(memory_path)?);
+    config.check_memory(
+        &config_path.display().to_string(),
+        memory_path,
+        memory.views(),
+        memory.chunk_steps(),
+        memory.action_dim(),
+    )?;
     let selected = open_backend(
         retrieval.backend,
         memory.clone(),
