@@ -245,11 +245,16 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             policy: None,
             trajectories,
         } => {
-            let config = Config::load(&config)?;
+            let config_path = config;
+            let config = Config::load(&config_path)?;
             let paths = expand_paths(&trajectories)?;
             // Every file must agree with the first on C (the build checks that); the first
             // must agree with the config, checked before anything is written.
             let (shape, _) = Trajectory::inspect(&paths[0], Role::Memory)?;
+            if let Some(a) = shape.action_dim {
+                // Groups beyond A would only fail later, at calibrate or replay.
+                config.check_action_dim(a, &config_path.display().to_string())?;
+            }
             if shape.views != config.monitor.views {
                 bail!(
                     "{}: C = {} views but monitor.views = {}; nothing written",
@@ -346,9 +351,16 @@ fn open_monitor(
     thresholds: Option<Thresholds>,
     start: Mode,
 ) -> Result<(Config, Arc<Memory>, Monitor)> {
-    let config = Config::load(config)?;
-    let memory = Arc::new(Memory::open(memory)?);
-    config.check_action_dim(memory.action_dim(), "config")?;
+    let (config_path, memory_path) = (config, memory);
+    let config = Config::load(config_path)?;
+    let memory = Arc::new(Memory::open(memory_path)?);
+    config.check_memory(
+        &config_path.display().to_string(),
+        memory_path,
+        memory.views(),
+        memory.chunk_steps(),
+        memory.action_dim(),
+    )?;
     let selected = open_backend(
         retrieval.backend,
         memory.clone(),

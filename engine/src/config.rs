@@ -49,9 +49,43 @@ pub enum ConfigError {
 pub struct ActionGroup {
     /// Display name of the group (e.g. `left`).
     pub name: String,
-    /// `[start, end)`: the half-open range of action dimensions in the group.
+    /// `[start, end)`: the half-open range of action dimensions in the group (exactly two
+    /// bounds: a list of another length is a parse error, never cut short).
+    #[serde(deserialize_with = "two_bounds")]
     pub dims: [usize; 2],
 }
+
+fn two_bounds<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[usize; 2], D::Error> {
+    let v: Vec<usize> = Vec::deserialize(d)?;
+    match v[..] {
+        [a, b] => Ok([a, b]),
+        _ => Err(serde::de::Error::custom(format!(
+            "dims must have exactly two bounds [start, end), got {} ({v:?})",
+            v.len()
+        ))),
+    }
+}
+
+/// Upper bounds of the counts (generous next to the paper's values, small enough that no count
+/// that validates can overflow an allocation): `(key, maximum)`.
+pub const MAX_COUNTS: [(&str, usize); 10] = [
+    ("monitor.views", 64),
+    ("monitor.chunk_steps", 4096),
+    ("monitor.k", 65_536),
+    ("monitor.j", 65_536),
+    ("monitor.b", 1 << 20),
+    ("monitor.m", 65_536),
+    ("monitor.w", 1 << 20),
+    ("monitor.l_pol", 1 << 20),
+    ("monitor.l_op", 1 << 20),
+    ("monitor.u_win", 1 << 20),
+];
+
+/// The largest action dimension a group may reach.
+pub const MAX_ACTION_DIM: usize = 4096;
+
+/// The largest rate, in Hz, of the schedule.
+pub const MAX_HZ: f64 = 100_000.0;
 
 impl ActionGroup {
     /// The group's dimensions as a range.
@@ -200,7 +234,13 @@ pub struct Config {
 impl Config {
     /// Reads and validates a TOML config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        let read = || {
+            let mut text = String::new();
+            // Only a regular file: a FIFO would block, a directory gives an odd OS error.
+            std::io::Read::read_to_string(&mut fileio::open_input(path)?, &mut text)?;
+            Ok(text)
+        };
+        let text = read().map_err(|source| ConfigError::Read {
             path: path.display().to_string(),
             source,
         })?;
@@ -241,6 +281,17 @@ impl Config {
             if value == 0 {
                 return Err(invalid(key, value.to_string(), "must be at least 1"));
             }
+            let max = MAX_COUNTS
+                .iter()
+                .find(|(k, _)| *k == key)
+                .map_or(usize::MAX, |(_, m)| *m);
+            if value > max {
+                return Err(invalid(
+                    key,
+                    value.to_string(),
+                    &format!("must be at most {max}"),
+                ));
+            }
         }
         if m.m > m.k {
             return Err(invalid(
@@ -265,6 +316,13 @@ impl Config {
                     "must be a non-empty half-open range [start, end) with start < end",
                 ));
             }
+            if g.dims[1] > MAX_ACTION_DIM {
+                return Err(invalid(
+                    &key,
+                    format!("{:?}", g.dims),
+                    &format!("must end at most at {MAX_ACTION_DIM}"),
+                ));
+            }
             if g.name.is_empty() {
                 return Err(invalid(
                     &format!("monitor.groups[{i}].name"),
@@ -286,15 +344,19 @@ impl Config {
             ("schedule.policy_eval_hz", s.policy_eval_hz),
             ("schedule.operator_eval_hz", s.operator_eval_hz),
         ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(invalid(key, value.to_string(), "must be a positive number"));
+            if !(value.is_finite() && value > 0.0 && value <= MAX_HZ) {
+                return Err(invalid(
+                    key,
+                    value.to_string(),
+                    &format!("must be a positive number of at most {MAX_HZ} Hz"),
+                ));
             }
         }
-        if !(s.warmup_s.is_finite() && s.warmup_s >= 0.0) {
+        if !(s.warmup_s.is_finite() && (0.0..=86_400.0).contains(&s.warmup_s)) {
             return Err(invalid(
                 "schedule.warmup_s",
                 s.warmup_s.to_string(),
-                "must be a non-negative number",
+                "must be a non-negative number of at most 86400 s",
             ));
         }
         if s.stride_policy() == 0 {
@@ -320,6 +382,54 @@ impl Config {
         ] {
             if !(value.is_finite() && (0.0..=1.0).contains(&value)) {
                 return Err(invalid(key, value.to_string(), "must lie in [0, 1]"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks that the config fits a memory: `monitor.views` and `monitor.chunk_steps` equal the
+    /// memory's, the groups fit its action dimension `A`, and `monitor.k` does not exceed its
+    /// entries. Errors name both files.
+    pub fn check_memory(
+        &self,
+        config: &str,
+        memory: &Path,
+        views: usize,
+        chunk_steps: usize,
+        action_dim: usize,
+    ) -> Result<(), ConfigError> {
+        let mismatch = |key: &str, value: usize, reason: String| ConfigError::Invalid {
+            path: config.to_string(),
+            key: key.to_string(),
+            value: value.to_string(),
+            reason: format!("{reason} of the memory {}", memory.display()),
+        };
+        let m = &self.monitor;
+        if m.views != views {
+            return Err(mismatch(
+                "monitor.views",
+                m.views,
+                format!("differs from the {views} views"),
+            ));
+        }
+        if m.chunk_steps != chunk_steps {
+            return Err(mismatch(
+                "monitor.chunk_steps",
+                m.chunk_steps,
+                format!("differs from H_r = {chunk_steps}"),
+            ));
+        }
+        for (i, g) in m.groups.iter().enumerate() {
+            if g.dims[1] > action_dim {
+                return Err(ConfigError::Invalid {
+                    path: config.to_string(),
+                    key: format!("monitor.groups[{i}].dims"),
+                    value: format!("{:?}", g.dims),
+                    reason: format!(
+                        "exceeds the action dimension A = {action_dim} of the memory {}",
+                        memory.display()
+                    ),
+                });
             }
         }
         Ok(())
@@ -394,6 +504,104 @@ alpha_r_op = 0.30
         assert!(msg.contains("cfg.toml") && msg.contains("kk"), "{msg}");
         let err = Config::parse("[monitors]\nk = 3\n", "cfg.toml").unwrap_err();
         assert!(err.to_string().contains("monitors"), "{err}");
+    }
+
+    #[test]
+    fn absurd_counts_and_group_shapes_are_errors_naming_the_file() {
+        for (text, key, reason) in [
+            (
+                "[monitor]\nk = 4294967296",
+                "monitor.k",
+                "must be at most 65536",
+            ),
+            (
+                "[monitor]\nw = 9223372036854775807",
+                "monitor.w",
+                "must be at most 1048576",
+            ),
+            (
+                "[monitor]\nviews = 65",
+                "monitor.views",
+                "must be at most 64",
+            ),
+            (
+                "[monitor]\ngroups = [{name = \"a\", dims = [0, 100000]}]",
+                "monitor.groups[0].dims",
+                "must end at most at 4096",
+            ),
+            (
+                "[schedule]\npolicy_action_hz = 1e300",
+                "schedule.policy_action_hz",
+                "must be a positive number of at most 100000 Hz",
+            ),
+        ] {
+            match Config::parse(text, "cfg.toml").unwrap_err() {
+                ConfigError::Invalid {
+                    key: k,
+                    reason: r,
+                    path,
+                    ..
+                } => {
+                    assert_eq!(
+                        (k.as_str(), r.as_str(), path.as_str()),
+                        (key, reason, "cfg.toml")
+                    )
+                }
+                other => panic!("{text}: {other}"),
+            }
+        }
+        // Three bounds are not silently cut to two.
+        let e = Config::parse(
+            "[monitor]\ngroups = [{name = \"a\", dims = [0, 3, 5]}]",
+            "cfg.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.starts_with("config cfg.toml:")
+                && e.contains("exactly two bounds [start, end), got 3"),
+            "{e}"
+        );
+        let c = Config::default();
+        let e = c
+            .check_memory("cfg.toml", Path::new("m.aimem"), 3, 16, 14)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "config cfg.toml: `monitor.chunk_steps` = 40: differs from H_r = 16 of the memory m.aimem"
+        );
+        let e = c
+            .check_memory("cfg.toml", Path::new("m.aimem"), 3, 40, 10)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("cfg.toml") && e.contains("A = 10 of the memory m.aimem"),
+            "{e}"
+        );
+        c.check_memory("cfg.toml", Path::new("m.aimem"), 3, 40, 14)
+            .unwrap();
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(200))]
+        /// Any value for any count, as TOML: an error or a config within the bounds.
+        #[test]
+        fn any_count_validates_within_bounds_or_is_refused(i in 0usize..10, v in proptest::prelude::any::<u64>(), small in proptest::prelude::any::<bool>()) {
+            let v = if small { v % 100 } else { v >> 1 };
+            let (key, max) = MAX_COUNTS[i];
+            let text = format!("[monitor]\n{} = {v}", key.trim_start_matches("monitor."));
+            match Config::parse(&text, "p.toml") {
+                Ok(c) => proptest::prop_assert!(v as usize <= max && c.monitor.m <= c.monitor.k),
+                Err(e) => proptest::prop_assert!(e.to_string().starts_with("config p.toml")),
+            }
+        }
+
+        /// Arbitrary text never panics the parser.
+        #[test]
+        fn arbitrary_text_never_panics(text in ".{0,200}") {
+            let _ = Config::parse(&text, "p.toml");
+        }
     }
 
     #[test]

@@ -62,6 +62,17 @@ impl Default for RawRuntime {
     }
 }
 
+/// The most intra-op threads `runtime.threads` may ask for.
+pub const MAX_THREADS: usize = 1024;
+/// The most cameras a package may name.
+pub const MAX_CAMERAS: usize = 64;
+/// The largest image side, in pixels.
+pub const MAX_IMAGE_SIDE: usize = 8192;
+/// The longest action horizon.
+pub const MAX_HORIZON: usize = 4096;
+/// The largest action dimension (embeddings may be 16 times wider).
+pub const MAX_DIM: usize = 4096;
+
 fn default_runtime() -> String {
     "ort".to_string()
 }
@@ -243,7 +254,13 @@ impl PackageConfig {
                 .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
             (dir, path.to_path_buf())
         };
-        let text = std::fs::read_to_string(&file).map_err(|source| PolicyError::Io {
+        // Only a regular file: a FIFO would block, a directory gives an odd OS error.
+        let read = |file: &Path| -> std::io::Result<String> {
+            let mut text = String::new();
+            std::io::Read::read_to_string(&mut fileio::open_input(file)?, &mut text)?;
+            Ok(text)
+        };
+        let text = read(&file).map_err(|source| PolicyError::Io {
             action: "read",
             path: file.clone(),
             source,
@@ -284,7 +301,20 @@ impl PackageConfig {
             )
         })?;
 
+        // Sane upper bounds: values that validate never overflow an allocation (issue 15).
+        if raw.runtime.threads > MAX_THREADS {
+            return Err(bad(
+                "runtime.threads",
+                format!("is {}, expected 0..={MAX_THREADS}", raw.runtime.threads),
+            ));
+        }
         let obs = raw.observation;
+        if obs.cameras.len() > MAX_CAMERAS {
+            return Err(bad(
+                "observation.cameras",
+                format!("names {} cameras, at most {MAX_CAMERAS}", obs.cameras.len()),
+            ));
+        }
         if obs.cameras.is_empty() {
             return Err(bad(
                 "observation.cameras",
@@ -333,6 +363,15 @@ impl PackageConfig {
                 "height and width must be positive".into(),
             ));
         }
+        if img.height > MAX_IMAGE_SIDE || img.width > MAX_IMAGE_SIDE {
+            return Err(bad(
+                "observation.image",
+                format!(
+                    "{}x{} exceeds {MAX_IMAGE_SIDE} pixels a side",
+                    img.height, img.width
+                ),
+            ));
+        }
         let three = |field: &str, v: &[f32], positive: bool| -> Result<[f32; 3]> {
             let arr: [f32; 3] = v.try_into().map_err(|_| {
                 bad(
@@ -368,6 +407,15 @@ impl PackageConfig {
         if act.horizon == 0 || act.dim == 0 {
             return Err(bad("action", "horizon and dim must be positive".into()));
         }
+        if act.horizon > MAX_HORIZON || act.dim > MAX_DIM {
+            return Err(bad(
+                "action",
+                format!(
+                    "horizon {} / dim {} exceed {MAX_HORIZON} / {MAX_DIM}",
+                    act.horizon, act.dim
+                ),
+            ));
+        }
         act.normalization
             .validate(act.dim)
             .map_err(|r| bad("action.normalization", r))?;
@@ -378,7 +426,7 @@ impl PackageConfig {
             ));
         }
         let proposed_steps = act.steps.unwrap_or(act.horizon - act.offset);
-        if proposed_steps == 0 || act.offset + proposed_steps > act.horizon {
+        if proposed_steps == 0 || act.offset.saturating_add(proposed_steps) > act.horizon {
             return Err(bad(
                 "action.steps",
                 format!(
@@ -387,8 +435,11 @@ impl PackageConfig {
                 ),
             ));
         }
-        if raw.embedding.dim == 0 {
-            return Err(bad("embedding.dim", "must be positive".into()));
+        if raw.embedding.dim == 0 || raw.embedding.dim > MAX_DIM * 16 {
+            return Err(bad(
+                "embedding.dim",
+                format!("is {}, expected 1..={}", raw.embedding.dim, MAX_DIM * 16),
+            ));
         }
 
         let mut networks = BTreeMap::new();
@@ -441,6 +492,117 @@ impl PackageConfig {
             path: self.file.clone(),
             field: field.to_string(),
             reason: reason.into(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"format_version = 1
+head = "act"
+
+[observation]
+cameras = ["top"]
+state_indices = [0, 1]
+
+[observation.state_normalization]
+mode = "mean_std"
+mean = [0.0, 0.0]
+std = [1.0, 1.0]
+
+[observation.image]
+height = 8
+width = 8
+resize = "bilinear"
+channel_order = "rgb"
+mean = [0.5, 0.5, 0.5]
+std = [0.5, 0.5, 0.5]
+
+[action]
+horizon = 4
+dim = 14
+
+[action.normalization]
+mode = "min_max"
+min = [-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0]
+max = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+
+[embedding]
+dim = 16
+
+[networks.policy]
+onnx = "policy.onnx"
+"#;
+
+    fn parse(text: &str) -> std::result::Result<PackageConfig, String> {
+        PackageConfig::parse(text, Path::new("/pkg"), Path::new("/pkg/policy.toml"))
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn absurd_values_are_refused_naming_the_file_and_field() {
+        parse(MINIMAL).unwrap();
+        for (edit, field) in [
+            ("[runtime]\nthreads = 1000000000\n", "runtime.threads"),
+            (
+                "[runtime]\nthreads = 18446744073709551615\n",
+                "runtime.threads",
+            ),
+        ] {
+            let e = parse(&format!("{MINIMAL}{edit}")).unwrap_err();
+            assert!(e.contains("policy.toml") && e.contains(field), "{e}");
+        }
+        for (from, to, field) in [
+            ("height = 8", "height = 100000000", "observation.image"),
+            ("horizon = 4", "horizon = 4294967296", "action"),
+            ("dim = 14", "dim = 9223372036854775807", "action"),
+            ("dim = 16", "dim = 4294967296", "embedding.dim"),
+        ] {
+            let e = parse(&MINIMAL.replace(from, to)).unwrap_err();
+            assert!(e.contains("policy.toml") && e.contains(field), "{to}: {e}");
+        }
+        // offset + steps must not overflow.
+        let e = parse(&MINIMAL.replace(
+            "dim = 14",
+            "dim = 14\noffset = 1\nsteps = 18446744073709551615",
+        ))
+        .unwrap_err();
+        assert!(e.contains("action.steps"), "{e}");
+    }
+
+    #[test]
+    fn a_directory_or_fifo_is_not_read_as_policy_toml() {
+        let dir = std::env::temp_dir().join(format!("pkg-dir-test-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("policy.toml")).unwrap();
+        let e = PackageConfig::read(&dir).unwrap_err();
+        let cause = std::error::Error::source(&e).map(|c| c.to_string());
+        assert_eq!(
+            cause.as_deref(),
+            Some("is a directory, not a regular file"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(128))]
+        /// Any count set to any value parses to a bounded package or a clean error.
+        #[test]
+        fn any_count_is_bounded_or_refused(which in 0usize..5, v in proptest::prelude::any::<u64>(), small in proptest::prelude::any::<bool>()) {
+            let v = if small { v % 64 } else { v >> 1 };
+            let text = match which {
+                0 => format!("{MINIMAL}[runtime]\nthreads = {v}\n"),
+                1 => MINIMAL.replace("height = 8", &format!("height = {v}")),
+                2 => MINIMAL.replace("horizon = 4", &format!("horizon = {v}")),
+                3 => MINIMAL.replace("dim = 14", &format!("dim = 14\noffset = {v}")),
+                _ => MINIMAL.replace("dim = 16", &format!("dim = {v}")),
+            };
+            if let Ok(p) = parse(&text) {
+                proptest::prop_assert!(p.threads <= MAX_THREADS && p.image.height <= MAX_IMAGE_SIDE);
+                proptest::prop_assert!(p.horizon <= MAX_HORIZON && p.embedding_dim <= MAX_DIM * 16);
+            }
         }
     }
 }
