@@ -711,15 +711,8 @@ impl Memory {
             path: path.to_path_buf(),
             source,
         };
-        let dir = path
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
-        tmp.write_all(self.storage.bytes()).map_err(io)?;
-        tmp.as_file().sync_all().map_err(io)?;
-        tmp.persist(path).map_err(|e| io(e.error))?;
-        Ok(())
+        // Temp + rename; only a regular file is replaced (see `fileio`).
+        fileio::write_atomic(path, self.storage.bytes()).map_err(io)
     }
 
     /// The core of build and append: plans the layout from the input shapes, fills the image
@@ -1280,7 +1273,7 @@ fn load_each<'a>(
 enum Image {
     Heap(Vec<u64>, usize),
     File {
-        tmp: tempfile::NamedTempFile,
+        tmp: fileio::AtomicFile,
         map: memmap2::MmapMut,
         out: PathBuf,
     },
@@ -1299,19 +1292,13 @@ impl Image {
                     path: out.clone(),
                     source,
                 };
-                let dir = out
-                    .parent()
-                    .filter(|p| !p.as_os_str().is_empty())
-                    .unwrap_or(Path::new("."));
-                let tmp = tempfile::Builder::new()
-                    .prefix(".autointervene-memory-")
-                    .suffix(".tmp")
-                    .tempfile_in(dir)
-                    .map_err(io)?;
-                tmp.as_file().set_len(len).map_err(io)?;
-                // SAFETY: the temporary file is ours alone (created with a random name) and is
-                // only accessed through this map until it is unmapped in `finish`.
-                let map = unsafe { memmap2::MmapMut::map_mut(tmp.as_file()) }.map_err(io)?;
+                // Temp + rename (see `fileio`): only a regular file is replaced, the temporary
+                // is removed on error, SIGINT and SIGTERM, and by the next run after a kill.
+                let tmp = fileio::AtomicFile::create(&out).map_err(io)?;
+                tmp.file().set_len(len).map_err(io)?;
+                // SAFETY: the temporary file is ours alone (created exclusively) and is only
+                // accessed through this map until it is unmapped in `finish`.
+                let map = unsafe { memmap2::MmapMut::map_mut(tmp.file()) }.map_err(io)?;
                 Ok(Image::File { tmp, map, out })
             }
         }
@@ -1354,12 +1341,11 @@ impl Image {
                 map.flush().map_err(io)?;
                 drop(map);
                 use std::io::{Seek, SeekFrom};
-                tmp.as_file_mut()
+                tmp.file_mut()
                     .seek(SeekFrom::Start(layout.data_end))
                     .map_err(io)?;
-                tmp.as_file_mut().write_all(meta).map_err(io)?;
-                tmp.as_file().sync_all().map_err(io)?;
-                tmp.persist(&out).map_err(|e| io(e.error))?;
+                tmp.file_mut().write_all(meta).map_err(io)?;
+                tmp.commit().map_err(io)?;
                 // Summary straight from what was written (reopening would re-hash it all).
                 let summary =
                     summarise(&layout, &infos, &sigma, layout.data_end + meta.len() as u64);

@@ -495,14 +495,8 @@ impl Trajectory {
             meta.insert("success".to_string(), success.to_string());
         }
         let bytes = safetensors::serialize(views, Some(meta)).map_err(bad)?;
-        let dir = path
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(err)?;
-        std::io::Write::write_all(&mut tmp, &bytes).map_err(err)?;
-        tmp.persist(path).map_err(|e| err(e.error))?;
-        Ok(())
+        // Temp + rename; only a regular file is replaced (see `fileio`).
+        fileio::write_atomic(path, &bytes).map_err(err)
     }
 
     /// NaN/Inf and zero-length views (SPEC.md section 1).

@@ -443,3 +443,56 @@ proptest::proptest! {
         }
     }
 }
+
+/// Outputs go through `fileio`: a directory or symlink at the output path is refused and left
+/// alone, nothing is left behind, and the written file has the umask's mode, not 0600.
+#[cfg(unix)]
+#[test]
+fn outputs_replace_only_regular_files_with_the_usual_mode() {
+    use std::os::unix::fs::PermissionsExt;
+    let ts = synthetic::trajectories(&Spec {
+        trajectories: 2,
+        steps: 12,
+        dim: 4,
+        ..Spec::default()
+    });
+    let m = Memory::build(&ts, opts(3, Dtype::F32)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let sub = dir.path().join("sub");
+    std::fs::create_dir(&sub).unwrap();
+    let e = m.save(&sub).unwrap_err().to_string();
+    assert!(
+        e.contains("is a directory, not a regular file; refusing"),
+        "{e}"
+    );
+    let target = dir.path().join("real.aimem");
+    std::fs::write(&target, b"keep").unwrap();
+    let link = dir.path().join("link.aimem");
+    std::os::unix::fs::symlink(&target, &link).unwrap();
+    let e = m.save(&link).unwrap_err().to_string();
+    assert!(e.contains("is a symbolic link"), "{e}");
+    assert_eq!(std::fs::read(&target).unwrap(), b"keep");
+    let out = dir.path().join("m.aimem");
+    m.save(&out).unwrap();
+    let mode = std::fs::metadata(&out).unwrap().permissions().mode() & 0o777;
+    // The mode a plain `open(O_CREAT, 0666)` gets under this process's umask.
+    let probe = dir.path().join("probe");
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o666)
+            .open(&probe)
+            .unwrap();
+    }
+    let umask_mode = std::fs::metadata(&probe).unwrap().permissions().mode() & 0o777;
+    std::fs::remove_file(&probe).unwrap();
+    assert_eq!(mode, umask_mode, "the umask's mode, not tempfile's 0600");
+    let mut names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["link.aimem", "m.aimem", "real.aimem", "sub"]);
+}
