@@ -180,7 +180,7 @@ impl Architecture {
         if h < 8 || w < 8 {
             return Err(format!("image {h}x{w}: at least 8x8"));
         }
-        if self.embedding_dim == 0 || self.embedding_dim % 8 != 0 {
+        if self.embedding_dim == 0 || !self.embedding_dim.is_multiple_of(8) {
             return Err(format!(
                 "embedding dim {} must be a positive multiple of 8 (GroupNorm groups)",
                 self.embedding_dim
@@ -189,7 +189,10 @@ impl Architecture {
         if self.horizon == 0 {
             return Err("horizon must be positive".into());
         }
-        if self.d_model % self.heads != 0 || self.d_model % 2 != 0 {
+        if self.heads == 0
+            || !self.d_model.is_multiple_of(self.heads)
+            || !self.d_model.is_multiple_of(2)
+        {
             return Err(format!(
                 "d_model {} must be even and divisible by the {} heads",
                 self.d_model, self.heads

@@ -34,7 +34,7 @@ impl WeightedSampler {
                 total
             })
             .collect();
-        if !(total > 0.0) {
+        if total <= 0.0 {
             return Err("every sampling weight is zero".into());
         }
         Ok(WeightedSampler {

@@ -1,0 +1,346 @@
+//! Training each head on a small recorded data set (see `common`), end to end: the loss falls
+//! below a stated bound, the package loads through `Policy::load` (the package validation and
+//! its probe) and its proposals on recorded observations follow the recorded chunks; the
+//! sampler draws the manifest's mix; a seed reproduces a run; `--init` fine-tunes.
+//!
+//! Needs the test environment's Python (torch, safetensors, onnx; `AUTOINTERVENE_PYTHON`) and
+//! ONNX Runtime (`ORT_DYLIB_PATH`), as `scripts/test.sh` sets them. About a minute of CPU per
+//! head at one thread.
+
+mod common;
+
+use policy_adapters::{LoadOptions, Observation, Pixels, Policy, PolicyAdapter, RuntimeKind};
+use runtime::adapt::{Manifest, Set};
+use runtime::recording::Recording;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use training::data::Dataset;
+use training::sampler::WeightedSampler;
+use training::{train, HeadKind, Report, TrainError};
+
+/// One data set for every test (its directory lives as long as the test binary).
+fn fixture() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tempfile::tempdir().unwrap();
+        common::manifest(d.path());
+        d
+    })
+    .path()
+}
+
+fn manifest() -> PathBuf {
+    fixture().join("round1.json")
+}
+
+/// The ACT package of `act_overfits...`, trained once.
+fn act_package() -> &'static (PathBuf, Report) {
+    static PKG: OnceLock<(PathBuf, Report)> = OnceLock::new();
+    PKG.get_or_init(|| {
+        let out = fixture().join("act");
+        let r = train(
+            &common::options(HeadKind::Act, &manifest(), &out, 300),
+            &|_| {},
+        )
+        .unwrap();
+        (out, r)
+    })
+}
+
+/// Mean absolute error of the package's proposals (ONNX Runtime, and libtorch with feature
+/// `tch`) on observations decoded from the recordings themselves, against the recorded
+/// actions of the chunk (steps inside the episode), and the same for the mean action.
+fn proposal_error(package: &Path) -> (f64, f64) {
+    let demo = fixture().join("demos/run-000000.mcap");
+    let rec = Recording::open(&demo).unwrap();
+    let t = rec.steps.len();
+    let a = 14;
+    let mean: Vec<f64> = (0..a)
+        .map(|j| rec.steps.iter().map(|s| s.action[j] as f64).sum::<f64>() / t as f64)
+        .collect();
+    let mut runtimes = vec![RuntimeKind::Ort];
+    if cfg!(feature = "tch") {
+        runtimes.push(RuntimeKind::Tch);
+    }
+    let (mut err, mut base, mut n) = (0.0, 0.0, 0usize);
+    for kind in runtimes {
+        let opts = LoadOptions {
+            runtime: Some(kind),
+            ..LoadOptions::default()
+        };
+        let mut policy = Policy::load(package, &opts).unwrap();
+        let cfg = policy.config().clone();
+        assert_eq!(cfg.cameras, rec.start.cameras);
+        assert_eq!((cfg.horizon, cfg.embedding_dim), (40, 64));
+        for set in rec.frames(0..t as u64).unwrap().step_by(7) {
+            let set = set.unwrap();
+            let f0 = &set.frames[0];
+            let mut px = Vec::new();
+            for f in set.frames.iter() {
+                for ch in 0..3 {
+                    px.extend(f.rgb.iter().skip(ch).step_by(3));
+                }
+            }
+            let s = set.step as usize;
+            let obs = Observation {
+                cameras: set.frames.len(),
+                height: f0.height,
+                width: f0.width,
+                pixels: Pixels::U8(&px),
+                state: &rec.steps[s].state,
+            };
+            policy.reset();
+            let p = policy.propose(&obs).unwrap();
+            assert_eq!((p.views(), p.embedding_dim()), (2, 64));
+            assert!(p.embeddings().iter().all(|v| v.is_finite()));
+            for h in 0..40.min(t - s) {
+                let got = p.action(h);
+                for (j, m) in mean.iter().enumerate() {
+                    let want = rec.steps[s + h].action[j];
+                    err += (got[j] - want).abs() as f64;
+                    base += (m - want as f64).abs();
+                    n += 1;
+                }
+            }
+        }
+    }
+    (err / n as f64, base / n as f64)
+}
+
+fn check_package_files(dir: &Path, networks: &[&str]) {
+    for n in networks {
+        assert!(dir.join(format!("{n}.onnx")).is_file(), "{n}.onnx");
+        assert!(dir.join(format!("{n}.pt")).is_file(), "{n}.pt");
+    }
+    for f in [
+        "log.jsonl",
+        "summary.json",
+        "model.json",
+        "weights.safetensors",
+        "python.log",
+    ] {
+        assert!(dir.join("training").join(f).is_file(), "training/{f}");
+    }
+    let png = std::fs::read(dir.join("training/loss.png")).unwrap();
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png))
+        .read_info()
+        .unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    assert!(reader.next_frame(&mut buf).unwrap().width > 100);
+    // Nothing of the staging directory is left beside the package.
+    let stem = dir.file_name().unwrap().to_string_lossy().into_owned();
+    for e in std::fs::read_dir(dir.parent().unwrap()).unwrap() {
+        let name = e.unwrap().file_name().to_string_lossy().into_owned();
+        assert!(
+            !name.starts_with(&format!(".{stem}.partial-")),
+            "{name} left behind"
+        );
+    }
+    assert!(!dir.join(".work").exists());
+}
+
+/// ACT: L1 on mean_std-normalised actions starts near 0.9; 300 steps bring it below 0.08, and
+/// the proposals' error below a fifth of the mean action's.
+#[test]
+fn act_overfits_and_its_package_proposes() {
+    let (pkg, r) = act_package();
+    println!("{r:#?}");
+    assert!(r.first_loss > 0.5, "{r:?}");
+    assert!(r.final_loss < 0.08, "final L1 {}", r.final_loss);
+    check_package_files(pkg, &["act"]);
+    let log = std::fs::read_to_string(pkg.join("training/log.jsonl")).unwrap();
+    let logs = log.lines().filter(|l| l.contains("\"log\"")).count();
+    assert_eq!(logs, 30, "one line per 10 steps");
+    let (err, base) = proposal_error(pkg);
+    println!("act proposal MAE {err:.4} (mean action {base:.4})");
+    assert!(err < 0.2 * base, "proposal MAE {err} vs {base}");
+    if cfg!(feature = "tch") {
+        assert_eq!(r.runtimes, ["ort", "tch"]);
+        assert!(r.runtime_max_diff < 1e-4, "{}", r.runtime_max_diff);
+    }
+}
+
+/// Diffusion Policy: the weighted epsilon MSE starts near 0.7; 300 steps bring it below 0.2,
+/// and the DDIM proposals' error below 0.6 of the mean action's.
+#[test]
+fn diffusion_overfits_and_its_package_proposes() {
+    let out = fixture().join("diffusion");
+    let r = train(
+        &common::options(HeadKind::Diffusion, &manifest(), &out, 300),
+        &|_| {},
+    )
+    .unwrap();
+    println!("{r:#?}");
+    assert!(
+        r.final_loss < 0.2 && r.final_loss < 0.4 * r.first_loss,
+        "{r:?}"
+    );
+    check_package_files(&out, &["encoder", "denoiser"]);
+    let text = std::fs::read_to_string(out.join("policy.toml")).unwrap();
+    assert!(text.contains("scheduler = \"ddim\"") && text.contains("squaredcos_cap_v2"));
+    assert!(text.contains("prediction_type = \"epsilon\""));
+    let (err, base) = proposal_error(&out);
+    println!("diffusion proposal MAE {err:.4} (mean action {base:.4})");
+    assert!(err < 0.6 * base, "proposal MAE {err} vs {base}");
+    if cfg!(feature = "tch") {
+        assert!(r.runtime_max_diff < 1e-3, "{}", r.runtime_max_diff);
+    }
+}
+
+/// Flow Matching: the rectified-flow MSE starts near 1.5; 300 steps bring it below 0.2, and
+/// the Euler proposals' error below 0.6 of the mean action's.
+#[test]
+fn flow_matching_overfits_and_its_package_proposes() {
+    let out = fixture().join("flow_matching");
+    let o = common::options(HeadKind::FlowMatching, &manifest(), &out, 300);
+    let r = train(&o, &|_| {}).unwrap();
+    println!("{r:#?}");
+    assert!(
+        r.final_loss < 0.2 && r.final_loss < 0.2 * r.first_loss,
+        "{r:?}"
+    );
+    check_package_files(&out, &["encoder", "velocity"]);
+    let (err, base) = proposal_error(&out);
+    println!("flow matching proposal MAE {err:.4} (mean action {base:.4})");
+    assert!(err < 0.6 * base, "proposal MAE {err} vs {base}");
+    if cfg!(feature = "tch") {
+        assert!(r.runtime_max_diff < 1e-3, "{}", r.runtime_max_diff);
+    }
+}
+
+/// The examples carry the manifest's weights (hand-computed: 120 demonstration steps share
+/// 2/3, 35 segment steps share 1/3), and the sampler's empirical mix matches them within four
+/// binomial standard deviations, per collection and per trajectory.
+#[test]
+fn the_sampler_draws_the_manifest_mix() {
+    let m = Manifest::load(&manifest()).unwrap();
+    let ds = Dataset::load(&m, &manifest(), 24, 32, &|_, _| {}).unwrap();
+    assert_eq!(ds.rows(), 155);
+    assert_eq!(ds.example_rows.len(), 155);
+    for (w, s) in ds.example_weights.iter().zip(&ds.example_sets) {
+        let want = match s {
+            Set::Previous => 2.0 / 3.0 / 120.0,
+            Set::New => 1.0 / 3.0 / 35.0,
+        };
+        assert!((w - want).abs() < 1e-15, "{w} vs {want}");
+    }
+    let n = 200_000;
+    let mut s = WeightedSampler::new(&ds.example_weights, 5).unwrap();
+    let draws = s.draw_n(n);
+    let sd = |p: f64| (p * (1.0 - p) / n as f64).sqrt();
+    let new = draws
+        .iter()
+        .filter(|&&i| ds.example_sets[i] == Set::New)
+        .count() as f64
+        / n as f64;
+    assert!(
+        (new - 1.0 / 3.0).abs() < 4.0 * sd(1.0 / 3.0),
+        "new fraction {new}"
+    );
+    for t in &ds.trajectories {
+        let p = t.examples as f64 * t.sample_weight;
+        let got = draws
+            .iter()
+            .filter(|&&i| t.rows.contains(&ds.example_rows[i]))
+            .count() as f64
+            / n as f64;
+        assert!(
+            (got - p).abs() < 4.0 * sd(p),
+            "{}: {got} vs {p}",
+            t.path.display()
+        );
+    }
+    // Uniform within a collection: the first and second halves of D(0) are drawn alike.
+    let old: Vec<usize> = draws
+        .iter()
+        .copied()
+        .filter(|&i| ds.example_sets[i] == Set::Previous)
+        .collect();
+    let first_half = old.iter().filter(|&&i| i < 60).count() as f64 / old.len() as f64;
+    assert!(
+        (first_half - 0.5).abs() < 4.0 * (0.25 / old.len() as f64).sqrt(),
+        "{first_half}"
+    );
+}
+
+/// A seed reproduces the run bit for bit (weights, losses); another seed does not.
+#[test]
+fn a_seed_reproduces_the_run() {
+    let run = |seed: u64, name: &str| {
+        let out = fixture().join(name);
+        let mut o = common::options(HeadKind::Diffusion, &manifest(), &out, 20);
+        o.seed = seed;
+        o.augment_shift = 2;
+        let r = train(&o, &|_| {}).unwrap();
+        let w = std::fs::read(out.join("training/weights.safetensors")).unwrap();
+        let log: Vec<f64> = std::fs::read_to_string(out.join("training/log.jsonl"))
+            .unwrap()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|v| v["event"] == "log")
+            .map(|v| v["loss"].as_f64().unwrap())
+            .collect();
+        let onnx = std::fs::read(out.join("denoiser.onnx")).unwrap();
+        (r, w, log, onnx)
+    };
+    let a = run(3, "seed3a");
+    let b = run(3, "seed3b");
+    let c = run(4, "seed4");
+    assert_eq!(a.2, b.2, "losses");
+    assert!(a.1 == b.1, "weights differ for one seed");
+    assert!(a.3 == b.3, "exported networks differ for one seed");
+    assert_eq!(a.0.proposal_mae, b.0.proposal_mae);
+    assert_ne!(a.2, c.2);
+    assert!(a.1 != c.1, "another seed gave the same weights");
+}
+
+/// `--init` starts from the previous package's weights: its first losses are those of a
+/// trained network (a from-scratch run starts above 0.5).
+#[test]
+fn fine_tuning_starts_from_the_previous_package() {
+    let (pkg, scratch) = act_package();
+    let out = fixture().join("act_finetuned");
+    let mut o = common::options(HeadKind::Act, &manifest(), &out, 20);
+    o.init = Some(pkg.clone());
+    o.lr = Some(1e-5);
+    let r = train(&o, &|_| {}).unwrap();
+    assert!(r.first_loss < 0.1, "fine-tuning starts at {}", r.first_loss);
+    assert!(
+        r.first_loss < 2.0 * scratch.final_loss + 0.02,
+        "{} vs {}",
+        r.first_loss,
+        scratch.final_loss
+    );
+    assert!(Policy::load(&out, &LoadOptions::default()).is_ok());
+
+    // A package of another head cannot seed this one.
+    let mut o = common::options(HeadKind::Diffusion, &manifest(), &fixture().join("bad"), 20);
+    o.init = Some(pkg.clone());
+    let e = train(&o, &|_| {}).unwrap_err().to_string();
+    assert!(e.contains("act package") && e.contains("diffusion"), "{e}");
+}
+
+#[test]
+fn bad_inputs_are_refused_with_the_culprit_named() {
+    // An existing output without --force.
+    let existing = fixture().join("existing");
+    std::fs::create_dir_all(&existing).unwrap();
+    let o = common::options(HeadKind::Act, &manifest(), &existing, 10);
+    let e = train(&o, &|_| {}).unwrap_err().to_string();
+    assert!(e.contains("--force"), "{e}");
+    // A manifest naming a recording that is gone.
+    let mut m = Manifest::load(&manifest()).unwrap();
+    m.trajectories[1].path = PathBuf::from("nowhere/run-000001.mcap");
+    let bad = fixture().join("bad_manifest.json");
+    std::fs::write(&bad, m.to_json()).unwrap();
+    let o = common::options(HeadKind::Act, &bad, &fixture().join("never"), 10);
+    let e = train(&o, &|_| {}).unwrap_err();
+    assert!(matches!(e, TrainError::Data(_)), "{e:?}");
+    assert!(e.to_string().contains("nowhere/run-000001.mcap"), "{e}");
+    // A Python that does not exist.
+    let mut o = common::options(HeadKind::Act, &manifest(), &fixture().join("nopython"), 10);
+    o.python = PathBuf::from("/nonexistent/python3");
+    let e = train(&o, &|_| {}).unwrap_err().to_string();
+    assert!(e.contains("/nonexistent/python3"), "{e}");
+    assert!(!fixture().join("nopython").exists());
+}
