@@ -79,7 +79,9 @@ pub struct RetrievalArgs {
     /// CPU worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Restrict retrieval to the entries of trajectories with this task label.
+    /// Restrict retrieval to the entries of trajectories with this task label. The
+    /// normalisation sigma stays the whole memory's, so a task-restricted monitor can score
+    /// differently from a memory built from that task alone.
     #[arg(long)]
     pub task: Option<String>,
 }
@@ -181,18 +183,9 @@ fn bar(len: usize, what: &str) -> ProgressBar {
 }
 
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
+/// Only a regular file is replaced; see `fileio`.
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let mut tmp = tempfile::NamedTempFile::new_in(dir)
-        .with_context(|| format!("cannot write in {}", dir.display()))?;
-    tmp.write_all(bytes)?;
-    tmp.as_file().sync_all()?;
-    tmp.persist(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+    fileio::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
 pub fn memory(cmd: MemoryCmd) -> Result<()> {
