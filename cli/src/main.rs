@@ -8,6 +8,7 @@ mod engine_cmds;
 mod piper;
 mod policy;
 mod stage2;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -50,6 +51,8 @@ enum Command {
     /// Plan the next adaptation round (Stage II).
     #[command(subcommand)]
     Adapt(stage2::AdaptCmd),
+    /// Train a policy package (ACT, Diffusion Policy or Flow Matching) on a round's manifest.
+    Train(Box<train::TrainArgs>),
     /// Export recordings for training (a LeRobot dataset).
     #[command(subcommand)]
     Export(stage2::ExportCmd),
@@ -75,6 +78,7 @@ fn main() -> std::process::ExitCode {
         Command::Piper(cmd) => piper::run(cmd),
         Command::Segments(cmd) => stage2::segments(cmd),
         Command::Adapt(cmd) => stage2::adapt(cmd),
+        Command::Train(args) => train::run(*args),
         Command::Export(cmd) => stage2::export(cmd),
     };
     match result {

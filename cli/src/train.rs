@@ -1,0 +1,142 @@
+//! `autointervene train`: one policy package from an `adapt plan` manifest (crate `training`).
+
+use anyhow::{Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use training::{Event, HeadKind, TrainOptions};
+
+/// Arguments of `train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// The head: act (L1 chunk regression), diffusion (DDPM training, DDIM inference) or
+    /// flow_matching (rectified flow, Euler inference).
+    #[arg(long, value_parser = parse_head)]
+    head: HeadKind,
+    /// The round's manifest (`autointervene adapt plan`): recordings and sampling weights.
+    #[arg(long)]
+    manifest: PathBuf,
+    /// The package directory to write (refused if it exists, unless --force).
+    #[arg(long)]
+    out: PathBuf,
+    /// Fine-tune this package (trained here, same head and cameras) instead of starting from
+    /// scratch; its network sizes are kept.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Seed of the weights, batches, noise and augmentation.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    /// Examples per batch.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Peak learning rate (AdamW, warm-up then cosine); default per head.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Network input size HxW; camera images are resized to it.
+    #[arg(long, default_value = "96x128", value_parser = parse_size)]
+    image: (usize, usize),
+    /// Chunk length H (at least the monitor's H_r = 40).
+    #[arg(long, default_value_t = 40)]
+    horizon: usize,
+    /// Embedding dimension D per camera (a multiple of 8).
+    #[arg(long, default_value_t = 64)]
+    embedding_dim: usize,
+    /// Random image shift in pixels (augmentation; 0 = off).
+    #[arg(long, default_value_t = 4)]
+    augment_shift: usize,
+    /// Torch threads (0: every core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Python with torch, safetensors and onnx (default: $AUTOINTERVENE_PYTHON, else python3).
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// Replace an existing package at --out.
+    #[arg(long)]
+    force: bool,
+}
+
+fn parse_head(s: &str) -> Result<HeadKind, String> {
+    HeadKind::parse(s).ok_or_else(|| format!("`{s}` is not act, diffusion or flow_matching"))
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once('x')
+        .ok_or_else(|| format!("`{s}` is not HxW"))?;
+    let p = |v: &str| v.parse::<usize>().map_err(|e| format!("`{s}`: {e}"));
+    Ok((p(h)?, p(w)?))
+}
+
+/// Runs `train`.
+pub fn run(a: TrainArgs) -> Result<()> {
+    let mut o = TrainOptions::new(a.head, a.manifest, a.out);
+    o.init = a.init;
+    o.seed = a.seed;
+    o.steps = a.steps;
+    o.batch = a.batch;
+    o.lr = a.lr;
+    o.image = a.image;
+    o.horizon = a.horizon;
+    o.embedding_dim = a.embedding_dim;
+    o.augment_shift = a.augment_shift;
+    o.threads = a.threads;
+    if let Some(p) = a.python {
+        o.python = p;
+    }
+    o.force = a.force;
+
+    let bar = ProgressBar::new(o.steps as u64);
+    if !std::io::stderr().is_terminal() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({per_sec}, ETA {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix("loading");
+    let steps = o.steps;
+    let on_event = |e: &Event| match e {
+        Event::Loading { done, total } => {
+            bar.set_length(*total as u64);
+            bar.set_position(*done as u64);
+        }
+        Event::Started { parameters, .. } => {
+            bar.set_prefix("training");
+            bar.set_length(steps as u64);
+            bar.reset();
+            tracing::info!("training {parameters} parameters for {steps} steps");
+        }
+        Event::Step { step, loss, .. } => {
+            bar.set_position(*step as u64);
+            bar.set_message(format!("loss {loss:.4}"));
+        }
+        Event::Exporting => bar.set_prefix("exporting"),
+        Event::Validating => bar.set_prefix("validating"),
+    };
+    let report = training::train(&o, &on_event).context("training failed")?;
+    bar.finish_and_clear();
+    tracing::info!(
+        "wrote {} ({} head, {} trajectories, {} examples; loss {:.4} -> {:.4}; \
+         proposals on training observations: MAE {:.4} vs {:.4} for the mean action; \
+         validated on {}; {:.0} s training, {:.0} s in all)",
+        report.package.display(),
+        report.head,
+        report.trajectories,
+        report.examples,
+        report.first_loss,
+        report.final_loss,
+        report.proposal_mae,
+        report.mean_action_mae,
+        report.runtimes.join(", "),
+        report.train_seconds,
+        report.total_seconds
+    );
+    Ok(())
+}
