@@ -21,7 +21,7 @@ fn image(seed: usize) -> Vec<u8> {
     for y in 0..H {
         for x in 0..W {
             let p = (y * W + x) * 3;
-            let noise = ((p + seed).wrapping_mul(2_654_435_761) >> 27) as usize & 15;
+            let noise = ((p + seed).wrapping_mul(2_654_435_761) >> 27) & 15;
             rgb[p] = ((x * 200 / W) + noise) as u8;
             rgb[p + 1] = ((y * 200 / H) + noise) as u8;
             rgb[p + 2] = (((x + y) * 100 / (W + H)) + 60 + noise) as u8;
