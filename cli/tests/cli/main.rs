@@ -7,6 +7,7 @@ mod gpu_backend;
 mod piper;
 mod simulator;
 mod stage2;
+mod train;
 
 use std::path::Path;
 
