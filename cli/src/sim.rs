@@ -195,7 +195,8 @@ pub struct DemosArgs {
     #[arg(long, default_value_t = 6)]
     pub calibration: u64,
     /// Deployment config ([runtime] rates and time limit; `runtime.start` is forced to
-    /// `operator`). Default: the paper's values.
+    /// `operator`). Default: the paper's values, with the task's time limit (60 s Transfer,
+    /// 90 s Plant Sorting and Lidded Box Packing).
     #[arg(long, value_name = "CFG")]
     pub config: Option<PathBuf>,
     /// Give up after this many episodes per set without enough successes (default: three
@@ -230,6 +231,9 @@ fn demos(a: DemosArgs) -> Result<()> {
     a.scene.check()?;
     let mut cfg = deploy_config(a.config.as_deref())?;
     cfg.runtime.start = Start::Operator;
+    if a.config.is_none() {
+        cfg.runtime.time_limit_s = a.scene.task.time_limit_s();
+    }
     let (mut env, mut rig) = sim::build(&a.scene.config()).context("building the simulated rig")?;
     let mut expert = env.expert(ExpertMode::Demo);
     for (set, wanted, first) in [

@@ -26,7 +26,7 @@ fn main() {
             &mut env,
             &mut rig,
             &mut ex,
-            std::time::Duration::from_secs(60),
+            std::time::Duration::from_secs_f64(task.time_limit_s()),
             false,
         );
         if r.outcome.is_success() {

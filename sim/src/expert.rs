@@ -91,6 +91,9 @@ struct Move {
     to: [Option<Waypoint>; 2],
     duration: f64,
     pause: f64,
+    /// This arm must hold the lid throughout (a lid arc); if it lets go, the skill is dropped
+    /// and the expert re-plans from the state.
+    hold_lid: Option<usize>,
 }
 
 /// The scripted expert (see the module docs).
@@ -109,6 +112,7 @@ pub struct Expert {
     move_end: Duration,
     current_duration: f64,
     ended: bool,
+    hold_lid: Option<usize>,
     took_over: bool,
     last_failure: Option<Duration>,
 }
@@ -158,6 +162,7 @@ impl Expert {
             move_end: Duration::ZERO,
             current_duration: 0.0,
             ended: false,
+            hold_lid: None,
             took_over: false,
             last_failure: None,
         }
@@ -224,6 +229,7 @@ impl Expert {
             to,
             duration,
             pause,
+            hold_lid: None,
         };
         self.push(m);
         m
@@ -259,6 +265,7 @@ impl Expert {
             to,
             duration: 0.35,
             pause,
+            hold_lid: None,
         });
     }
 
@@ -440,6 +447,7 @@ impl Expert {
         match task.kind {
             TaskKind::Transfer => self.plan_transfer(sh, task),
             TaskKind::PlantSorting => self.plan_sorting(sh, task),
+            TaskKind::LiddedBox => self.plan_lidded(sh, task),
         }
     }
 
@@ -545,11 +553,142 @@ impl Expert {
         }
     }
 
+    /// Turn the lid with arm `side` from its angle `from` to `to`: above the handle, down,
+    /// close on it, along the handle's arc about the hinge in steps, open, up, home.
+    fn plan_lid(&mut self, sh: &Shared, task: &TaskState, side: usize, from: f64, to: f64) {
+        let Some(lid) = task.lid.as_ref() else {
+            return;
+        };
+        let boxp = sh.world.body_pose(task.container.body);
+        let yaw = boxp.r[1][0].atan2(boxp.r[0][0]) + PI / 2.0;
+        let local = crate::task::lid_grasp_local();
+        let p0 = sh.world.body_pose(lid.ids.body).apply(local);
+        let above = self.rng.random_range(0.06..0.08);
+        // An open lid stands between the arm and its handle: over its top edge first.
+        let (hx, _, _, t) = crate::task::LBOX;
+        let edge = [-(2.0 * (hx + t)), 0.0, 2.0 * crate::task::LID_HT];
+        let over = |a: f64| {
+            let e = boxp.apply(crate::task::lid_point(edge, a));
+            [e[0], e[1], e[2] + 0.05]
+        };
+        if from > 0.8 {
+            let mut v = [None, None];
+            v[side] = Some(self.at(side, over(from), yaw, OPEN));
+            self.mv(v, 0.22);
+        }
+        let mut a = [None, None];
+        a[side] = Some(self.at(side, [p0[0], p0[1], p0[2] + above], yaw, OPEN));
+        self.mv(a, 0.22);
+        let mut b = [None, None];
+        b[side] = Some(self.at(side, p0, yaw, OPEN));
+        self.mv(b, 0.08);
+        self.grip(side, CLOSED);
+        let n = ((to - from).abs() / 0.15).ceil().max(1.0) as usize;
+        let mut last = p0;
+        for k in 1..=n {
+            let angle = from + (to - from) * k as f64 / n as f64;
+            last = boxp.apply(crate::task::lid_point(local, angle));
+            let mut c = [None, None];
+            c[side] = Some(self.at(side, last, yaw, CLOSED));
+            self.mv(c, 0.07);
+            if let Some(m) = self.skill.back_mut() {
+                m.hold_lid = Some(side);
+            }
+        }
+        self.grip(side, OPEN);
+        let mut d = [None, None];
+        d[side] = Some(self.at(side, [last[0], last[1], last[2] + 0.06], yaw, OPEN));
+        self.mv(d, 0.15);
+        if to > 0.8 {
+            let mut v = [None, None];
+            v[side] = Some(self.at(side, over(to), yaw, OPEN));
+            self.mv(v, 0.15);
+        }
+        self.plan_home(&[side]);
+    }
+
+    fn plan_lidded(&mut self, sh: &Shared, task: &TaskState) {
+        use crate::task::{LBOX, LID_CLOSED, LID_OPEN, LID_RANGE};
+        let angle = task.lid_angle(&sh.world).unwrap_or(0.0);
+        let open_all = |ex: &mut Expert| {
+            for s in 0..2 {
+                if ex.cur[s].grip < 0.05 {
+                    ex.grip(s, OPEN);
+                }
+            }
+        };
+        let item = task.current_item();
+        // The lid's arm: the left, unless the box stands well on the right's side.
+        let lid_side = if sh.world.body_pose(task.container.body).p[1] < -0.025 {
+            1
+        } else {
+            0
+        };
+        if task.done[0].is_none() || (item.is_some() && angle < 1.2) {
+            if angle > LID_OPEN {
+                // Open; the checker marks it at its next update.
+                self.plan_home(&[0, 1]);
+                return;
+            }
+            let holder = item.and_then(|i| (0..2).find(|&s| sh.world.holds(s, &task.items[i].ids)));
+            if holder.is_none() {
+                open_all(self);
+                self.plan_home(&[1 - lid_side]);
+                self.plan_lid(sh, task, lid_side, angle, LID_RANGE.1 - 0.05);
+                return;
+            }
+        }
+        if let Some(i) = item {
+            let it = &task.items[i];
+            let o = sh.world.body_pose(it.ids.body).p;
+            let holder = (0..2).find(|&s| sh.world.holds(s, &it.ids));
+            let (slot, box_yaw) = task.place_target(&sh.world, i);
+            let (_, _, wall, t) = LBOX;
+            match holder {
+                Some(side) => {
+                    self.plan_home(&[1 - side]);
+                    self.plan_place(
+                        sh,
+                        task,
+                        i,
+                        side,
+                        [slot[0], slot[1]],
+                        t,
+                        wall + t,
+                        Some(box_yaw + PI / 2.0),
+                    );
+                    self.plan_home(&[side]);
+                }
+                None => {
+                    if task.in_place(&sh.world, i) {
+                        return;
+                    }
+                    open_all(self);
+                    let side = if o[1] < 0.0 { 1 } else { 0 };
+                    if !self.at_home(1 - side) {
+                        self.plan_home(&[1 - side]);
+                    }
+                    self.plan_pick(sh, task, i, side);
+                }
+            }
+            return;
+        }
+        if angle > LID_CLOSED {
+            open_all(self);
+            self.plan_home(&[1 - lid_side]);
+            self.plan_lid(sh, task, lid_side, angle, 0.0);
+        } else {
+            self.plan_home(&[0, 1]);
+        }
+    }
+
     /// Advance the current move to `now` and put the hands where it says.
     fn act(&mut self, sh: &Shared, now: Duration) {
         if now >= self.move_end {
             self.from = self.cur;
+            self.hold_lid = None;
             if let Some(m) = self.skill.pop_front() {
+                self.hold_lid = m.hold_lid;
                 for side in 0..2 {
                     if let Some(w) = m.to[side] {
                         self.cur[side] = w;
@@ -704,6 +843,13 @@ impl OperatorInput for Expert {
         }
         if !self.active {
             self.grab(&sh, now);
+        }
+        if let (Some(side), Some(task)) = (self.hold_lid, sh.task.as_ref()) {
+            if task.lid_holder(&sh.world) != Some(side) {
+                // The handle slipped out (or the box moved away): re-plan from here.
+                self.grab(&sh, now);
+                self.hold_lid = None;
+            }
         }
         if self.skill.is_empty() && now >= self.move_end {
             if self.mode == ExpertMode::Demo {

@@ -23,25 +23,35 @@ pub enum TaskKind {
     Transfer,
     /// Plant Sorting: three plant pots (green, red, blue) into their matching tray slots.
     PlantSorting,
+    /// Lidded Box Packing: the left arm opens the box's hinged lid by its handle, each arm puts
+    /// one block in the box, the left closes the lid.
+    LiddedBox,
 }
 
 impl TaskKind {
     /// Every task.
-    pub const ALL: [TaskKind; 2] = [TaskKind::Transfer, TaskKind::PlantSorting];
+    pub const ALL: [TaskKind; 3] = [
+        TaskKind::Transfer,
+        TaskKind::PlantSorting,
+        TaskKind::LiddedBox,
+    ];
 
     /// The task's name (the memory's task label).
     pub fn name(self) -> &'static str {
         match self {
             TaskKind::Transfer => "potato_transfer",
             TaskKind::PlantSorting => "plant_sorting",
+            TaskKind::LiddedBox => "lidded_box_packing",
         }
     }
 
     /// The task of a name.
     pub fn from_name(s: &str) -> Option<TaskKind> {
-        Self::ALL
-            .into_iter()
-            .find(|t| t.name() == s || format!("{t:?}").eq_ignore_ascii_case(s))
+        Self::ALL.into_iter().find(|t| {
+            t.name() == s
+                || format!("{t:?}").eq_ignore_ascii_case(s)
+                || (*t == TaskKind::LiddedBox && s == "lidded_box")
+        })
     }
 
     /// Subtask names, in order.
@@ -49,6 +59,18 @@ impl TaskKind {
         match self {
             TaskKind::Transfer => &["pick", "handover", "place"],
             TaskKind::PlantSorting => &["green_in_slot", "red_in_slot", "blue_in_slot"],
+            TaskKind::LiddedBox => &["open_lid", "place_first", "place_second", "close_lid"],
+        }
+    }
+
+    /// A time limit for an episode of this task, s: about twice the scripted expert's nominal
+    /// duration (Transfer ~28 s, Plant Sorting ~40 s, Lidded Box Packing ~45 s), so that a
+    /// recovery fits.
+    pub fn time_limit_s(self) -> f64 {
+        match self {
+            TaskKind::Transfer => 60.0,
+            TaskKind::PlantSorting => 90.0,
+            TaskKind::LiddedBox => 90.0,
         }
     }
 
@@ -60,7 +82,7 @@ impl TaskKind {
                 PerturbationKind::LoweredObject,
                 PerturbationKind::KnockOut,
             ],
-            TaskKind::PlantSorting => &[
+            TaskKind::PlantSorting | TaskKind::LiddedBox => &[
                 PerturbationKind::BoxShift,
                 PerturbationKind::LoweredObject,
                 PerturbationKind::KnockOut,
@@ -74,7 +96,8 @@ impl TaskKind {
 #[serde(rename_all = "snake_case")]
 pub enum PerturbationKind {
     /// The paper's 5 cm box translation, mid-task (the bin before the place; the tray before
-    /// the second pot).
+    /// the second pot; the lidded box sideways while its lid is being opened, as in the
+    /// paper's Q4 protocol).
     BoxShift,
     /// The object to grasp is lower than nominal but looks the same from above (same
     /// footprint and top): the nominal grasp closes above it.
@@ -121,6 +144,55 @@ pub const TRAY: (f64, f64, f64) = (0.032, 0.03, 0.006);
 pub const TRAY_SLOTS: [f64; 3] = [-0.075, 0.0, 0.075];
 /// Where parked objects wait (below the table, out of every camera's view).
 pub const PARK: [f64; 3] = [0.25, 0.0, -0.6];
+/// Lidded box: inner half-extents (x, y), wall height, wall thickness.
+pub const LBOX: (f64, f64, f64, f64) = (0.045, 0.065, 0.075, 0.008);
+/// Lid plate half-thickness.
+pub const LID_HT: f64 = 0.004;
+/// The lid's hinge range (rad): closed at 0, resting open against its stop at the top.
+pub const LID_RANGE: (f64, f64) = (0.0, 1.75);
+/// Lid angle above which the lid counts as open, below which as closed.
+pub const LID_OPEN: f64 = 1.4;
+/// Lid angle below which the lid counts as closed.
+pub const LID_CLOSED: f64 = 0.08;
+/// Handle post on the lid: radius, half-length, distance of its axis from the lid's front edge.
+pub const LID_POST: (f64, f64, f64) = (0.008, 0.02, 0.018);
+/// Blocks of the lidded box: half extents; lowered twin half-height.
+pub const BLOCK: (f64, f64, f64) = (0.016, 0.016, 0.028);
+/// Lowered block half-height (1.2 cm high: the nominal grasp, fingertips 1.4 cm above the table,
+/// closes above it).
+pub const BLOCK_LOW_HZ: f64 = 0.006;
+/// Where the two blocks go, along the box's y.
+pub const LBOX_SLOTS: [f64; 2] = [-0.03, 0.03];
+const BLOCK_NAMES: [&str; 2] = ["block_a", "block_b"];
+const BLOCK_COLORS: [&str; 2] = ["0.85 0.6 0.15 1", "0.55 0.25 0.65 1"];
+
+/// The lid's hinge in the box frame (the back top edge).
+pub fn lid_hinge() -> [f64; 3] {
+    let (hx, _, h, t) = LBOX;
+    [hx + t, 0.0, h]
+}
+
+/// The handle post's grasp point in the lid frame at angle 0 (the lid frame's axes are the
+/// box's; origin at the hinge): on the post's axis, above its middle, so that closed fingers
+/// stay clear of the plate.
+pub fn lid_grasp_local() -> [f64; 3] {
+    let (hx, _, _, t) = LBOX;
+    let (_, hl, edge) = LID_POST;
+    [-(2.0 * (hx + t)) + edge, 0.0, 2.0 * LID_HT + hl + 0.01]
+}
+
+/// A point `p` of the lid frame (at angle 0) turned by the lid angle `angle` about the hinge
+/// (the box frame's +y; positive opens), in the box frame.
+pub fn lid_point(p: [f64; 3], angle: f64) -> [f64; 3] {
+    let h = lid_hinge();
+    let (s, c) = angle.sin_cos();
+    [
+        h[0] + p[0] * c + p[2] * s,
+        h[1] + p[1],
+        h[2] - p[0] * s + p[2] * c,
+    ]
+}
+
 const POT_COLORS: [&str; 3] = ["0.2 0.65 0.25 1", "0.8 0.2 0.15 1", "0.2 0.35 0.8 1"];
 const POT_NAMES: [&str; 3] = ["green", "red", "blue"];
 
@@ -156,6 +228,47 @@ fn open_box(
         wx = hx + t / 2.0,
         wy = hy + t / 2.0,
         t2 = t / 2.0,
+    );
+}
+
+fn lidded_box(out: &mut String) {
+    use std::fmt::Write;
+    let (hx, hy, h, t) = LBOX;
+    let color = "0.45 0.32 0.22 1";
+    let m = 0.12;
+    let hz = h / 2.0;
+    let (bx, by) = (hx + t, hy + t);
+    let hinge = lid_hinge();
+    let (r, hl, edge) = LID_POST;
+    let _ = write!(
+        out,
+        r#"    <body name="lbox" pos="{p0} {p1} 0">
+      <freejoint/>
+      <geom class="fixture" type="box" pos="0 0 {b}" size="{bx} {by} {b}" rgba="{color}" mass="{m}"/>
+      <geom class="fixture" type="box" pos="{wx} 0 {hz}" size="{t2} {by} {hz}" rgba="{color}" mass="{m}"/>
+      <geom class="fixture" type="box" pos="-{wx} 0 {hz}" size="{t2} {by} {hz}" rgba="{color}" mass="{m}"/>
+      <geom class="fixture" type="box" pos="0 {wy} {hz}" size="{bx} {t2} {hz}" rgba="{color}" mass="{m}"/>
+      <geom class="fixture" type="box" pos="0 -{wy} {hz}" size="{bx} {t2} {hz}" rgba="{color}" mass="{m}"/>
+      <body name="lid" pos="{h0} 0 {h2}">
+        <joint name="lid_hinge" type="hinge" axis="0 1 0" range="{lo} {hi}" damping="0.01"/>
+        <geom class="fixture" type="box" pos="-{bx} 0 {lt}" size="{bx} {by} {lt}" rgba="0.55 0.4 0.28 1" mass="0.08"/>
+        <geom class="fixture" type="cylinder" pos="{px} 0 {pz}" size="{r} {hl}" rgba="0.15 0.15 0.15 1" mass="0.01" condim="3" priority="1"/>
+      </body>
+    </body>
+"#,
+        p0 = PARK[0],
+        p1 = PARK[1] + 0.5,
+        b = t / 2.0,
+        wx = hx + t / 2.0,
+        wy = hy + t / 2.0,
+        t2 = t / 2.0,
+        h0 = hinge[0],
+        h2 = hinge[2],
+        lo = LID_RANGE.0,
+        hi = LID_RANGE.1,
+        lt = LID_HT,
+        px = -(2.0 * bx) + edge,
+        pz = 2.0 * LID_HT + hl,
     );
 }
 
@@ -276,8 +389,41 @@ pub fn objects_xml(kind: TaskKind) -> String {
             }
             tray(&mut s);
         }
+        TaskKind::LiddedBox => {
+            for k in 0..2 {
+                let top = Some("0.3 0.3 0.3 1");
+                free_box(
+                    &mut s,
+                    BLOCK_NAMES[k],
+                    [BLOCK.0, BLOCK.1, BLOCK.2],
+                    BLOCK_COLORS[k],
+                    0.05,
+                    top,
+                );
+                free_box(
+                    &mut s,
+                    &format!("{}_low", BLOCK_NAMES[k]),
+                    [BLOCK.0, BLOCK.1, BLOCK_LOW_HZ],
+                    BLOCK_COLORS[k],
+                    0.03,
+                    top,
+                );
+            }
+            lidded_box(&mut s);
+        }
     }
     s
+}
+
+/// The lid of the lidded box.
+#[derive(Debug, Clone)]
+pub struct Lid {
+    /// The lid's body (plate and handle post).
+    pub ids: BodyIds,
+    /// qpos address of its hinge.
+    pub qpos: usize,
+    /// qvel address of its hinge.
+    pub dof: usize,
 }
 
 /// A perturbation's plan and ground truth.
@@ -327,6 +473,8 @@ pub struct TaskState {
     pub perturbation: Option<Perturbation>,
     /// The checker's verdict.
     pub outcome: Option<Outcome>,
+    /// The lid (Lidded Box Packing).
+    pub lid: Option<Lid>,
     held_by: Vec<Option<usize>>,
     right_held: bool,
     held_since: Option<Duration>,
@@ -351,6 +499,7 @@ impl TaskState {
         let lowered = perturbation == Some(PerturbationKind::LoweredObject);
         let detail;
         let container;
+        let mut lid = None;
         let mut pert = None;
         match kind {
             TaskKind::Transfer => {
@@ -416,11 +565,57 @@ impl TaskState {
                 pots.reverse();
                 detail = json!({"tray": t, "pots": pots.iter().map(|(k, p)| json!({"pot": POT_NAMES[*k], "pos": p})).collect::<Vec<_>>()});
             }
+            TaskKind::LiddedBox => {
+                container = world.body("lbox")?;
+                let b = [0.34 + jitter(rng, 0.015), jitter(rng, 0.02), 0.0];
+                let byaw = jitter(rng, 0.08);
+                world.place_free(&container, b, byaw);
+                let (q, d) = (
+                    world.joint_qpos("lid_hinge")?,
+                    world.joint_dof("lid_hinge")?,
+                );
+                world.data.qpos_mut()[q] = 0.0;
+                world.data.qvel_mut()[d] = 0.0;
+                lid = Some(Lid {
+                    ids: world.body("lid")?,
+                    qpos: q,
+                    dof: d,
+                });
+                // Block a on the right (the right arm's), block b on the left; one of them is
+                // the lowered twin when the episode has that perturbation.
+                let low_k = rng.random_range(0..2usize);
+                let mut blocks = Vec::new();
+                for (k, y) in [(0usize, -0.17), (1, 0.17)] {
+                    let (nom, low) = (
+                        world.body(BLOCK_NAMES[k])?,
+                        world.body(&format!("{}_low", BLOCK_NAMES[k]))?,
+                    );
+                    let use_low = lowered && k == low_k;
+                    let (ids, name, hz, other) = if use_low {
+                        (low, format!("{}_low", BLOCK_NAMES[k]), BLOCK_LOW_HZ, nom)
+                    } else {
+                        (nom, BLOCK_NAMES[k].to_string(), BLOCK.2, low)
+                    };
+                    world.place_free(&other, PARK, 0.0);
+                    parked.push(other);
+                    let p = [0.25 + jitter(rng, 0.02), y + jitter(rng, 0.02), hz];
+                    world.place_free(&ids, p, jitter(rng, 0.3));
+                    blocks.push(json!({"block": name, "pos": p}));
+                    items.push(Item {
+                        name,
+                        ids,
+                        half: [BLOCK.0, BLOCK.1, hz],
+                    });
+                }
+                detail = json!({"box": b, "box_yaw": byaw, "blocks": blocks});
+            }
         }
         if let Some(kind_p) = perturbation {
             let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
             let along_x = rng.random_bool(0.5);
-            let shift = if along_x {
+            // The lidded box moves sideways only: its handle is in the gripper when it moves,
+            // and a shift along x would push the box into the fingers.
+            let shift = if along_x && kind != TaskKind::LiddedBox {
                 [0.05 * sign, 0.0]
             } else {
                 [0.0, 0.05 * sign]
@@ -429,10 +624,11 @@ impl TaskState {
                 PerturbationKind::BoxShift => match kind {
                     TaskKind::Transfer => "bin".to_string(),
                     TaskKind::PlantSorting => "tray".to_string(),
+                    TaskKind::LiddedBox => "lbox".to_string(),
                 },
                 PerturbationKind::LoweredObject => match kind {
                     TaskKind::Transfer => items[0].name.clone(),
-                    TaskKind::PlantSorting => items
+                    TaskKind::PlantSorting | TaskKind::LiddedBox => items
                         .iter()
                         .find(|i| i.name.ends_with("_low"))
                         .map(|i| i.name.clone())
@@ -440,7 +636,7 @@ impl TaskState {
                 },
                 PerturbationKind::KnockOut => match kind {
                     TaskKind::Transfer => items[0].name.clone(),
-                    TaskKind::PlantSorting => items[1].name.clone(),
+                    TaskKind::PlantSorting | TaskKind::LiddedBox => items[1].name.clone(),
                 },
             };
             pert = Some(Perturbation {
@@ -466,6 +662,7 @@ impl TaskState {
                 container,
                 perturbation: pert,
                 outcome: None,
+                lid,
                 held_by: vec![None; n],
                 right_held: false,
                 held_since: None,
@@ -508,7 +705,16 @@ impl TaskState {
                     && rel[2] < t + h
                     && resting
             }
+            TaskKind::LiddedBox => {
+                let (hx, hy, h, t) = LBOX;
+                rel[0].abs() < hx && rel[1].abs() < hy && rel[2] < t + h && resting
+            }
         }
+    }
+
+    /// The lid's angle (rad; 0 closed), Lidded Box Packing only.
+    pub fn lid_angle(&self, world: &World) -> Option<f64> {
+        self.lid.as_ref().map(|l| world.data.qpos()[l.qpos])
     }
 
     /// Where item `i` goes (container frame target point in the world), and the container yaw.
@@ -524,6 +730,7 @@ impl TaskState {
                     .unwrap_or(0);
                 [0.0, TRAY_SLOTS[k], 0.0]
             }
+            TaskKind::LiddedBox => [0.0, LBOX_SLOTS[i.min(1)], 0.0],
         };
         (c.apply(local), yaw)
     }
@@ -589,6 +796,37 @@ impl TaskState {
                     }
                 }
             }
+            TaskKind::LiddedBox => {
+                let angle = self.lid_angle(world).unwrap_or(0.0);
+                if self.done[0].is_none() && angle > LID_OPEN {
+                    self.done[0] = Some(now);
+                    Self::event(out, now, "subtask", json!({"name": "open_lid", "index": 0}));
+                }
+                for i in 0..2 {
+                    if self.done[0].is_some()
+                        && self.done[i + 1].is_none()
+                        && self.held_by[i].is_none()
+                        && self.in_place(world, i)
+                    {
+                        self.done[i + 1] = Some(now);
+                        let n = self.kind.subtasks()[i + 1];
+                        Self::event(out, now, "subtask", json!({"name": n, "index": i + 1}));
+                    }
+                }
+                if self.done[..3].iter().all(|d| d.is_some())
+                    && self.done[3].is_none()
+                    && angle < LID_CLOSED
+                    && (0..2).all(|i| self.in_place(world, i))
+                {
+                    self.done[3] = Some(now);
+                    Self::event(
+                        out,
+                        now,
+                        "subtask",
+                        json!({"name": "close_lid", "index": 3}),
+                    );
+                }
+            }
         }
         let changed = self.perturb(world, now, out);
         if self.done.iter().all(|d| d.is_some()) {
@@ -624,7 +862,14 @@ impl TaskState {
         match self.kind {
             TaskKind::Transfer => (self.done[2].is_none()).then_some(0),
             TaskKind::PlantSorting => (0..3).find(|&i| self.done[i].is_none()),
+            TaskKind::LiddedBox => (0..2).find(|&i| self.done[i + 1].is_none()),
         }
+    }
+
+    /// Which arm holds the lid (by its handle or plate), Lidded Box Packing only.
+    pub fn lid_holder(&self, world: &World) -> Option<usize> {
+        let l = self.lid.as_ref()?;
+        (0..2).find(|&s| world.holds(s, &l.ids))
     }
 
     fn perturb(&mut self, world: &mut World, now: Duration, out: &mut Vec<WorldEvent>) -> bool {
@@ -639,6 +884,12 @@ impl TaskState {
                 let trigger = match self.kind {
                     TaskKind::Transfer => self.done[1].is_some(),
                     TaskKind::PlantSorting => self.done[0].is_some(),
+                    // While the lid is being opened: held, a third of the way up.
+                    TaskKind::LiddedBox => {
+                        self.done[0].is_none()
+                            && self.lid_angle(world).unwrap_or(0.0) > 0.5
+                            && self.lid_holder(world).is_some()
+                    }
                 };
                 if p.applied.is_none() && trigger {
                     let c = world.body_pose(self.container.body);
@@ -654,6 +905,26 @@ impl TaskState {
                         "perturbation",
                         json!({"kind": p.kind.name(), "object": p.object, "from": c.p, "to": to}),
                     );
+                } else if p.applied.is_some() && self.kind == TaskKind::LiddedBox {
+                    // Visible: the handle left the fingers and the lid fell back shut.
+                    let angle = self.lid_angle(world).unwrap_or(0.0);
+                    if p.failure_visible.is_none()
+                        && self.done[0].is_none()
+                        && angle < 0.15
+                        && self.lid_holder(world).is_none()
+                    {
+                        p.failure_visible = Some(now);
+                        Self::event(
+                            out,
+                            now,
+                            "failure_visible",
+                            json!({"kind": p.kind.name(), "object": "lid", "angle": angle}),
+                        );
+                    }
+                    if p.recovered.is_none() && self.done[0].is_some() {
+                        p.recovered = Some(now);
+                        Self::event(out, now, "recovered", json!({"kind": p.kind.name()}));
+                    }
                 } else if p.applied.is_some() {
                     // Visible: an object released and at rest outside its place near the
                     // nominal position (on a wall or the table).
@@ -669,6 +940,7 @@ impl TaskState {
                         let (hx, hy) = match self.kind {
                             TaskKind::Transfer => (BIN.0, BIN.1),
                             TaskKind::PlantSorting => (TRAY.0, TRAY_SLOTS[2] + TRAY.0),
+                            TaskKind::LiddedBox => (LBOX.0, LBOX.1),
                         };
                         let outside = rel[0].abs() > hx || rel[1].abs() > hy;
                         if p.failure_visible.is_none()
@@ -690,6 +962,7 @@ impl TaskState {
                     let target_sub = match self.kind {
                         TaskKind::Transfer => 2,
                         TaskKind::PlantSorting => 1,
+                        TaskKind::LiddedBox => 0,
                     };
                     if p.recovered.is_none() && self.done[target_sub].is_some() {
                         p.recovered = Some(now);
@@ -803,6 +1076,9 @@ impl TaskState {
         match self.kind {
             TaskKind::Transfer => self.done[1].is_some(),
             TaskKind::PlantSorting => (0..i).all(|k| self.done[k].is_some()),
+            TaskKind::LiddedBox => {
+                self.done[0].is_some() && (0..i).all(|k| self.done[k + 1].is_some())
+            }
         }
     }
 

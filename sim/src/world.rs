@@ -185,6 +185,12 @@ impl World {
         Ok(self.model.jnt_qposadr()[j] as usize)
     }
 
+    /// A joint's qvel address by name.
+    pub fn joint_dof(&self, name: &str) -> Result<usize, WorldError> {
+        let j = id(&self.model, MjtObjBase::mjOBJ_JOINT, "joint", name)?;
+        Ok(self.model.jnt_dofadr()[j] as usize)
+    }
+
     /// Simulation time, s.
     pub fn time(&self) -> f64 {
         self.data.time()

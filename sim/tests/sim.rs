@@ -168,3 +168,161 @@ fn cameras_render_the_scene() {
     }
     assert!(l > 20 && l > 5 * r, "bin pixels left {l} right {r}");
 }
+
+fn times(events: &[robot::environment::WorldEvent], kind: &str) -> Vec<Duration> {
+    events
+        .iter()
+        .filter(|e| e.kind == kind)
+        .map(|e| e.time)
+        .collect()
+}
+
+#[test]
+fn the_expert_packs_the_lidded_box_after_a_shift_during_lid_opening() {
+    let mut c = cfg(TaskKind::LiddedBox, false);
+    c.perturbation = PerturbationPlan::Always(PerturbationKind::BoxShift);
+    let (mut env, mut rig) = build(&c).unwrap();
+    env.reset(0).unwrap();
+    let shared = env.shared();
+    let mut ex = env.expert(ExpertMode::Demo);
+    let limit = Duration::from_secs_f64(TaskKind::LiddedBox.time_limit_s());
+    let r = run_episode(&mut env, &mut rig, &mut ex, limit, false);
+    assert_eq!(r.outcome, Outcome::Success, "{:?}", r.events);
+    let names: Vec<&str> = r
+        .events
+        .iter()
+        .filter(|e| e.kind == "subtask")
+        .map(|e| e.detail["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        ["open_lid", "place_first", "place_second", "close_lid"]
+    );
+    // The shift: 5 cm sideways while the lid was being opened (before it was open); the lid
+    // fell shut (visible), and opening it at the box's new place recovered.
+    let p = r.events.iter().find(|e| e.kind == "perturbation").unwrap();
+    let from: Vec<f64> = serde_json::from_value(p.detail["from"].clone()).unwrap();
+    let to: Vec<f64> = serde_json::from_value(p.detail["to"].clone()).unwrap();
+    assert!((from[0] - to[0]).abs() < 1e-12);
+    assert!(((to[1] - from[1]).abs() - 0.05).abs() < 1e-9);
+    let open = times(&r.events, "subtask")[0];
+    let (a, f, rec) = (
+        p.time,
+        times(&r.events, "failure_visible")[0],
+        times(&r.events, "recovered")[0],
+    );
+    assert!(
+        a < f && f < rec && rec == open,
+        "{a:?} {f:?} {rec:?} {open:?}"
+    );
+    // At the end: both blocks inside the box, under a closed lid.
+    let sh = shared.borrow();
+    let t = sh.task.as_ref().unwrap();
+    assert!(t.lid_angle(&sh.world).unwrap() < sim::task::LID_CLOSED);
+    assert!((0..2).all(|i| t.in_place(&sh.world, i)));
+}
+
+/// The nominal demonstration of episode `e` and its executed actions.
+fn nominal_actions(task: TaskKind, e: u64) -> Vec<[f32; 14]> {
+    let (mut env, mut rig) = build(&cfg(task, false)).unwrap();
+    env.reset(e).unwrap();
+    let mut ex = env.expert(ExpertMode::Demo);
+    let limit = Duration::from_secs_f64(task.time_limit_s());
+    let r = run_episode(&mut env, &mut rig, &mut ex, limit, false);
+    assert_eq!(r.outcome, Outcome::Success);
+    assert_eq!(r.actions.len(), r.trace.len());
+    r.actions
+}
+
+#[test]
+fn an_open_loop_replay_of_the_demonstration_succeeds_nominally_and_fails_on_a_lowered_potato() {
+    use robot::operator::SilentOperator;
+    let actions = nominal_actions(TaskKind::Transfer, 0);
+    let replay = |p: Option<PerturbationKind>| {
+        let mut c = cfg(TaskKind::Transfer, false);
+        c.perturbation = p.map_or(PerturbationPlan::None, PerturbationPlan::Always);
+        let (mut env, mut rig) = build(&c).unwrap();
+        env.reset(0).unwrap();
+        sim::run::replay_episode(
+            &mut env,
+            &mut rig,
+            &mut SilentOperator,
+            &actions,
+            Duration::from_secs(40),
+        )
+    };
+    let nominal = replay(None);
+    assert_eq!(nominal.outcome, Outcome::Success, "{:?}", nominal.events);
+    // Policy authority throughout (nothing took over); the executed actions are the replayed
+    // ones, interpolated at the 5 ms cycle where a 30 Hz step began.
+    assert!(nominal.commands.is_empty());
+    for (k, (a, b)) in nominal.actions.iter().zip(&actions).enumerate().take(300) {
+        let next = actions[(k + 1).min(actions.len() - 1)];
+        for i in 0..14 {
+            let (lo, hi) = (b[i].min(next[i]) - 1e-6, b[i].max(next[i]) + 1e-6);
+            assert!(
+                (lo..=hi).contains(&a[i]),
+                "step {k} dim {i}: {} not in {lo}..{hi}",
+                a[i]
+            );
+        }
+    }
+    let low = replay(Some(PerturbationKind::LoweredObject));
+    assert_ne!(low.outcome, Outcome::Success);
+    assert_eq!(
+        times(&low.events, "failure_visible").len(),
+        1,
+        "{:?}",
+        low.events
+    );
+    assert!(times(&low.events, "subtask").is_empty(), "{:?}", low.events);
+}
+
+#[test]
+fn the_human_observer_takes_over_a_reaction_after_the_failure_shows_and_hands_back_late() {
+    // The replay carries the potato into the knock-out; the observer (reaction 0.5 s,
+    // hand-back 1 s) takes over when the potato lies on the table, picks it up again, and
+    // hands back once it is lifted (recovered) and its skill is finished.
+    let actions = nominal_actions(TaskKind::Transfer, 1);
+    let mut c = cfg(TaskKind::Transfer, false);
+    c.perturbation = PerturbationPlan::Always(PerturbationKind::KnockOut);
+    let (mut env, mut rig) = build(&c).unwrap();
+    env.reset(1).unwrap();
+    let delays = HumanDelays {
+        reaction: Duration::from_millis(500),
+        handback: Duration::from_millis(1000),
+    };
+    let mut ex = env.expert(ExpertMode::Human(delays));
+    let start = env.clock().now();
+    let r = sim::run::replay_episode(
+        &mut env,
+        &mut rig,
+        &mut ex,
+        &actions,
+        Duration::from_secs(40),
+    );
+    let f = times(&r.events, "failure_visible")[0];
+    let rec = times(&r.events, "recovered")[0];
+    let cmd = |c: robot::operator::OperatorCommand| {
+        r.commands
+            .iter()
+            .find(|(_, x)| *x == c)
+            .map(|(t, _)| start + *t)
+            .unwrap_or_else(|| panic!("no {c:?} in {:?}", r.commands))
+    };
+    let take = cmd(robot::operator::OperatorCommand::TakeOver);
+    // The first 5 ms cycle at or after the failure + reaction.
+    assert!(take >= f + delays.reaction, "{take:?} {f:?}");
+    assert!(
+        take < f + delays.reaction + Duration::from_millis(6),
+        "{take:?} {f:?}"
+    );
+    let back = cmd(robot::operator::OperatorCommand::HandBack);
+    assert!(f < rec && rec < back, "{f:?} {rec:?} {back:?}");
+    assert!(back >= rec + delays.handback, "{back:?} {rec:?}");
+    // Before the take-over the followers executed the replay; in between, the leaders.
+    let k_take = ((take - start).as_secs_f64() * 30.0) as usize;
+    assert_eq!(r.actions[k_take - 2], actions[k_take - 2]);
+    // Exactly one take-over and one hand-back (nothing else became visible).
+    assert_eq!(r.commands.len(), 2, "{:?}", r.commands);
+}
