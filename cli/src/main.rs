@@ -7,6 +7,7 @@ mod deploy;
 mod engine_cmds;
 mod piper;
 mod policy;
+mod sim;
 mod stage2;
 mod train;
 
@@ -53,6 +54,9 @@ enum Command {
     Adapt(stage2::AdaptCmd),
     /// Train a policy package (ACT, Diffusion Policy or Flow Matching) on a round's manifest.
     Train(Box<train::TrainArgs>),
+    /// The simulated bimanual PiPER rig (MuJoCo): renders, expert demonstrations, rollouts.
+    #[command(subcommand)]
+    Sim(sim::SimCmd),
     /// Export recordings for training (a LeRobot dataset).
     #[command(subcommand)]
     Export(stage2::ExportCmd),
@@ -79,6 +83,7 @@ fn main() -> std::process::ExitCode {
         Command::Segments(cmd) => stage2::segments(cmd),
         Command::Adapt(cmd) => stage2::adapt(cmd),
         Command::Train(args) => train::run(*args),
+        Command::Sim(cmd) => sim::run(cmd),
         Command::Export(cmd) => stage2::export(cmd),
     };
     match result {
