@@ -15,7 +15,6 @@ use robot::operator::{OperatorInput, SilentOperator};
 use robot::rig::{PiperRig, Rig, RigConfig};
 use runtime::config::DeployConfig;
 use runtime::episode::{Deployed, Loop, Parts};
-use runtime::inference::Worker;
 use runtime::recording::{McapSink, WriterOptions};
 use std::io::IsTerminal as _;
 use std::path::PathBuf;
@@ -123,24 +122,21 @@ pub fn run(args: DeployArgs) -> Result<()> {
             memory.views()
         );
     }
-    let deployed = Deployed {
-        worker: Worker::spawn(
-            Box::new(policy),
-            Box::new(monitor),
-            memory
-                .trajectories()
-                .iter()
-                .map(|t| t.name.clone())
-                .collect(),
-            Some(thresholds),
-            (memory.views(), memory.chunk_steps(), memory.action_dim()),
-        ),
-        policy: runtime::identity::package(&args.policy)
-            .with_context(|| format!("reading {}", args.policy.display()))?,
-        memory: runtime::identity::memory(&args.memory)
-            .with_context(|| format!("reading {}", args.memory.display()))?,
-        thresholds: Some(thresholds),
-    };
+    let deployed = Deployed::from_files(
+        Box::new(policy),
+        Box::new(monitor),
+        &memory,
+        Some(thresholds),
+        &args.policy,
+        &args.memory,
+    )
+    .with_context(|| {
+        format!(
+            "reading {} and {}",
+            args.policy.display(),
+            args.memory.display()
+        )
+    })?;
     let sink = McapSink::new(&args.out, &args.prefix, WriterOptions::default())?;
 
     match args.rig {

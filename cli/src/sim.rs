@@ -15,7 +15,6 @@ use robot::operator::Outcome;
 use runtime::config::{DeployConfig, Start};
 use runtime::episode::Deployed;
 use runtime::episode::{Loop, Parts};
-use runtime::inference::Worker;
 use runtime::recording::{McapSink, WriterOptions};
 use sim::HumanDelays;
 use sim::{ExpertMode, PerturbationKind, PerturbationPlan, SimConfig, TaskKind};
@@ -350,24 +349,15 @@ fn rollout(a: RolloutArgs) -> Result<()> {
             memory.views()
         );
     }
-    let deployed = Deployed {
-        worker: Worker::spawn(
-            Box::new(policy),
-            Box::new(monitor),
-            memory
-                .trajectories()
-                .iter()
-                .map(|t| t.name.clone())
-                .collect(),
-            Some(thresholds),
-            (memory.views(), memory.chunk_steps(), memory.action_dim()),
-        ),
-        policy: runtime::identity::package(&a.policy)
-            .with_context(|| format!("reading {}", a.policy.display()))?,
-        memory: runtime::identity::memory(&a.memory)
-            .with_context(|| format!("reading {}", a.memory.display()))?,
-        thresholds: Some(thresholds),
-    };
+    let deployed = Deployed::from_files(
+        Box::new(policy),
+        Box::new(monitor),
+        &memory,
+        Some(thresholds),
+        &a.policy,
+        &a.memory,
+    )
+    .with_context(|| format!("reading {} and {}", a.policy.display(), a.memory.display()))?;
     let sink = McapSink::new(&a.out, ROLLOUT_PREFIX, WriterOptions::default())?;
     let (mut env, mut rig) = sim::build(&a.scene.config()).context("building the simulated rig")?;
     let mut expert = env.expert(mode);

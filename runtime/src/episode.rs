@@ -78,6 +78,49 @@ pub struct Deployed {
     pub thresholds: Option<Thresholds>,
 }
 
+impl Deployed {
+    /// A policy under a monitor over `memory` (whose trajectory names the recorded references
+    /// use), started on its worker thread, with the identities to record.
+    pub fn new(
+        adapter: Box<dyn policy_adapters::PolicyAdapter>,
+        monitor: Box<dyn engine::monitor::HandoffMonitor>,
+        memory: &engine::memory::Memory,
+        thresholds: Option<Thresholds>,
+        policy: Identity,
+        memory_id: Identity,
+    ) -> Deployed {
+        let names = memory
+            .trajectories()
+            .iter()
+            .map(|t| t.name.clone())
+            .collect();
+        let shape = (memory.views(), memory.chunk_steps(), memory.action_dim());
+        Deployed {
+            worker: Worker::spawn(adapter, monitor, names, thresholds, shape),
+            policy,
+            memory: memory_id,
+            thresholds,
+        }
+    }
+
+    /// As [`Deployed::new`], identified by the package directory and the memory file's
+    /// content hashes ([`crate::identity`]).
+    pub fn from_files(
+        adapter: Box<dyn policy_adapters::PolicyAdapter>,
+        monitor: Box<dyn engine::monitor::HandoffMonitor>,
+        memory: &engine::memory::Memory,
+        thresholds: Option<Thresholds>,
+        package_dir: &std::path::Path,
+        memory_file: &std::path::Path,
+    ) -> std::io::Result<Deployed> {
+        let policy = crate::identity::package(package_dir)?;
+        let memory_id = crate::identity::memory(memory_file)?;
+        Ok(Self::new(
+            adapter, monitor, memory, thresholds, policy, memory_id,
+        ))
+    }
+}
+
 /// Why an episode could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum RuntimeError {
