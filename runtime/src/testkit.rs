@@ -481,27 +481,17 @@ pub fn deployed(
         Mode::Policy,
     )
     .expect("a monitor over the bench memory");
-    let names = memory
-        .trajectories()
-        .iter()
-        .map(|t| t.name.clone())
-        .collect();
     let policy = ScriptedPolicy::new(horizon, cfg.runtime.time_limit_s + 5.0, knobs);
-    let worker = crate::inference::Worker::spawn(
-        Box::new(policy),
-        Box::new(monitor),
-        names,
-        Some(thresholds),
-        (memory.views(), memory.chunk_steps(), memory.action_dim()),
-    );
     let id = |path: &str| crate::record::Identity {
         path: path.into(),
         hash: "-".into(),
     };
-    crate::episode::Deployed {
-        worker,
-        policy: id("scripted"),
-        memory: id("bench"),
-        thresholds: Some(thresholds),
-    }
+    crate::episode::Deployed::new(
+        Box::new(policy),
+        Box::new(monitor),
+        &memory,
+        Some(thresholds),
+        id("scripted"),
+        id("bench"),
+    )
 }
