@@ -84,20 +84,36 @@ struct CameraList {
     camera: Vec<robot::camera::v4l2::V4l2Config>,
 }
 
-/// Runs `deploy`.
-pub fn run(args: DeployArgs) -> Result<()> {
-    let mut cfg = DeployConfig::load(&args.config)?;
-    if let Some(n) = args.episodes {
-        cfg.runtime.episodes = n;
-    }
-    let thresholds = Thresholds::load(&args.thresholds)?;
-    let memory = Arc::new(Memory::open(&args.memory)?);
+/// A policy package and the monitor over a memory, opened and checked against each other.
+pub(crate) struct Opened {
+    pub policy: Policy,
+    pub monitor: Monitor,
+    pub memory: Arc<Memory>,
+    pub thresholds: Thresholds,
+}
+
+/// Opens the memory, the thresholds, the monitor (backend, optional task restriction) and the
+/// policy package, and checks that the policy's cameras are the memory's views (shared by
+/// `deploy` and `sim rollout`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn open_policy_under_monitor(
+    cfg: &DeployConfig,
+    memory: &std::path::Path,
+    thresholds: &std::path::Path,
+    backend: engine::retrieval::BackendChoice,
+    threads: usize,
+    task: Option<&str>,
+    package: &std::path::Path,
+    options: &policy_adapters::LoadOptions,
+) -> Result<Opened> {
+    let thresholds = Thresholds::load(thresholds)?;
+    let memory = Arc::new(Memory::open(memory)?);
     cfg.engine.check_action_dim(memory.action_dim(), "config")?;
     let selected = open_backend(
-        args.retrieval.backend,
+        backend,
         memory.clone(),
         CpuOptions {
-            threads: args.retrieval.threads,
+            threads,
             ..CpuOptions::default()
         },
     )?;
@@ -108,20 +124,50 @@ pub fn run(args: DeployArgs) -> Result<()> {
         Some(thresholds),
         Mode::Policy,
     )?;
-    if let Some(task) = &args.retrieval.task {
+    if let Some(task) = task {
         monitor.restrict_to_task(task)?;
     }
-    let mut policy = Policy::load(&args.policy, &args.policy_runtime.options())
-        .with_context(|| format!("loading the policy package {}", args.policy.display()))?;
+    let mut policy = Policy::load(package, options)
+        .with_context(|| format!("loading the policy package {}", package.display()))?;
     policy.reset();
-    let cameras = policy.config().cameras.clone();
-    if cameras.len() != memory.views() {
+    let cameras = policy.config().cameras.len();
+    if cameras != memory.views() {
         bail!(
-            "the policy sees {} cameras, the memory holds {} views",
-            cameras.len(),
+            "the policy sees {cameras} cameras, the memory holds {} views",
             memory.views()
         );
     }
+    Ok(Opened {
+        policy,
+        monitor,
+        memory,
+        thresholds,
+    })
+}
+
+/// Runs `deploy`.
+pub fn run(args: DeployArgs) -> Result<()> {
+    let mut cfg = DeployConfig::load(&args.config)?;
+    if let Some(n) = args.episodes {
+        cfg.runtime.episodes = n;
+    }
+    let opened = open_policy_under_monitor(
+        &cfg,
+        &args.memory,
+        &args.thresholds,
+        args.retrieval.backend,
+        args.retrieval.threads,
+        args.retrieval.task.as_deref(),
+        &args.policy,
+        &args.policy_runtime.options(),
+    )?;
+    let (policy, monitor, memory, thresholds) = (
+        opened.policy,
+        opened.monitor,
+        opened.memory,
+        opened.thresholds,
+    );
+    let cameras = policy.config().cameras.clone();
     let deployed = Deployed::from_files(
         Box::new(policy),
         Box::new(monitor),

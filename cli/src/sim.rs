@@ -5,10 +5,8 @@
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use engine::memory::Memory;
-use engine::monitor::{Mode, Monitor, Thresholds};
-use engine::retrieval::{open_backend, BackendChoice, CpuOptions};
-use policy_adapters::{LoadOptions, Policy, PolicyAdapter as _};
+use engine::retrieval::BackendChoice;
+use policy_adapters::LoadOptions;
 use robot::camera::Frame;
 use robot::environment::Environment as _;
 use robot::operator::Outcome;
@@ -20,7 +18,6 @@ use sim::HumanDelays;
 use sim::{ExpertMode, PerturbationKind, PerturbationPlan, SimConfig, TaskKind};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Duration;
 
 /// `autointervene sim ...`
@@ -301,24 +298,22 @@ fn rollout(a: RolloutArgs) -> Result<()> {
             bail!("{name} {v}: must be a number of seconds >= 0");
         }
     }
-    let thresholds = Thresholds::load(&a.thresholds)?;
-    let memory = Arc::new(Memory::open(&a.memory)?);
-    cfg.engine.check_action_dim(memory.action_dim(), "config")?;
-    let selected = open_backend(
+    let opened = crate::deploy::open_policy_under_monitor(
+        &cfg,
+        &a.memory,
+        &a.thresholds,
         a.backend,
-        memory.clone(),
-        CpuOptions {
-            threads: a.retrieval_threads,
-            ..CpuOptions::default()
-        },
+        a.retrieval_threads,
+        None,
+        &a.policy,
+        &LoadOptions::default(),
     )?;
-    tracing::info!("retrieval: {}", selected.reason);
-    let mut monitor = Monitor::new(
-        selected.backend,
-        &cfg.engine.monitor,
-        Some(thresholds),
-        Mode::Policy,
-    )?;
+    let (policy, mut monitor, memory, thresholds) = (
+        opened.policy,
+        opened.monitor,
+        opened.memory,
+        opened.thresholds,
+    );
     let mode = match a.monitor {
         MonitorKind::Autointervene => ExpertMode::Operator,
         MonitorKind::Human => {
@@ -329,9 +324,6 @@ fn rollout(a: RolloutArgs) -> Result<()> {
             })
         }
     };
-    let mut policy = Policy::load(&a.policy, &LoadOptions::default())
-        .with_context(|| format!("loading the policy package {}", a.policy.display()))?;
-    policy.reset();
     let cameras = policy.config().cameras.clone();
     let sim_cameras = sim::camera::CAMERA_NAMES;
     if cameras.len() != sim_cameras.len() {
@@ -340,13 +332,6 @@ fn rollout(a: RolloutArgs) -> Result<()> {
             cameras.len(),
             sim_cameras.len(),
             sim_cameras.join(", ")
-        );
-    }
-    if cameras.len() != memory.views() {
-        bail!(
-            "the policy sees {} cameras, the memory holds {} views",
-            cameras.len(),
-            memory.views()
         );
     }
     let deployed = Deployed::from_files(
