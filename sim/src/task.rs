@@ -476,6 +476,8 @@ pub struct TaskState {
     /// The lid (Lidded Box Packing).
     pub lid: Option<Lid>,
     held_by: Vec<Option<usize>>,
+    /// Per item: held by an arm since the box shift (only a carried item can miss the box).
+    carried_since_shift: Vec<bool>,
     right_held: bool,
     held_since: Option<Duration>,
     parked: Vec<BodyIds>,
@@ -664,6 +666,7 @@ impl TaskState {
                 outcome: None,
                 lid,
                 held_by: vec![None; n],
+                carried_since_shift: vec![false; n],
                 right_held: false,
                 held_since: None,
                 parked,
@@ -896,7 +899,15 @@ impl TaskState {
                     p.nominal = c.p;
                     let yaw = c.r[1][0].atan2(c.r[0][0]);
                     let to = [c.p[0] + p.shift[0], c.p[1] + p.shift[1], c.p[2]];
+                    // What is already in the container moves with it (a slid tray keeps its
+                    // pots); left behind, it would stand inside the moved walls.
+                    let inside: Vec<usize> = (0..self.items.len())
+                        .filter(|&i| self.held_by[i].is_none() && self.in_place(world, i))
+                        .collect();
                     world.place_free(&self.container, to, yaw);
+                    for i in inside {
+                        world.shift_free(&self.items[i].ids, p.shift);
+                    }
                     p.applied = Some(now);
                     changed = true;
                     Self::event(
@@ -929,6 +940,9 @@ impl TaskState {
                     // Visible: an object released and at rest outside its place near the
                     // nominal position (on a wall or the table).
                     if let Some(i) = self.current_item() {
+                        if self.held_by[i].is_some() {
+                            self.carried_since_shift[i] = true;
+                        }
                         let it = &self.items[i];
                         let pos = world.body_pose(it.ids.body).p;
                         let near_nominal = ((pos[0] - p.nominal[0]).powi(2)
@@ -948,6 +962,7 @@ impl TaskState {
                             && world.free_speed(&it.ids) < 0.05
                             && outside
                             && near_nominal
+                            && self.carried_since_shift[i]
                             && self.done_before(i)
                         {
                             p.failure_visible = Some(now);

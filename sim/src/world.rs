@@ -249,6 +249,16 @@ impl World {
         }
     }
 
+    /// Move a free body by `d` (x, y) as it is, at rest.
+    pub fn shift_free(&mut self, b: &BodyIds, d: [f64; 2]) {
+        if let (Some(q), Some(v)) = (b.qpos, b.dof) {
+            let qp = self.data.qpos_mut();
+            qp[q] += d[0];
+            qp[q + 1] += d[1];
+            self.data.qvel_mut()[v..v + 6].fill(0.0);
+        }
+    }
+
     /// Linear speed of a free body, m/s.
     pub fn free_speed(&self, b: &BodyIds) -> f64 {
         b.dof.map_or(0.0, |d| {
