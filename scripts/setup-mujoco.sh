@@ -26,5 +26,5 @@ if [ -z "$_mj" ]; then
   exit 1
 fi
 mkdir -p .venv/mujoco-lib
-ln -sf "$(cd "$(dirname "$_mj")" && pwd)/$(basename "$_mj")" ".venv/mujoco-lib/$(basename "$_mj")"
+ln -sf "$(cd "$(dirname "$_mj")" && pwd -P)/$(basename "$_mj")" ".venv/mujoco-lib/$(basename "$_mj")"
 ln -sf "$(basename "$_mj")" .venv/mujoco-lib/libmujoco.so
