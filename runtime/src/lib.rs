@@ -3,6 +3,7 @@
 //!
 //! * [`episode`]: the intervention loop ([`episode::Loop`]), one episode at a time;
 //! * [`identity`]: content hashes of the deployed policy and memory;
+//! * [`metrics`]: success rates with Wilson intervals;
 //! * [`inference`]: the worker thread that owns the policy adapter and the monitor;
 //! * [`recorder`]: the recorder thread in front of a [`record::RecordSink`];
 //! * [`record`]: what the loop records;
@@ -20,6 +21,7 @@ pub mod config;
 pub mod episode;
 pub mod export;
 pub mod identity;
+pub mod metrics;
 pub mod inference;
 pub mod record;
 pub mod recorder;
