@@ -13,8 +13,10 @@
 //! | [`monitor`] | 3.7, 5 | smoothing, decisions, bidirectional authority |
 //! | [`replay`] | 6 | the evaluation schedule over recorded steps |
 //! | [`calibration`] | 7 | per-mode quantile thresholds |
+//! | [`baselines`] | | LazyDAgger and RND-DAgger behind the same monitor trait |
 //! | [`config`] | 8 | the TOML configuration |
 
+pub mod baselines;
 pub mod calibration;
 pub mod config;
 pub mod memory;

@@ -276,6 +276,16 @@ pub trait HandoffMonitor: Send {
     fn reset(&mut self, start: Mode);
     /// Forces authority (an operator's manual takeover or release); behaves like a switch.
     fn force_authority(&mut self, mode: Mode);
+    /// Tells the monitor the operator's action executed at step `step` (`[A]`, robot units),
+    /// for monitors whose cut-out compares the policy's background proposal with what the
+    /// operator does (LazyDAgger, `crate::baselines`). Call it for steps executed under
+    /// operator authority, before the evaluation that should use it (an evaluation at step
+    /// `t` takes the latest action of a step `s <= t`, within the monitor's lag limit).
+    /// [`crate::replay::replay`] calls it with each evaluated step's recorded action. The
+    /// default ignores it (AutoIntervene's monitor has no use for it).
+    fn observe_operator_action(&mut self, step: u64, action: &[f32]) {
+        let _ = (step, action);
+    }
 }
 
 /// Candidates kept per trajectory when windows are (re)initialised, for exact rescoring.

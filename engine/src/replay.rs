@@ -158,6 +158,15 @@ pub fn replay(
                 step: t,
                 source: e.into(),
             })?;
+        // The recorded action of a step under operator authority is the operator's (used by
+        // monitors that compare it with the background proposal, such as LazyDAgger).
+        if monitor.authority() == Mode::Operator {
+            if let Some(actions) = &trajectory.actions {
+                let a = trajectory.action_dim;
+                let i = t as usize;
+                monitor.observe_operator_action(t, &actions[i * a..(i + 1) * a]);
+            }
+        }
         let e = monitor
             .evaluate(query, t)
             .map_err(|source| ReplayError::Monitor {
