@@ -11,7 +11,12 @@ if [ -n "$missing" ]; then
   echo "== apt-get install$missing"
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $missing
+  # chromium (the report test, runtime/tests/report.rs) without its recommends: they add 105
+  # packages (systemd, avahi, cups helpers, perl; ~30 MB) that headless use does not need.
+  norec=""; rest=""
+  for p in $missing; do case $p in chromium) norec="$norec $p" ;; *) rest="$rest $p" ;; esac; done
+  [ -z "$rest" ] || DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $rest
+  [ -z "$norec" ] || DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends $norec
 fi
 
 if [ ! -x .venv/bin/python ]; then

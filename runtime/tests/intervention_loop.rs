@@ -816,6 +816,67 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
     // thresholds, fed the recorded proposals, makes the recorded decisions with the same scores.
     let rec = runtime::recording::Recording::open(&path).unwrap();
     assert_eq!(rec.evaluations.len() as u64, stats.evaluations);
+
+    // The report's timeline (runtime::report) of the recording: the shading intervals (from the
+    // /step rows) are the policy up to the cut-in at step 96 (the drift test's hand-worked
+    // step), the operator up to the monitor's cut-out, then the policy again; they change where
+    // the loop's authority records say, within the step it took effect in; the operator's
+    // steps are the loop's own tally.
+    let tl = runtime::report::timeline(&rec).unwrap();
+    let switches: Vec<_> = tl
+        .switches
+        .iter()
+        .map(|s| (s.to, s.cause.as_str()))
+        .collect();
+    assert_eq!(
+        switches,
+        vec![
+            (Authority::Operator, "monitor"),
+            (Authority::Policy, "monitor")
+        ]
+    );
+    let back = tl.switches[1].step;
+    let runs: Vec<_> = tl
+        .intervals
+        .iter()
+        .map(|i| (i.authority, i.first_step, i.end_step))
+        .collect();
+    assert_eq!(
+        runs,
+        vec![
+            (Authority::Policy, 0, 96),
+            (Authority::Operator, 96, back),
+            (Authority::Policy, back, stats.steps),
+        ]
+    );
+    for (sw, i) in tl.switches.iter().zip(&tl.intervals[1..]) {
+        assert_eq!(sw.step, i.first_step);
+        assert!((sw.time - i.start).abs() < 1.0 / 30.0, "{sw:?} {i:?}");
+    }
+    assert_eq!(back - 96, stats.operator_steps);
+    // The report page of this rollout (tests/report.rs renders one in Chromium): both plots,
+    // and the three cameras' frames at each of the two switches.
+    let page = dir.path().join("report.html");
+    let report = runtime::report::Report {
+        title: "drift".into(),
+        command: "cargo test".into(),
+        seeds: vec![],
+        notes: vec![],
+        success: vec![],
+        handoff: None,
+        rollouts: vec![runtime::report::RolloutRef {
+            path: path.clone(),
+            label: None,
+        }],
+    };
+    runtime::report::write_html(&report, &page).unwrap();
+    let html = std::fs::read_to_string(&page).unwrap();
+    use runtime::report::ids;
+    for id in [ids::timeline_plot(0), ids::references_plot(0)] {
+        assert!(html.contains(&format!("<svg id=\"{id}\"")), "{id}");
+    }
+    assert_eq!(html.matches("<figure id=").count(), 2);
+    assert_eq!(html.matches("src=\"data:image/jpeg;base64,").count(), 6);
     let memory = memory();
     let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).unwrap();
     let mut monitor = Monitor::new(

@@ -1,0 +1,568 @@
+//! A self-contained HTML report of an evaluation (issue 12): the success table with 95 % Wilson
+//! intervals and operator-control time, an optional handoff table, and for chosen rollouts the
+//! monitor's timeline read from their recordings. Plots are inline SVG, camera frames inline
+//! `data:` JPEGs; the page loads nothing from anywhere (no scripts, no external URLs).
+//!
+//! The evaluation commands (`autointervene sim eval`, `sim demo`, `sim handoff`) fill a
+//! [`Report`] (serde, so it can also be written as JSON and rendered later) and call
+//! [`write_html`]:
+//!
+//! ```no_run
+//! use runtime::metrics::Rate;
+//! use runtime::report::{write_html, Condition, Report, RolloutRef, SuccessRow};
+//! let report = Report {
+//!     title: "Lidded Box Packing, ACT".into(),
+//!     command: "autointervene sim demo --task lidded_box".into(),
+//!     seeds: vec![0, 1, 2],
+//!     notes: vec![],
+//!     success: vec![SuccessRow {
+//!         method: "AutoIntervene".into(),
+//!         round: "R0".into(),
+//!         head: "act".into(),
+//!         task: "lidded_box".into(),
+//!         condition: Condition::Perturbed,
+//!         success: Rate::new(9, 25),
+//!         operator_time_fraction: 0.12,
+//!         operator_time_s: 4.1,
+//!     }],
+//!     handoff: None,
+//!     rollouts: vec![RolloutRef { path: "out/rollouts/run-000003.mcap".into(), label: None }],
+//! };
+//! write_html(&report, std::path::Path::new("out/report.html")).unwrap();
+//! ```
+
+mod svg;
+pub mod timeline;
+
+#[cfg(test)]
+mod tests;
+
+use crate::metrics::Rate;
+use crate::recording::{Recording, RecordingError};
+use robot::rig::Authority;
+use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+pub use timeline::{frames_at, timeline, Timeline};
+
+/// The evaluation condition of a success row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Condition {
+    /// No perturbation.
+    Nominal,
+    /// Under the task's perturbation.
+    Perturbed,
+}
+
+impl Condition {
+    /// `nominal` or `perturbed`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Condition::Nominal => "nominal",
+            Condition::Perturbed => "perturbed",
+        }
+    }
+}
+
+/// One row of the success table (the paper's main table): a method's unassisted success over
+/// a round's rollouts, and how long the operator had control.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SuccessRow {
+    /// `AutoIntervene`, `Additional Full Data`, `Human`, a baseline's name, ...
+    pub method: String,
+    /// Adaptation round label (`R0`, `R1`, ...); the success plots' x axis, in order of first
+    /// appearance.
+    pub round: String,
+    /// Policy head (`act`, `diffusion`, `flow_matching`).
+    pub head: String,
+    /// Task name.
+    pub task: String,
+    /// Nominal or perturbed.
+    pub condition: Condition,
+    /// Successes over episodes with the 95 % Wilson interval.
+    pub success: Rate,
+    /// Mean fraction of episode time under operator control, in [0, 1].
+    pub operator_time_fraction: f64,
+    /// Mean seconds of operator control per episode.
+    pub operator_time_s: f64,
+}
+
+/// One row of the handoff table (the paper's controlled protocol): recall and precision of
+/// cut-ins and cut-outs against the simulator's ground truth. `None` where the denominator is
+/// empty (rendered `N/A`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HandoffRow {
+    /// Monitor name (`AutoIntervene`, `LazyDAgger`, `RND-DAgger (W_rec = 5)`, ablations).
+    pub method: String,
+    /// Cut-in recall.
+    pub cut_in_recall: Option<f64>,
+    /// Cut-in precision.
+    pub cut_in_precision: Option<f64>,
+    /// Cut-out recall.
+    pub cut_out_recall: Option<f64>,
+    /// Cut-out precision.
+    pub cut_out_precision: Option<f64>,
+    /// False-trigger rate (`None`: no rollouts to count over).
+    pub false_trigger_rate: Option<f64>,
+}
+
+/// A rollout whose timeline the report draws.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutRef {
+    /// Its recording (MCAP), read when the report is rendered.
+    pub path: PathBuf,
+    /// A heading (default: task, episode, seed and outcome from the recording).
+    #[serde(default)]
+    pub label: Option<String>,
+}
+
+/// What a report shows. Everything is rendered in the order given.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Report {
+    /// Page title.
+    pub title: String,
+    /// The exact command line that produced the numbers.
+    pub command: String,
+    /// The seeds used.
+    pub seeds: Vec<u64>,
+    /// Free paragraphs (machine, date, remarks).
+    #[serde(default)]
+    pub notes: Vec<String>,
+    /// The success table.
+    #[serde(default)]
+    pub success: Vec<SuccessRow>,
+    /// The handoff table (`sim handoff`).
+    #[serde(default)]
+    pub handoff: Option<Vec<HandoffRow>>,
+    /// Rollouts to draw.
+    #[serde(default)]
+    pub rollouts: Vec<RolloutRef>,
+}
+
+impl Report {
+    /// Reads a report description from a JSON file (a regular file).
+    pub fn from_json_file(path: &Path) -> Result<Report, ReportError> {
+        let file = fileio::open_input(path).map_err(|source| ReportError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let report: Report =
+            serde_json::from_reader(std::io::BufReader::new(file)).map_err(|e| {
+                ReportError::Invalid {
+                    what: path.display().to_string(),
+                    reason: e.to_string(),
+                }
+            })?;
+        report.check()?;
+        Ok(report)
+    }
+
+    /// Refuses values a table or plot could only show wrongly: a non-finite or out-of-range
+    /// rate or fraction, negative seconds, a `Rate` whose numbers disagree.
+    pub fn check(&self) -> Result<(), ReportError> {
+        let invalid = |what: String, reason: String| Err(ReportError::Invalid { what, reason });
+        let unit = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
+        for (i, row) in self.success.iter().enumerate() {
+            let what = format!("success row {i} ({} {})", row.method, row.round);
+            let r = &row.success;
+            if r.successes > r.episodes {
+                return invalid(
+                    what,
+                    format!("{} successes of {} episodes", r.successes, r.episodes),
+                );
+            }
+            if !(unit(r.rate) && unit(r.low) && unit(r.high) && r.low <= r.rate && r.rate <= r.high)
+            {
+                return invalid(
+                    what,
+                    format!(
+                        "rate {} with interval [{}, {}] (need 0 <= low <= rate <= high <= 1)",
+                        r.rate, r.low, r.high
+                    ),
+                );
+            }
+            if !unit(row.operator_time_fraction) {
+                return invalid(
+                    what,
+                    format!(
+                        "operator_time_fraction {} is not in [0, 1]",
+                        row.operator_time_fraction
+                    ),
+                );
+            }
+            if !(row.operator_time_s.is_finite() && row.operator_time_s >= 0.0) {
+                return invalid(
+                    what,
+                    format!("operator_time_s {} is not >= 0", row.operator_time_s),
+                );
+            }
+        }
+        for (i, row) in self.handoff.iter().flatten().enumerate() {
+            for (name, v) in [
+                ("cut_in_recall", row.cut_in_recall),
+                ("cut_in_precision", row.cut_in_precision),
+                ("cut_out_recall", row.cut_out_recall),
+                ("cut_out_precision", row.cut_out_precision),
+                ("false_trigger_rate", row.false_trigger_rate),
+            ] {
+                if let Some(v) = v {
+                    if !unit(v) {
+                        return invalid(
+                            format!("handoff row {i} ({})", row.method),
+                            format!("{name} {v} is not in [0, 1]"),
+                        );
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why a report could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// A value of the report description.
+    #[error("report: {what}: {reason}")]
+    Invalid {
+        /// Which row or file.
+        what: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A rollout's recording could not be read.
+    #[error("report: {0}")]
+    Open(#[from] RecordingError),
+    /// A rollout's recording holds something the report cannot draw.
+    #[error("report: recording {path}: {reason}")]
+    Recording {
+        /// The file.
+        path: String,
+        /// What.
+        reason: String,
+    },
+    /// Reading the description or writing the page.
+    #[error("report: {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
+
+/// Element ids of the page, for tests and for anyone who scripts over a report.
+pub mod ids {
+    /// The success table.
+    pub const SUCCESS_TABLE: &str = "success-table";
+    /// The handoff table.
+    pub const HANDOFF_TABLE: &str = "handoff-table";
+    /// Success plot of group `g` (one group per task, head and condition).
+    pub fn success_plot(g: usize) -> String {
+        format!("success-plot-{g}")
+    }
+    /// Operator-time plot of group `g`.
+    pub fn operator_plot(g: usize) -> String {
+        format!("operator-plot-{g}")
+    }
+    /// Timeline (`s`, `r_bar`, thresholds, shading, switches, world events) of rollout `r`.
+    pub fn timeline_plot(r: usize) -> String {
+        format!("timeline-plot-{r}")
+    }
+    /// Reference strip of rollout `r`.
+    pub fn references_plot(r: usize) -> String {
+        format!("references-plot-{r}")
+    }
+    /// Camera frames at switch `k` of rollout `r`.
+    pub fn switch_frames(r: usize, k: usize) -> String {
+        format!("switch-frames-{r}-{k}")
+    }
+}
+
+/// At most this many switches of a rollout get camera frames (the handoff protocol stops at
+/// five cycles, ten switches).
+pub const MAX_SWITCH_FRAMES: usize = 16;
+
+/// Frames narrower than this are shown enlarged by an integer factor.
+const MIN_SHOWN_WIDTH: usize = 96;
+
+/// Standard base64 (RFC 4648, with padding).
+pub fn base64(data: &[u8]) -> String {
+    const ABC: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = String::with_capacity(data.len().div_ceil(3) * 4);
+    for chunk in data.chunks(3) {
+        let b = [
+            chunk[0],
+            chunk.get(1).copied().unwrap_or(0),
+            chunk.get(2).copied().unwrap_or(0),
+        ];
+        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
+        for k in 0..4 {
+            if k <= chunk.len() {
+                out.push(ABC[(n >> (18 - 6 * k) & 63) as usize] as char);
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
+}
+
+use svg::esc;
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or_else(|| "N/A".into(), |v| format!("{v:.2}"))
+}
+
+fn outcome_name(o: robot::operator::Outcome) -> &'static str {
+    use robot::operator::Outcome;
+    match o {
+        Outcome::Success => "success",
+        Outcome::Failure => "failure",
+        Outcome::Timeout => "timeout",
+        Outcome::Aborted => "aborted",
+    }
+}
+
+fn authority_name(a: Authority) -> &'static str {
+    match a {
+        Authority::Policy => "policy",
+        Authority::Operator => "operator",
+    }
+}
+
+const STYLE: &str = "body{font-family:sans-serif;margin:24px;color:#222;background:#fff}\
+table{border-collapse:collapse;margin:8px 0 16px}th,td{border:1px solid #bbb;padding:3px 8px;\
+font-size:13px;text-align:left}th{background:#f0f0f0}td.num{text-align:right}\
+pre{background:#f6f6f6;padding:8px;white-space:pre-wrap}svg.plot{display:block;margin:8px 0}\
+.plots{display:flex;flex-wrap:wrap;gap:8px}figure{display:inline-block;margin:4px 12px 8px 0}\
+figure img{margin-right:4px;border:1px solid #999;image-rendering:pixelated}figcaption{font-size:12px}";
+
+/// The page as a string (what [`write_html`] writes). Opens each rollout's recording.
+pub fn render_html(report: &Report) -> Result<String, ReportError> {
+    report.check()?;
+    let mut h = String::new();
+    let _ = write!(
+        h,
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{}</title><style>{STYLE}</style></head><body>\n<h1>{}</h1>\n",
+        esc(&report.title),
+        esc(&report.title)
+    );
+    let seeds: Vec<String> = report.seeds.iter().map(u64::to_string).collect();
+    let _ = writeln!(
+        h,
+        "<p>Command:</p><pre id=\"command\">{}</pre><p id=\"seeds\">Seeds: {}</p>",
+        esc(&report.command),
+        if seeds.is_empty() {
+            "none".to_string()
+        } else {
+            esc(&seeds.join(", "))
+        }
+    );
+    for n in &report.notes {
+        let _ = writeln!(h, "<p class=\"note\">{}</p>", esc(n));
+    }
+    success_section(&mut h, &report.success);
+    if let Some(rows) = &report.handoff {
+        handoff_section(&mut h, rows);
+    }
+    for (r, rollout) in report.rollouts.iter().enumerate() {
+        rollout_section(&mut h, r, rollout)?;
+    }
+    h.push_str("</body></html>\n");
+    Ok(h)
+}
+
+/// Renders the report and writes it to `path` whole or not at all (temp + rename; only a
+/// regular file is replaced).
+pub fn write_html(report: &Report, path: &Path) -> Result<(), ReportError> {
+    let page = render_html(report)?;
+    fileio::write_atomic(path, page.as_bytes()).map_err(|source| ReportError::Io {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+/// Distinct values in order of first appearance.
+fn ordered<'a>(values: impl Iterator<Item = &'a str>) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for v in values {
+        if !out.iter().any(|o| o == v) {
+            out.push(v.to_string());
+        }
+    }
+    out
+}
+
+fn success_section(h: &mut String, rows: &[SuccessRow]) {
+    h.push_str("<h2>Success</h2>\n");
+    if rows.is_empty() {
+        h.push_str("<p>No success rows.</p>\n");
+        return;
+    }
+    let _ = writeln!(
+        h,
+        "<table id=\"{}\"><tr><th>method</th><th>round</th><th>head</th><th>task</th><th>condition</th><th>success</th><th>95 % Wilson</th><th>successes / episodes</th><th>operator time</th><th>operator s</th></tr>",
+        ids::SUCCESS_TABLE
+    );
+    for row in rows {
+        let r = &row.success;
+        let _ = writeln!(
+            h,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{:.2}</td><td class=\"num\">[{:.2}, {:.2}]</td><td class=\"num\">{}/{}</td><td class=\"num\">{:.1} %</td><td class=\"num\">{:.2}</td></tr>",
+            esc(&row.method),
+            esc(&row.round),
+            esc(&row.head),
+            esc(&row.task),
+            row.condition.as_str(),
+            r.rate,
+            r.low,
+            r.high,
+            r.successes,
+            r.episodes,
+            row.operator_time_fraction * 100.0,
+            row.operator_time_s
+        );
+    }
+    h.push_str("</table>\n");
+    let methods = ordered(rows.iter().map(|r| r.method.as_str()));
+    let mut groups: Vec<(String, String, Condition)> = Vec::new();
+    for row in rows {
+        let key = (row.task.clone(), row.head.clone(), row.condition);
+        if !groups.contains(&key) {
+            groups.push(key);
+        }
+    }
+    for (g, (task, head, condition)) in groups.iter().enumerate() {
+        let mine: Vec<&SuccessRow> = rows
+            .iter()
+            .filter(|r| &r.task == task && &r.head == head && r.condition == *condition)
+            .collect();
+        let rounds = ordered(mine.iter().map(|r| r.round.as_str()));
+        let title = svg::group_title(task, head, *condition);
+        h.push_str("<div class=\"plots\">");
+        h.push_str(&svg::success_plot(
+            &ids::success_plot(g),
+            &format!("Success: {title}"),
+            &mine,
+            &methods,
+            &rounds,
+        ));
+        h.push_str(&svg::operator_plot(
+            &ids::operator_plot(g),
+            &format!("Operator time: {title}"),
+            &mine,
+            &methods,
+            &rounds,
+        ));
+        h.push_str("</div>\n");
+    }
+}
+
+fn handoff_section(h: &mut String, rows: &[HandoffRow]) {
+    let _ = write!(
+        h,
+        "<h2>Handoff</h2>\n<table id=\"{}\"><tr><th>method</th><th>cut-in recall</th><th>cut-in precision</th><th>cut-out recall</th><th>cut-out precision</th><th>false-trigger rate</th></tr>\n",
+        ids::HANDOFF_TABLE
+    );
+    for row in rows {
+        let _ = writeln!(
+            h,
+            "<tr><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td></tr>",
+            esc(&row.method),
+            fmt_opt(row.cut_in_recall),
+            fmt_opt(row.cut_in_precision),
+            fmt_opt(row.cut_out_recall),
+            fmt_opt(row.cut_out_precision),
+            fmt_opt(row.false_trigger_rate)
+        );
+    }
+    h.push_str("</table>\n");
+}
+
+fn rollout_section(h: &mut String, r: usize, rollout: &RolloutRef) -> Result<(), ReportError> {
+    let rec = Recording::open(&rollout.path)?;
+    let tl = timeline(&rec)?;
+    let heading = rollout.label.clone().unwrap_or_else(|| {
+        format!(
+            "Rollout: {} episode {}{} ({})",
+            tl.task,
+            tl.episode,
+            tl.seed.map_or_else(String::new, |s| format!(", seed {s}")),
+            outcome_name(tl.outcome)
+        )
+    });
+    let cut_ins = tl
+        .switches
+        .iter()
+        .filter(|s| s.to == Authority::Operator)
+        .count();
+    let _ = write!(
+        h,
+        "<h2>{}</h2>\n<p class=\"rollout-summary\">{} &middot; {} steps, {:.2} s, operator {:.2} s &middot; {} evaluations &middot; switches to the operator: {}, back to the policy: {}</p>\n",
+        esc(&heading),
+        esc(&rollout.path.display().to_string()),
+        tl.steps,
+        tl.duration,
+        tl.operator_seconds(),
+        tl.evaluations.len(),
+        cut_ins,
+        tl.switches.len() - cut_ins
+    );
+    h.push_str(&svg::timeline_plot(
+        &ids::timeline_plot(r),
+        "Visual support and smoothed risk against their thresholds",
+        &tl,
+    ));
+    h.push_str(&svg::references_plot(
+        &ids::references_plot(r),
+        "Top retrieved reference (trajectory, u)",
+        &tl,
+    ));
+    if !tl.switches.is_empty() {
+        h.push_str("<h3>Camera frames at each switch</h3>\n<div class=\"switch-frames\">");
+    }
+    for (k, sw) in tl.switches.iter().take(MAX_SWITCH_FRAMES).enumerate() {
+        let Some(frames) = frames_at(&rec, sw.step)? else {
+            continue;
+        };
+        let _ = write!(h, "<figure id=\"{}\">", ids::switch_frames(r, k));
+        for im in &frames.images {
+            // Small frames are shown enlarged by an integer factor (pixels stay square).
+            let scale = MIN_SHOWN_WIDTH.div_ceil(im.width.max(1)).max(1);
+            let _ = write!(
+                h,
+                "<img src=\"data:image/jpeg;base64,{}\" width=\"{}\" height=\"{}\" alt=\"{}\" title=\"{}\">",
+                base64(&im.jpeg),
+                im.width * scale,
+                im.height * scale,
+                esc(&im.camera),
+                esc(&im.camera)
+            );
+        }
+        let _ = write!(
+            h,
+            "<figcaption>{:.2} s, step {}: to the {} ({})</figcaption></figure>",
+            sw.time,
+            frames.step,
+            authority_name(sw.to),
+            esc(&sw.cause)
+        );
+    }
+    if tl.switches.len() > MAX_SWITCH_FRAMES {
+        let _ = write!(
+            h,
+            "<p>{} more switches without frames.</p>",
+            tl.switches.len() - MAX_SWITCH_FRAMES
+        );
+    }
+    if !tl.switches.is_empty() {
+        h.push_str("</div>\n");
+    }
+    Ok(())
+}

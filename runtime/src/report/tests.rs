@@ -1,0 +1,380 @@
+use super::svg::ticks;
+use super::timeline::{shrink, AuthorityInterval, Switch};
+use super::*;
+use crate::record::RecordSink;
+use crate::recording::synthetic::SyntheticEpisode;
+use crate::recording::{McapSink, WriterOptions};
+use std::time::Duration;
+
+/// The synthetic episode written to MCAP by the real writer.
+fn recorded(dir: &Path, ep: &SyntheticEpisode) -> PathBuf {
+    let (records, _) = ep.records();
+    let mut sink = McapSink::new(dir, "run", WriterOptions::default()).unwrap();
+    for r in &records {
+        sink.write(r).unwrap();
+    }
+    sink.close().unwrap();
+    sink.path_of(ep.episode)
+}
+
+/// Start of step `s` in the synthetic episode, by hand: cycle `ceil(200 s / 30)` of 5 ms.
+fn step_time(s: u64) -> f64 {
+    (s * 200).div_ceil(30) as f64 * 0.005
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() < 1e-9
+}
+
+fn row(method: &str, round: &str, s: u64, n: u64) -> SuccessRow {
+    SuccessRow {
+        method: method.into(),
+        round: round.into(),
+        head: "act".into(),
+        task: "fold".into(),
+        condition: Condition::Perturbed,
+        success: Rate::new(s, n),
+        operator_time_fraction: 0.25,
+        operator_time_s: 3.5,
+    }
+}
+
+fn report(rollouts: Vec<RolloutRef>) -> Report {
+    Report {
+        title: "Fold <test> & more".into(),
+        command: "autointervene sim demo --quick --seed 3".into(),
+        seeds: vec![3, 4],
+        notes: vec!["2 cores".into()],
+        success: vec![
+            row("AutoIntervene", "R0", 9, 25),
+            row("AutoIntervene", "R1", 15, 25),
+            row("Human", "R0", 12, 25),
+        ],
+        handoff: Some(vec![HandoffRow {
+            method: "LazyDAgger".into(),
+            cut_in_recall: Some(0.8),
+            cut_in_precision: None,
+            cut_out_recall: Some(0.5),
+            cut_out_precision: None,
+            false_trigger_rate: Some(0.1),
+        }]),
+        rollouts,
+    }
+}
+
+#[test]
+fn intervals_and_switches_follow_the_recorded_authorities() {
+    let dir = tempfile::tempdir().unwrap();
+    let ep = SyntheticEpisode::rollout();
+    let rec = Recording::open(&recorded(dir.path(), &ep)).unwrap();
+    let tl = timeline(&rec).unwrap();
+    // The synthetic rollout: operator on steps 10..25 and 40..60 of 60; it ends at cycle 400
+    // (2.0 s).
+    let expect = [
+        (Authority::Policy, 0, 10),
+        (Authority::Operator, 10, 25),
+        (Authority::Policy, 25, 40),
+        (Authority::Operator, 40, 60),
+    ];
+    assert_eq!(tl.intervals.len(), expect.len());
+    for (i, (got, (who, a, b))) in tl.intervals.iter().zip(expect).enumerate() {
+        let end = if b == 60 { 2.0 } else { step_time(b) };
+        assert_eq!(
+            (got.authority, got.first_step, got.end_step),
+            (who, a, b),
+            "interval {i}"
+        );
+        assert!(
+            close(got.start, step_time(a)) && close(got.end, end),
+            "{got:?}"
+        );
+    }
+    // Switches: the synthetic episode's switches at even steps are the monitor's, at odd steps
+    // the operator's; the start's authority record is not a switch.
+    let sw: Vec<(u64, Authority, &str)> = tl
+        .switches
+        .iter()
+        .map(|s| (s.step, s.to, s.cause.as_str()))
+        .collect();
+    assert_eq!(
+        sw,
+        vec![
+            (10, Authority::Operator, "monitor"),
+            (25, Authority::Policy, "operator"),
+            (40, Authority::Operator, "monitor"),
+        ]
+    );
+    // Each recorded authority change starts a shading interval of the new authority, at the
+    // same time.
+    for s in &tl.switches {
+        let i = tl
+            .intervals
+            .iter()
+            .find(|i| i.first_step == s.step)
+            .unwrap();
+        assert_eq!(i.authority, s.to);
+        assert!(close(i.start, s.time) && close(s.time, step_time(s.step)));
+    }
+    assert!(close(
+        tl.operator_seconds(),
+        (0.835 - 0.335) + (2.0 - 1.335)
+    ));
+    assert!(close(tl.duration, 2.0));
+    // A proposal every 5 steps, each evaluated 41 ms after its step; thresholds 0.4 / 0.2.
+    assert_eq!(tl.evaluations.len(), 12);
+    for (k, e) in tl.evaluations.iter().enumerate() {
+        let s = k as u64 * 5;
+        assert_eq!(e.frame, s);
+        assert!(close(e.time, step_time(s) + 0.041), "{e:?}");
+        assert_eq!(
+            (e.threshold_support, e.threshold_risk),
+            (Some(0.4), Some(0.2))
+        );
+        assert_eq!(e.reference, Some(("demo_000".to_string(), s)));
+        let mode = if (10..25).contains(&s) || s >= 40 {
+            engine::monitor::Mode::Operator
+        } else {
+            engine::monitor::Mode::Policy
+        };
+        assert_eq!(e.mode, mode, "step {s}");
+    }
+    // The world event at step 30.
+    assert_eq!(tl.events.len(), 1);
+    assert_eq!(tl.events[0].kind, "subtask");
+    assert!(close(tl.events[0].time, step_time(30)));
+    assert_eq!((tl.task.as_str(), tl.seed, tl.steps), ("fold", Some(7), 60));
+}
+
+#[test]
+fn a_recording_that_starts_under_the_operator_has_one_interval_per_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ep = SyntheticEpisode::rollout();
+    ep.operator = std::iter::once(0..30).collect();
+    ep.steps = 30;
+    let rec = Recording::open(&recorded(dir.path(), &ep)).unwrap();
+    let tl = timeline(&rec).unwrap();
+    assert_eq!(
+        tl.intervals,
+        vec![AuthorityInterval {
+            authority: Authority::Operator,
+            first_step: 0,
+            end_step: 30,
+            start: 0.0,
+            end: 1.0,
+        }]
+    );
+    assert_eq!(tl.switches, Vec::<Switch>::new());
+}
+
+#[test]
+fn frames_at_a_switch_are_the_recorded_images_of_that_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let ep = SyntheticEpisode::rollout();
+    let rec = Recording::open(&recorded(dir.path(), &ep)).unwrap();
+    let f = frames_at(&rec, 10).unwrap().unwrap();
+    assert_eq!(f.step, 10);
+    assert_eq!(f.images.len(), 2);
+    for (c, im) in f.images.iter().enumerate() {
+        assert_eq!(im.camera, ep.cameras[c]);
+        // 32x24 fits a thumbnail as it is.
+        assert_eq!((im.width, im.height), (32, 24));
+        let (w, h, rgb) = crate::recording::decode_jpeg(&im.jpeg).unwrap();
+        assert_eq!((w, h), (32, 24));
+        let want = ep.frame(c, 10, Duration::ZERO).rgb;
+        let err = rgb
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (f64::from(*a) - f64::from(*b)).abs())
+            .sum::<f64>()
+            / want.len() as f64;
+        assert!(
+            err < 6.0,
+            "camera {c}: mean error {err} after two JPEG passes"
+        );
+    }
+    assert!(frames_at(&rec, 1000).unwrap().is_none());
+}
+
+#[test]
+fn shrink_averages_blocks_by_hand() {
+    // 4x2 -> factor 2 -> 2x1; each output pixel the rounded mean of a 2x2 block.
+    let mut rgb = Vec::new();
+    for v in [0u8, 10, 20, 30, 1, 11, 21, 33] {
+        rgb.extend([v, 255 - v, 7]);
+    }
+    let (w, h, out) = shrink(&rgb, 4, 2, 2);
+    assert_eq!((w, h), (2, 1));
+    // Red (0 + 10 + 1 + 11) / 4 = 5.5 -> 6, green (255 + 245 + 254 + 244) / 4 = 249.5 -> 250;
+    // red (20 + 30 + 21 + 33) / 4 = 26, green (235 + 225 + 234 + 222) / 4 = 229 (halves round up).
+    assert_eq!(out, vec![6, 250, 7, 26, 229, 7]);
+    let (w, h, same) = shrink(&rgb, 4, 2, 160);
+    assert_eq!((w, h, same), (4, 2, rgb));
+}
+
+#[test]
+fn base64_matches_rfc_4648_test_vectors() {
+    for (plain, enc) in [
+        ("", ""),
+        ("f", "Zg=="),
+        ("fo", "Zm8="),
+        ("foo", "Zm9v"),
+        ("foob", "Zm9vYg=="),
+        ("fooba", "Zm9vYmE="),
+        ("foobar", "Zm9vYmFy"),
+    ] {
+        assert_eq!(base64(plain.as_bytes()), enc);
+    }
+    assert_eq!(base64(&[0xff, 0xfe, 0xfd]), "//79");
+}
+
+#[test]
+fn ticks_are_round_numbers() {
+    let t = ticks(0.0, 1.0, 5);
+    assert_eq!(t.len(), 6);
+    for (k, v) in t.iter().enumerate() {
+        assert!(close(*v, k as f64 * 0.2));
+    }
+    // Range 0.29 / 5 = 0.058 -> a step of 0.1.
+    let t = ticks(-0.03, 0.26, 5);
+    assert_eq!(t.len(), 3);
+    assert!(close(t[0], 0.0) && close(t[1], 0.1) && close(t[2], 0.2));
+    assert_eq!(
+        ticks(0.0, 7.3, 8),
+        (0..=7).map(f64::from).collect::<Vec<_>>()
+    );
+}
+
+#[test]
+fn bad_rows_are_refused_by_name() {
+    let mut r = report(vec![]);
+    r.success[1].operator_time_fraction = f64::NAN;
+    let e = render_html(&r).unwrap_err().to_string();
+    assert!(
+        e.contains("success row 1 (AutoIntervene R1)") && e.contains("operator_time_fraction"),
+        "{e}"
+    );
+    let mut r = report(vec![]);
+    r.success[0].success.successes = 30;
+    assert!(render_html(&r)
+        .unwrap_err()
+        .to_string()
+        .contains("30 successes of 25"));
+    let mut r = report(vec![]);
+    r.handoff.as_mut().unwrap()[0].cut_out_recall = Some(1.5);
+    let e = render_html(&r).unwrap_err().to_string();
+    assert!(
+        e.contains("handoff row 0 (LazyDAgger)") && e.contains("cut_out_recall 1.5"),
+        "{e}"
+    );
+    let mut r = report(vec![]);
+    r.success[0].operator_time_s = -1.0;
+    assert!(render_html(&r).is_err());
+}
+
+#[test]
+fn a_missing_or_foreign_recording_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("nope.mcap");
+    let e = render_html(&report(vec![RolloutRef {
+        path: path.clone(),
+        label: None,
+    }]))
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("nope.mcap"), "{e}");
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"not mcap").unwrap();
+    let e = render_html(&report(vec![RolloutRef {
+        path: junk,
+        label: None,
+    }]))
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("junk.mcap") && e.contains("not an MCAP file"),
+        "{e}"
+    );
+}
+
+#[test]
+fn the_page_is_self_contained_and_holds_every_part() {
+    let dir = tempfile::tempdir().unwrap();
+    let ep = SyntheticEpisode::rollout();
+    let path = recorded(dir.path(), &ep);
+    let page = render_html(&report(vec![RolloutRef { path, label: None }])).unwrap();
+    for id in [
+        ids::SUCCESS_TABLE.to_string(),
+        ids::HANDOFF_TABLE.to_string(),
+        ids::success_plot(0),
+        ids::operator_plot(0),
+        ids::timeline_plot(0),
+        ids::references_plot(0),
+        ids::switch_frames(0, 0),
+        ids::switch_frames(0, 2),
+    ] {
+        assert!(page.contains(&format!("id=\"{id}\"")), "{id}");
+    }
+    assert!(!page.contains(&format!("id=\"{}\"", ids::switch_frames(0, 3))));
+    // Nothing is loaded from elsewhere.
+    assert!(!page.contains("http"), "a URL in the page");
+    assert!(!page.contains("<script"));
+    assert!(!page.contains("<link"));
+    // Text is escaped; empty denominators are N/A; the Wilson interval of 9/25.
+    assert!(page.contains("<title>Fold &lt;test&gt; &amp; more</title>"));
+    assert_eq!(page.matches(">N/A<").count(), 2);
+    assert!(
+        page.contains("[0.20, 0.55]"),
+        "9/25: Wilson [0.2025, 0.5548]"
+    );
+    // Two frames (2 cameras) at each of the 3 switches.
+    assert_eq!(page.matches("src=\"data:image/jpeg;base64,").count(), 6);
+    // Shading: 2 panels x 4 intervals + the reference strip's 4.
+    assert_eq!(page.matches("class=\"authority-operator\"").count(), 6);
+    assert_eq!(page.matches("class=\"authority-policy\"").count(), 6);
+}
+
+#[test]
+fn write_html_replaces_the_file_whole_and_leaves_it_on_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("report.html");
+    write_html(&report(vec![]), &out).unwrap();
+    let first = std::fs::read_to_string(&out).unwrap();
+    assert!(first.starts_with("<!DOCTYPE html>") && first.ends_with("</html>\n"));
+    let mut bad = report(vec![]);
+    bad.success[0].success.rate = 2.0;
+    assert!(write_html(&bad, &out).is_err());
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), first);
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names, vec![std::ffi::OsString::from("report.html")]);
+    // A directory in the way is an error naming it.
+    let e = write_html(&report(vec![]), dir.path())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(&dir.path().display().to_string()), "{e}");
+}
+
+#[test]
+fn a_report_reads_back_from_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = report(vec![RolloutRef {
+        path: "a.mcap".into(),
+        label: Some("one".into()),
+    }]);
+    let file = dir.path().join("r.json");
+    std::fs::write(&file, serde_json::to_vec(&r).unwrap()).unwrap();
+    assert_eq!(Report::from_json_file(&file).unwrap(), r);
+    // Optional parts may be left out; a misspelt field is an error naming the file.
+    std::fs::write(&file, r#"{"title": "t", "command": "c", "seeds": []}"#).unwrap();
+    let min = Report::from_json_file(&file).unwrap();
+    assert!(min.success.is_empty() && min.handoff.is_none() && min.rollouts.is_empty());
+    std::fs::write(
+        &file,
+        r#"{"title": "t", "command": "c", "seeds": [], "sucess": []}"#,
+    )
+    .unwrap();
+    let e = Report::from_json_file(&file).unwrap_err().to_string();
+    assert!(e.contains("r.json") && e.contains("sucess"), "{e}");
+}
