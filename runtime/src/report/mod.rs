@@ -89,6 +89,69 @@ pub struct SuccessRow {
     pub operator_time_s: f64,
 }
 
+impl SuccessRow {
+    /// The row of one method, round, head and condition from its rollouts' recordings (files,
+    /// or directories of `*.mcap`): success from each `EpisodeEnd.outcome`; operator time from
+    /// the `/step` authorities (the seconds of the operator's intervals, the last one to the
+    /// episode's end, as [`Timeline::operator_seconds`]), averaged over episodes, and its
+    /// fraction of each episode's length, averaged over episodes. The recordings must share
+    /// one task.
+    pub fn from_recordings<P: AsRef<Path>>(
+        method: &str,
+        round: &str,
+        head: &str,
+        condition: Condition,
+        recordings: &[P],
+    ) -> Result<SuccessRow, ReportError> {
+        let paths = crate::recording::expand_paths(recordings)?;
+        let what = format!("{method} {round}");
+        if paths.is_empty() {
+            return Err(ReportError::Invalid {
+                what,
+                reason: "no recordings".into(),
+            });
+        }
+        let mut task: Option<(String, PathBuf)> = None;
+        let (mut successes, mut seconds, mut fraction) = (0u64, 0.0, 0.0);
+        for path in &paths {
+            let rec = Recording::open(path)?;
+            let tl = timeline(&rec)?;
+            match &task {
+                None => task = Some((tl.task.clone(), path.clone())),
+                Some((t, first)) if *t != tl.task => {
+                    return Err(ReportError::Invalid {
+                        what,
+                        reason: format!(
+                            "{} is task {:?} but {} is task {t:?}",
+                            path.display(),
+                            tl.task,
+                            first.display()
+                        ),
+                    })
+                }
+                Some(_) => {}
+            }
+            successes += u64::from(tl.outcome.is_success());
+            let s = tl.operator_seconds();
+            seconds += s;
+            if tl.duration > 0.0 {
+                fraction += (s / tl.duration).clamp(0.0, 1.0);
+            }
+        }
+        let n = paths.len() as u64;
+        Ok(SuccessRow {
+            method: method.into(),
+            round: round.into(),
+            head: head.into(),
+            task: task.map(|t| t.0).unwrap_or_default(),
+            condition,
+            success: Rate::new(successes, n),
+            operator_time_fraction: fraction / n as f64,
+            operator_time_s: seconds / n as f64,
+        })
+    }
+}
+
 /// One row of the handoff table (the paper's controlled protocol): recall and precision of
 /// cut-ins and cut-outs against the simulator's ground truth. `None` where the denominator is
 /// empty (rendered `N/A`).

@@ -378,3 +378,50 @@ fn a_report_reads_back_from_json() {
     let e = Report::from_json_file(&file).unwrap_err().to_string();
     assert!(e.contains("r.json") && e.contains("sucess"), "{e}");
 }
+
+#[test]
+fn a_success_row_counts_outcomes_and_operator_time_from_recordings() {
+    let dir = tempfile::tempdir().unwrap();
+    // Episode 0: success, operator on 10..25 and 40..60: (0.835 - 0.335) + (2.0 - 1.335) =
+    // 1.165 s of 2.0 s. Episode 1: failure, the policy throughout.
+    let a = recorded(dir.path(), &SyntheticEpisode::rollout());
+    let mut ep = SyntheticEpisode::rollout();
+    ep.episode = 1;
+    ep.operator.clear();
+    ep.outcome = robot::operator::Outcome::Failure;
+    recorded(dir.path(), &ep);
+    // The directory means both files.
+    let row = SuccessRow::from_recordings(
+        "AutoIntervene",
+        "R0",
+        "act",
+        Condition::Nominal,
+        &[dir.path()],
+    )
+    .unwrap();
+    assert_eq!(row.success, Rate::new(1, 2));
+    assert_eq!(row.task, "fold");
+    assert!(close(row.operator_time_s, 1.165 / 2.0), "{row:?}");
+    assert!(
+        close(row.operator_time_fraction, (1.165 / 2.0) / 2.0),
+        "{row:?}"
+    );
+    // One file alone.
+    let one = SuccessRow::from_recordings("m", "R1", "act", Condition::Nominal, &[&a]).unwrap();
+    assert_eq!(one.success, Rate::new(1, 1));
+    assert!(close(one.operator_time_s, 1.165) && close(one.operator_time_fraction, 0.5825));
+    // Two tasks are refused, naming both files.
+    let other = tempfile::tempdir().unwrap();
+    let mut ep = SyntheticEpisode::rollout();
+    ep.task = "pack".into();
+    let b = recorded(other.path(), &ep);
+    let e = SuccessRow::from_recordings("m", "R0", "act", Condition::Nominal, &[&a, &b])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("\"pack\"") && e.contains("\"fold\"") && e.contains("run-000000"),
+        "{e}"
+    );
+    let none: [&Path; 0] = [];
+    assert!(SuccessRow::from_recordings("m", "R0", "act", Condition::Nominal, &none).is_err());
+}

@@ -32,6 +32,8 @@ pub struct EvaluationPoint {
     pub accepted: bool,
     /// Whether the decision switched authority.
     pub switched: bool,
+    /// Whether the loop acted on it (false when authority was forced in between).
+    pub applied: bool,
     /// The top reference of `P_{g*}`: `(trajectory, u)`.
     pub reference: Option<(String, u64)>,
 }
@@ -186,6 +188,7 @@ pub fn timeline(rec: &Recording) -> Result<Timeline, ReportError> {
             threshold_risk: e.threshold_risk.filter(|v| v.is_finite()),
             accepted: e.accepted,
             switched: e.switched,
+            applied: e.applied,
             reference: e.references.first().cloned(),
         })
         .collect();
