@@ -3,6 +3,7 @@
 //! This binary parses arguments and wires the library crates together; every algorithm lives
 //! in `engine`, `policy_adapters` or `robot`. Each command group has its own module.
 
+mod baseline;
 mod deploy;
 mod engine_cmds;
 mod piper;
@@ -60,6 +61,9 @@ enum Command {
     /// Export recordings for training (a LeRobot dataset).
     #[command(subcommand)]
     Export(stage2::ExportCmd),
+    /// Baseline handoff monitors (LazyDAgger, RND-DAgger): fit their learned parts.
+    #[command(subcommand)]
+    Baseline(baseline::BaselineCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -85,6 +89,7 @@ fn main() -> std::process::ExitCode {
         Command::Train(args) => train::run(*args),
         Command::Sim(cmd) => sim::run(cmd),
         Command::Export(cmd) => stage2::export(cmd),
+        Command::Baseline(cmd) => baseline::run(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -2,6 +2,7 @@
 //! independent float64 evaluation of SPEC.md (`tests/reference/spec_reference.py`, numpy) on
 //! data generated fresh for the test, and every bad input the commands must refuse.
 
+mod baseline;
 mod fixtures;
 mod gpu_backend;
 mod piper;

@@ -56,7 +56,7 @@ pub use lazydagger::{LazyDagger, LazyDaggerFit, LazyDaggerSettings};
 pub use mlp::Mlp;
 pub use rnd::{RndDagger, RndFit, RndSettings};
 
-/// The `format` metadata value of a baseline file.
+/// The `format` of a baseline file (in its [`META_KEY`] metadata).
 pub const FORMAT: &str = "autointervene-baseline/1";
 
 /// Which baseline.
@@ -379,8 +379,22 @@ impl Authority {
 pub(crate) struct NetworkFile {
     path: std::path::PathBuf,
     kind: BaselineKind,
-    settings: String,
+    settings: serde_json::Value,
     tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
+}
+
+/// The safetensors metadata key of a baseline file. One key, holding a JSON object
+/// (`format`, `kind`, `settings`): safetensors writes its metadata map in hash order, so a
+/// single entry is what keeps a seed's file byte-identical.
+pub const META_KEY: &str = "autointervene_baseline";
+
+/// The JSON under [`META_KEY`].
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Header {
+    format: String,
+    kind: String,
+    settings: serde_json::Value,
 }
 
 impl NetworkFile {
@@ -395,22 +409,25 @@ impl NetworkFile {
         let (_, header) = SafeTensors::read_metadata(&bytes)
             .map_err(|e| file_error(path, format!("not a safetensors file: {e}")))?;
         let meta = header.metadata().clone().unwrap_or_default();
-        let get = |k: &str| {
-            meta.get(k).cloned().ok_or_else(|| {
-                file_error(path, format!("metadata has no `{k}` (not a baseline file)"))
-            })
-        };
-        let format = get("format")?;
-        if format != FORMAT {
+        let text = meta.get(META_KEY).ok_or_else(|| {
+            file_error(
+                path,
+                format!("metadata has no `{META_KEY}` entry (not a baseline file)"),
+            )
+        })?;
+        let header: Header = serde_json::from_str(text)
+            .map_err(|e| file_error(path, format!("metadata `{META_KEY}`: {e}")))?;
+        if header.format != FORMAT {
             return Err(file_error(
                 path,
-                format!("format is {format:?}, expected {FORMAT:?}"),
+                format!("format is {:?}, expected {FORMAT:?}", header.format),
             ));
         }
-        let kind: BaselineKind = get("kind")?
+        let kind: BaselineKind = header
+            .kind
             .parse()
             .map_err(|e: String| file_error(path, format!("metadata `kind`: {e}")))?;
-        let settings = get("settings")?;
+        let settings = header.settings;
         let mut tensors = HashMap::new();
         for (name, view) in st.tensors() {
             if view.dtype() != StDtype::F32 {
@@ -446,7 +463,7 @@ impl NetworkFile {
 
     /// Parses the settings JSON.
     fn settings<T: serde::de::DeserializeOwned>(&self) -> Result<T, BaselineError> {
-        serde_json::from_str(&self.settings)
+        serde_json::from_value(self.settings.clone())
             .map_err(|e| self.error(format!("metadata `settings`: {e}")))
     }
 
@@ -518,12 +535,15 @@ fn save_file(
             TensorView::new(StDtype::F32, shape.clone(), bytes).map_err(bad)?,
         ));
     }
+    let header = Header {
+        format: FORMAT.to_string(),
+        kind: kind.as_str().to_string(),
+        settings: serde_json::to_value(settings).map_err(|e| file_error(path, e.to_string()))?,
+    };
     let mut meta = HashMap::new();
-    meta.insert("format".to_string(), FORMAT.to_string());
-    meta.insert("kind".to_string(), kind.as_str().to_string());
     meta.insert(
-        "settings".to_string(),
-        serde_json::to_string(settings).map_err(|e| file_error(path, e.to_string()))?,
+        META_KEY.to_string(),
+        serde_json::to_string(&header).map_err(|e| file_error(path, e.to_string()))?,
     );
     let bytes = safetensors::serialize(views, Some(meta)).map_err(bad)?;
     fileio::write_atomic(path, &bytes).map_err(|e| file_error(path, e.to_string()))

@@ -225,10 +225,20 @@ impl RndFit {
 
     /// `m = ‖f_targ(s) − f_pred(s)‖²` of one observation (`[C * D]`, normalised as a query's).
     pub fn score(&self, observation: &[f32], trace: &mut Trace) -> f64 {
-        self.target.forward(observation, 1, trace);
-        let t = trace.output().to_vec();
-        self.predictor.forward(observation, 1, trace);
-        squared(trace.output(), &t)
+        self.score_with(observation, trace, &mut Trace::default())
+    }
+
+    /// [`RndFit::score`] with both networks' buffers given (no allocation once they are
+    /// grown).
+    pub fn score_with(
+        &self,
+        observation: &[f32],
+        target: &mut Trace,
+        predictor: &mut Trace,
+    ) -> f64 {
+        self.target.forward(observation, 1, target);
+        self.predictor.forward(observation, 1, predictor);
+        squared(predictor.output(), target.output())
     }
 
     /// `lambda = lambda_multiple x mean training score`.
@@ -307,6 +317,7 @@ pub struct RndDagger {
     fit: RndFit,
     auth: Authority,
     trace: Trace,
+    trace_predictor: Trace,
     /// Consecutive operator-mode evaluations with `m_t <= lambda`.
     low_count: usize,
 }
@@ -318,6 +329,7 @@ impl RndDagger {
             fit,
             auth: Authority::new(start),
             trace: Trace::default(),
+            trace_predictor: Trace::default(),
             low_count: 0,
         }
     }
@@ -367,7 +379,11 @@ impl RndDagger {
 impl HandoffMonitor for RndDagger {
     fn evaluate(&mut self, query: &Query, step: u64) -> Result<&Evaluation, MonitorError> {
         check_shape(query, self.fit.views, self.fit.dim, None)?;
-        let m = self.fit.score(query.embeddings_f32(), &mut self.trace);
+        let m = self.fit.score_with(
+            query.embeddings_f32(),
+            &mut self.trace,
+            &mut self.trace_predictor,
+        );
         Ok(self.decide(m, step))
     }
 

@@ -528,6 +528,10 @@ fn files_round_trip_and_open_as_monitors() {
     );
     lazy.save(&pl).unwrap();
     rnd.save(&pr).unwrap();
+    // The same fit writes the same bytes.
+    let again = dir.path().join("again.safetensors");
+    lazy.save(&again).unwrap();
+    assert_eq!(std::fs::read(&pl).unwrap(), std::fs::read(&again).unwrap());
     match Baseline::load(&pl).unwrap() {
         Baseline::LazyDagger(f) => assert_eq!(f, lazy),
         other => panic!("{other:?}"),
@@ -598,7 +602,11 @@ fn bad_files_are_named_errors() {
     )
     .unwrap();
     std::fs::write(&p, plain).unwrap();
-    assert!(err(&p).contains("metadata has no `format`"), "{}", err(&p));
+    assert!(
+        err(&p).contains("metadata has no `autointervene_baseline` entry"),
+        "{}",
+        err(&p)
+    );
 
     // Our file with a layer missing, a NaN weight, bad settings, a wrong kind.
     let lazy = small_lazy(1);
@@ -633,9 +641,10 @@ fn bad_files_are_named_errors() {
     assert!(e.contains("tau_auto = -1"), "{e}");
 
     let mut meta = HashMap::new();
-    meta.insert("format".to_string(), FORMAT.to_string());
-    meta.insert("kind".to_string(), "thrifty".to_string());
-    meta.insert("settings".to_string(), "{}".to_string());
+    meta.insert(
+        META_KEY.to_string(),
+        format!(r#"{{"format": "{FORMAT}", "kind": "thrifty", "settings": {{}}}}"#),
+    );
     let bytes = safetensors::serialize(
         [(
             "x",

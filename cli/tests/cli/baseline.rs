@@ -1,0 +1,86 @@
+//! `baseline fit`: both kinds through the binary on synthetic demonstrations (the files open
+//! as the monitors the engine fits; the same seed writes the same bytes) and the refusals. The
+//! baselines themselves are tested in `engine/src/baselines/tests.rs`.
+
+use super::fixtures::{bin, run_err, run_ok, write_config};
+use engine::baselines::{open, Baseline, BaselineKind, OpenOptions};
+use engine::synthetic::{self, Spec};
+
+#[test]
+fn baseline_fit_writes_files_that_open_as_monitors() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    std::fs::create_dir(&demos).unwrap();
+    let spec = Spec {
+        trajectories: 3,
+        steps: 40,
+        horizon: 8,
+        ..Spec::default()
+    };
+    for t in synthetic::trajectories(&spec) {
+        t.save(&demos.join(format!("{}.safetensors", t.name)), false)
+            .unwrap();
+    }
+    let cfg = write_config(dir.path(), "engine.toml", "");
+    let fit = |kind: &str, out: &std::path::Path, seed: &str| {
+        let mut c = bin();
+        c.args(["baseline", "fit", "--kind", kind, "--config"])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(out)
+            .args([
+                "--steps", "20", "--batch", "16", "--hidden", "16", "--seed", seed,
+            ])
+            .arg(&demos);
+        c
+    };
+    for (kind, k) in [
+        ("lazydagger", BaselineKind::LazyDagger),
+        ("rnd", BaselineKind::Rnd),
+    ] {
+        let a = dir.path().join(format!("{kind}-a.safetensors"));
+        let b = dir.path().join(format!("{kind}-b.safetensors"));
+        run_ok(&mut fit(kind, &a, "3"));
+        run_ok(&mut fit(kind, &b, "3"));
+        assert_eq!(
+            std::fs::read(&a).unwrap(),
+            std::fs::read(&b).unwrap(),
+            "{kind}"
+        );
+        let loaded = Baseline::load(&a).unwrap();
+        assert_eq!(loaded.kind(), k);
+        match &loaded {
+            Baseline::LazyDagger(f) => {
+                assert_eq!((f.views, f.dim, f.action_dim, f.samples), (3, 32, 14, 120));
+                assert_eq!(f.settings.hidden, vec![16]);
+            }
+            Baseline::Rnd(f) => {
+                assert_eq!((f.views, f.dim, f.samples), (3, 32, 120));
+                assert_eq!(f.settings.steps, 20);
+            }
+        }
+        let m = open(k, &a, &OpenOptions::default()).unwrap();
+        assert_eq!(m.authority(), engine::Mode::Policy);
+    }
+
+    // Refusals, each naming the problem.
+    let out = dir.path().join("x.safetensors");
+    let e = run_err(&mut fit("thrifty", &out, "0"));
+    assert!(e.contains("unknown baseline `thrifty`"), "{e}");
+    let two = write_config(dir.path(), "two.toml", "[monitor]\nviews = 2\n");
+    let e = run_err(
+        bin()
+            .args(["baseline", "fit", "--kind", "rnd", "--config"])
+            .arg(&two)
+            .arg("--out")
+            .arg(&out)
+            .arg(&demos),
+    );
+    assert!(
+        e.contains("C = 3 views") && e.contains("monitor.views = 2"),
+        "{e}"
+    );
+    let e = run_err(fit("rnd", &out, "0").args(["--dwell", "0"]));
+    assert!(e.contains("dwell (W_rec) = 0"), "{e}");
+    assert!(!out.exists());
+}
