@@ -60,6 +60,8 @@ fn row(method: &str, round: &str, s: u64, fraction: f64) -> SuccessRow {
         success: Rate::new(s, 25),
         operator_time_fraction: fraction,
         operator_time_s: fraction * 30.0,
+        control_data_s: None,
+        by_perturbation: Default::default(),
     }
 }
 
@@ -155,7 +157,15 @@ fn the_report_renders_in_headless_chromium() {
             row("AutoIntervene", "R2", 19, 0.1),
             row("Additional Full Data", "R1", 13, 0.0),
             row("Human", "R1", 16, 0.25),
-        ],
+        ]
+        .into_iter()
+        .enumerate()
+        // Control data on two rows: the control-data plot.
+        .map(|(i, mut r)| {
+            r.control_data_s = [Some(40.0), Some(75.0)].get(i).copied().flatten();
+            r
+        })
+        .collect(),
         handoff: Some(vec![HandoffRow {
             method: "AutoIntervene".into(),
             cut_in_recall: Some(0.9),
@@ -181,6 +191,7 @@ fn the_report_renders_in_headless_chromium() {
         ids::operator_plot(0),
         ids::timeline_plot(0),
         ids::references_plot(0),
+        ids::control_plot(0),
     ] {
         assert!(
             dom.contains(&format!("<svg id=\"{id}\"")),
@@ -197,10 +208,10 @@ fn the_report_renders_in_headless_chromium() {
     // The three perturbation events and the synthetic episode's own subtask event (step 30).
     assert_eq!(dom.matches("class=\"world-event\"").count(), 4);
     assert_eq!(dom.matches("<g class=\"switch\">").count(), 3);
-    // 5 success rows: 5 error bars and 5 bars; 12 evaluations: 12 points on each panel and 12
-    // references.
+    // 5 success rows: 5 error bars, 5 operator-time bars and 2 control-data bars; 12
+    // evaluations: 12 references.
     assert_eq!(dom.matches("<g class=\"point\">").count(), 5);
-    assert_eq!(dom.matches("<g class=\"bar\">").count(), 5);
+    assert_eq!(dom.matches("<g class=\"bar\">").count(), 7);
     assert_eq!(dom.matches("class=\"reference\"").count(), 12);
 
     // The screenshot: not blank, and the plots' fills on screen.
@@ -208,7 +219,7 @@ fn the_report_renders_in_headless_chromium() {
         Some(p) => PathBuf::from(p),
         None => dir.path().join("shot.png"),
     };
-    let (w, h) = (1100u32, 2200u32);
+    let (w, h) = (1100u32, 2600u32);
     headless(
         &bin,
         &profile,
@@ -254,4 +265,39 @@ fn the_report_renders_in_headless_chromium() {
             "{what} ({colour}): {n} pixels, expected >= {least}"
         );
     }
+}
+
+/// The rule of the module docs, checked on this test binary itself: without Chromium the
+/// rendering test fails with a message naming the package, and `AUTOINTERVENE_SKIP_CHROMIUM=1`
+/// turns that into a skip.
+#[test]
+fn without_chromium_the_rendering_test_fails_by_name_unless_skipped() {
+    let run = |skip: Option<&str>| {
+        let mut cmd = Command::new(std::env::current_exe().unwrap());
+        cmd.args([
+            "the_report_renders_in_headless_chromium",
+            "--exact",
+            "--nocapture",
+        ])
+        .env("AUTOINTERVENE_CHROMIUM", "/nonexistent/chromium")
+        .env_remove("AUTOINTERVENE_SKIP_CHROMIUM");
+        if let Some(v) = skip {
+            cmd.env("AUTOINTERVENE_SKIP_CHROMIUM", v);
+        }
+        let out = cmd.output().unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        (out.status.success(), text)
+    };
+    let (ok, text) = run(None);
+    assert!(!ok, "{text}");
+    assert!(
+        text.contains("install the Debian package `chromium`")
+            && text.contains("AUTOINTERVENE_SKIP_CHROMIUM=1"),
+        "{text}"
+    );
+    let (ok, text) = run(Some("0"));
+    assert!(!ok, "only 1 skips: {text}");
+    let (ok, text) = run(Some("1"));
+    assert!(ok && text.contains("skipped"), "{text}");
 }

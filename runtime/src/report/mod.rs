@@ -24,6 +24,8 @@
 //!         success: Rate::new(9, 25),
 //!         operator_time_fraction: 0.12,
 //!         operator_time_s: 4.1,
+//!         control_data_s: None,
+//!         by_perturbation: Default::default(),
 //!     }],
 //!     handoff: None,
 //!     rollouts: vec![RolloutRef { path: "out/rollouts/run-000003.mcap".into(), label: None }],
@@ -41,6 +43,7 @@ use crate::metrics::Rate;
 use crate::recording::{Recording, RecordingError};
 use robot::rig::Authority;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 pub use timeline::{frames_at, timeline, Timeline};
@@ -53,6 +56,9 @@ pub enum Condition {
     Nominal,
     /// Under the task's perturbation.
     Perturbed,
+    /// The deployment distribution: each episode drawn nominal or under one of the task's
+    /// perturbations (`SuccessRow::by_perturbation` splits it).
+    Mixed,
 }
 
 impl Condition {
@@ -61,6 +67,7 @@ impl Condition {
         match self {
             Condition::Nominal => "nominal",
             Condition::Perturbed => "perturbed",
+            Condition::Mixed => "mixed",
         }
     }
 }
@@ -87,6 +94,16 @@ pub struct SuccessRow {
     pub operator_time_fraction: f64,
     /// Mean seconds of operator control per episode.
     pub operator_time_s: f64,
+    /// Recorded control-data seconds behind the evaluated policy, where the command counts
+    /// them (the demonstrations' for the initial policy and Additional Full Data, the
+    /// cumulative retained operator-control time for intervention methods); plotted per
+    /// method when any row has it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_data_s: Option<f64>,
+    /// Success split by the perturbation drawn (`none` for nominal episodes), for
+    /// [`Condition::Mixed`] rows.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub by_perturbation: BTreeMap<String, Rate>,
 }
 
 impl SuccessRow {
@@ -148,6 +165,8 @@ impl SuccessRow {
             success: Rate::new(successes, n),
             operator_time_fraction: fraction / n as f64,
             operator_time_s: seconds / n as f64,
+            control_data_s: None,
+            by_perturbation: BTreeMap::new(),
         })
     }
 }
@@ -230,24 +249,35 @@ impl Report {
     pub fn check(&self) -> Result<(), ReportError> {
         let invalid = |what: String, reason: String| Err(ReportError::Invalid { what, reason });
         let unit = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
-        for (i, row) in self.success.iter().enumerate() {
-            let what = format!("success row {i} ({} {})", row.method, row.round);
-            let r = &row.success;
+        let check_rate = |what: &str, r: &Rate| -> Result<(), ReportError> {
             if r.successes > r.episodes {
                 return invalid(
-                    what,
+                    what.into(),
                     format!("{} successes of {} episodes", r.successes, r.episodes),
                 );
             }
             if !(unit(r.rate) && unit(r.low) && unit(r.high) && r.low <= r.rate && r.rate <= r.high)
             {
                 return invalid(
-                    what,
+                    what.into(),
                     format!(
                         "rate {} with interval [{}, {}] (need 0 <= low <= rate <= high <= 1)",
                         r.rate, r.low, r.high
                     ),
                 );
+            }
+            Ok(())
+        };
+        for (i, row) in self.success.iter().enumerate() {
+            let what = format!("success row {i} ({} {})", row.method, row.round);
+            check_rate(&what, &row.success)?;
+            for (kind, r) in &row.by_perturbation {
+                check_rate(&format!("{what}, perturbation {kind:?}"), r)?;
+            }
+            if let Some(c) = row.control_data_s {
+                if !(c.is_finite() && c >= 0.0) {
+                    return invalid(what, format!("control_data_s {c} is not >= 0"));
+                }
             }
             if !unit(row.operator_time_fraction) {
                 return invalid(
@@ -332,6 +362,10 @@ pub mod ids {
     /// Operator-time plot of group `g`.
     pub fn operator_plot(g: usize) -> String {
         format!("operator-plot-{g}")
+    }
+    /// Control-data plot of group `g` (only where a row has `control_data_s`).
+    pub fn control_plot(g: usize) -> String {
+        format!("control-plot-{g}")
     }
     /// Timeline (`s`, `r_bar`, thresholds, shading, switches, world events) of rollout `r`.
     pub fn timeline_plot(r: usize) -> String {
@@ -468,16 +502,37 @@ fn success_section(h: &mut String, rows: &[SuccessRow]) {
         h.push_str("<p>No success rows.</p>\n");
         return;
     }
+    let control = rows.iter().any(|r| r.control_data_s.is_some());
+    let split = rows.iter().any(|r| !r.by_perturbation.is_empty());
     let _ = writeln!(
         h,
-        "<table id=\"{}\"><tr><th>method</th><th>round</th><th>head</th><th>task</th><th>condition</th><th>success</th><th>95 % Wilson</th><th>successes / episodes</th><th>operator time</th><th>operator s</th></tr>",
-        ids::SUCCESS_TABLE
+        "<table id=\"{}\"><tr><th>method</th><th>round</th><th>head</th><th>task</th><th>condition</th><th>success</th><th>95 % Wilson</th><th>successes / episodes</th><th>operator time</th><th>operator s</th>{}{}</tr>",
+        ids::SUCCESS_TABLE,
+        if control { "<th>control data s</th>" } else { "" },
+        if split { "<th>by perturbation</th>" } else { "" }
     );
     for row in rows {
         let r = &row.success;
+        let mut extra = String::new();
+        if control {
+            let _ = write!(
+                extra,
+                "<td class=\"num\">{}</td>",
+                row.control_data_s
+                    .map_or_else(|| "N/A".into(), |c| format!("{c:.1}"))
+            );
+        }
+        if split {
+            let parts: Vec<String> = row
+                .by_perturbation
+                .iter()
+                .map(|(k, r)| format!("{}: {r}", esc(k)))
+                .collect();
+            let _ = write!(extra, "<td>{}</td>", parts.join("<br>"));
+        }
         let _ = writeln!(
             h,
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{:.2}</td><td class=\"num\">[{:.2}, {:.2}]</td><td class=\"num\">{}/{}</td><td class=\"num\">{:.1} %</td><td class=\"num\">{:.2}</td></tr>",
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{:.2}</td><td class=\"num\">[{:.2}, {:.2}]</td><td class=\"num\">{}/{}</td><td class=\"num\">{:.1} %</td><td class=\"num\">{:.2}</td>{extra}</tr>",
             esc(&row.method),
             esc(&row.round),
             esc(&row.head),
@@ -523,6 +578,15 @@ fn success_section(h: &mut String, rows: &[SuccessRow]) {
             &methods,
             &rounds,
         ));
+        if mine.iter().any(|r| r.control_data_s.is_some()) {
+            h.push_str(&svg::control_plot(
+                &ids::control_plot(g),
+                &format!("Control data: {title}"),
+                &mine,
+                &methods,
+                &rounds,
+            ));
+        }
         h.push_str("</div>\n");
     }
 }

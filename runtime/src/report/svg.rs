@@ -52,6 +52,15 @@ pub(crate) fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
     (first..=last).map(|k| k as f64 * step).collect()
 }
 
+/// The smallest multiple of the tick step of `[0, hi]` that is at least `hi`.
+pub(crate) fn nice_max(hi: f64) -> f64 {
+    let t = ticks(0.0, hi, 5);
+    match t.as_slice() {
+        [a, b, ..] => ((hi / (b - a)) - 1e-9).ceil() * (b - a),
+        _ => hi,
+    }
+}
+
 /// A tick label without trailing noise (`0.2`, not `0.20000000000000001`).
 fn tick_label(v: f64) -> String {
     let s = format!("{v:.4}");
@@ -234,14 +243,14 @@ fn round_labels(out: &mut String, f: &Frame, rounds: &[String]) {
 }
 
 /// Width of the per-group plots (two fit side by side on a 1100-pixel page).
-const GROUP_SVG_WIDTH: f64 = 530.0;
+const GROUP_SVG_WIDTH: f64 = 500.0;
 
 /// The plot area of the per-group plots.
 fn group_frame() -> Frame {
     Frame {
         left: 60.0,
         top: 30.0,
-        width: 320.0,
+        width: 290.0,
         height: 220.0,
         x0: 0.0,
         x1: 1.0,
@@ -333,22 +342,87 @@ pub(crate) fn operator_plot(
     methods: &[String],
     rounds: &[String],
 ) -> String {
+    bar_plot(
+        BarPlot {
+            id,
+            title,
+            y_label: "operator-control time fraction",
+            y1: 1.0,
+        },
+        (rows, methods, rounds),
+        |row| Some(row.operator_time_fraction.clamp(0.0, 1.0)),
+        |row| format!("{:.1}s", row.operator_time_s),
+        |row| {
+            format!(
+                "operator {:.1} % of the time, {:.2} s per episode",
+                row.operator_time_fraction * 100.0,
+                row.operator_time_s
+            )
+        },
+    )
+}
+
+/// Recorded control-data seconds per round and method (rows without them are left out).
+pub(crate) fn control_plot(
+    id: &str,
+    title: &str,
+    rows: &[&SuccessRow],
+    methods: &[String],
+    rounds: &[String],
+) -> String {
+    let top = rows
+        .iter()
+        .filter_map(|r| r.control_data_s)
+        .fold(0.0, f64::max);
+    let y1 = nice_max(top.max(1.0) * 1.05);
+    bar_plot(
+        BarPlot {
+            id,
+            title,
+            y_label: "control data (s)",
+            y1,
+        },
+        (rows, methods, rounds),
+        |row| row.control_data_s,
+        |row| format!("{:.0}s", row.control_data_s.unwrap_or(0.0)),
+        |row| format!("{:.1} s of control data", row.control_data_s.unwrap_or(0.0)),
+    )
+}
+
+/// What a bar plot is called and its y range (from 0).
+struct BarPlot<'a> {
+    id: &'a str,
+    title: &'a str,
+    y_label: &'a str,
+    y1: f64,
+}
+
+/// Bars per round and method of `value` (rows where it is `None` are left out), labelled
+/// above with `label`, with `tooltip` after the method and round.
+fn bar_plot(
+    plot: BarPlot<'_>,
+    (rows, methods, rounds): (&[&SuccessRow], &[String], &[String]),
+    value: impl Fn(&SuccessRow) -> Option<f64>,
+    label: impl Fn(&SuccessRow) -> String,
+    tooltip: impl Fn(&SuccessRow) -> String,
+) -> String {
     let mut out = String::new();
-    let f = group_frame();
-    open_svg(&mut out, id, GROUP_SVG_WIDTH, 300.0, title);
-    f.y_axis(&mut out, "operator-control time fraction");
+    let f = Frame {
+        y1: plot.y1,
+        ..group_frame()
+    };
+    open_svg(&mut out, plot.id, GROUP_SVG_WIDTH, 300.0, plot.title);
+    f.y_axis(&mut out, plot.y_label);
     round_labels(&mut out, &f, rounds);
     let mut entries = Vec::new();
     for (m, method) in methods.iter().enumerate() {
         let colour = PALETTE[m % PALETTE.len()];
-        let mine: Vec<(usize, &SuccessRow)> = rows
+        let mine: Vec<(usize, &SuccessRow, f64)> = rows
             .iter()
             .filter(|row| &row.method == method)
             .filter_map(|row| {
-                rounds
-                    .iter()
-                    .position(|r| r == &row.round)
-                    .map(|r| (r, *row))
+                let r = rounds.iter().position(|r| r == &row.round)?;
+                value(row).map(|v| (r, *row, v))
             })
             .collect();
         if mine.is_empty() {
@@ -356,21 +430,20 @@ pub(crate) fn operator_plot(
         }
         entries.push((method.clone(), colour.to_string(), "rect"));
         let _ = write!(out, r#"<g class="series" data-method="{}">"#, esc(method));
-        for (r, row) in &mine {
+        for (r, row, v) in &mine {
             let (x, slot) = band_x(&f, rounds.len(), *r, methods.len(), m);
             let w = slot * 0.8;
-            let y = f.y(row.operator_time_fraction.clamp(0.0, 1.0));
+            let y = f.y(v.clamp(0.0, plot.y1));
             let _ = write!(
                 out,
-                r#"<g class="bar"><title>{} {}: operator {:.1} % of the time, {:.2} s per episode</title><rect x="{:.1}" y="{y:.1}" width="{w:.1}" height="{:.1}" fill="{colour}"/><text x="{x:.1}" y="{:.1}" text-anchor="middle" font-size="9">{:.1}s</text></g>"#,
+                r#"<g class="bar"><title>{} {}: {}</title><rect x="{:.1}" y="{y:.1}" width="{w:.1}" height="{:.1}" fill="{colour}"/><text x="{x:.1}" y="{:.1}" text-anchor="middle" font-size="9">{}</text></g>"#,
                 esc(method),
                 esc(&row.round),
-                row.operator_time_fraction * 100.0,
-                row.operator_time_s,
+                esc(&tooltip(row)),
                 x - w / 2.0,
                 (f.bottom() - y).max(0.0),
                 y - 3.0,
-                row.operator_time_s,
+                esc(&label(row)),
             );
         }
         out.push_str("</g>");

@@ -36,6 +36,8 @@ fn row(method: &str, round: &str, s: u64, n: u64) -> SuccessRow {
         success: Rate::new(s, n),
         operator_time_fraction: 0.25,
         operator_time_s: 3.5,
+        control_data_s: None,
+        by_perturbation: Default::default(),
     }
 }
 
@@ -424,4 +426,58 @@ fn a_success_row_counts_outcomes_and_operator_time_from_recordings() {
     );
     let none: [&Path; 0] = [];
     assert!(SuccessRow::from_recordings("m", "R0", "act", Condition::Nominal, &none).is_err());
+}
+
+#[test]
+fn control_data_and_the_perturbation_split_are_shown_where_given() {
+    let mut a = row("AutoIntervene", "R1", 12, 25);
+    a.condition = Condition::Mixed;
+    a.control_data_s = Some(120.0);
+    a.by_perturbation = [
+        ("box_shift".to_string(), Rate::new(4, 10)),
+        ("none".to_string(), Rate::new(8, 15)),
+    ]
+    .into_iter()
+    .collect();
+    let mut b = row("Human", "R1", 10, 25);
+    b.condition = Condition::Mixed;
+    let mut r = report(vec![]);
+    r.success = vec![a, b];
+    r.handoff = None;
+    let page = render_html(&r).unwrap();
+    assert!(page.contains("<th>control data s</th>") && page.contains("<th>by perturbation</th>"));
+    // 4/10: centre (0.4 + z²/20) / (1 + z²/10) = 0.4277, half-width 0.2596.
+    assert!(
+        page.contains("box_shift: 0.40 [0.17, 0.69] (4/10)"),
+        "{page}"
+    );
+    assert!(page.contains("none: 0.53 ["));
+    assert!(page.contains(">120.0<") && page.contains(">N/A<"));
+    assert!(page.contains(&format!("id=\"{}\"", ids::control_plot(0))));
+    assert!(page.contains("fold · act · mixed"));
+    // Two operator-time bars, one control-data bar (Human has none).
+    assert_eq!(page.matches("<g class=\"bar\">").count(), 3);
+    // Without control data anywhere there is no such column or plot.
+    let plain = render_html(&report(vec![])).unwrap();
+    assert!(!plain.contains("control data s") && !plain.contains("control-plot"));
+    // Bad values are named.
+    let mut bad = r.clone();
+    bad.success[0].control_data_s = Some(f64::NAN);
+    assert!(render_html(&bad)
+        .unwrap_err()
+        .to_string()
+        .contains("control_data_s NaN"));
+    let mut bad = r.clone();
+    bad.success[0].by_perturbation.insert(
+        "lowered".into(),
+        Rate {
+            successes: 5,
+            ..Rate::new(1, 2)
+        },
+    );
+    let e = render_html(&bad).unwrap_err().to_string();
+    assert!(
+        e.contains("perturbation \"lowered\"") && e.contains("5 successes of 2"),
+        "{e}"
+    );
 }
