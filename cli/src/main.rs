@@ -9,6 +9,7 @@ mod engine_cmds;
 mod piper;
 mod policy;
 mod sim;
+mod sim_demo;
 mod stage2;
 mod train;
 
@@ -76,7 +77,28 @@ fn main() -> std::process::ExitCode {
     }
     let cli = Cli::parse();
     init_logging(&cli.log);
-    let result = match cli.command {
+    let result = execute(cli.command);
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// Parses `argv` (without the program name) as a command line and runs it in this process:
+/// the stages of `sim demo` are the command line's own commands.
+pub(crate) fn dispatch(argv: &[String]) -> anyhow::Result<()> {
+    let cli = Cli::try_parse_from(
+        std::iter::once("autointervene".to_string()).chain(argv.iter().cloned()),
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    execute(cli.command)
+}
+
+fn execute(command: Command) -> anyhow::Result<()> {
+    match command {
         Command::Memory(cmd) => engine_cmds::memory(cmd),
         Command::Calibrate(args) => engine_cmds::calibrate(args),
         Command::Replay(args) => engine_cmds::replay(args),
@@ -90,13 +112,6 @@ fn main() -> std::process::ExitCode {
         Command::Sim(cmd) => sim::run(cmd),
         Command::Export(cmd) => stage2::export(cmd),
         Command::Baseline(cmd) => baseline::run(cmd),
-    };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(err) => {
-            eprintln!("error: {err:#}");
-            std::process::ExitCode::FAILURE
-        }
     }
 }
 

@@ -14,6 +14,7 @@ use runtime::config::{DeployConfig, Start};
 use runtime::episode::Deployed;
 use runtime::episode::{Loop, Parts};
 use runtime::recording::{McapSink, WriterOptions};
+use serde::{Deserialize, Serialize};
 use sim::HumanDelays;
 use sim::{ExpertMode, PerturbationKind, PerturbationPlan, SimConfig, TaskKind};
 use std::io::Write as _;
@@ -36,11 +37,25 @@ pub enum SimCmd {
     /// switching off; the expert as an observer takes over a reaction delay after a failure
     /// becomes visible and hands back a delay after the state is recovered).
     Rollout(Box<RolloutArgs>),
+    /// Many episodes of a policy package on the simulated rig (episodes FIRST..FIRST+N of the
+    /// seed, the same layouts for every policy and monitor), one MCAP recording each; prints
+    /// and writes the success rate with its 95% Wilson interval and the operator-control time.
+    /// Resumable: episodes already in DIR/episodes.jsonl are not run again.
+    Eval(Box<EvalArgs>),
+    /// The whole method on the simulated rig: demonstrations, the initial policy, memory and
+    /// calibration, deployment under perturbations with AutoIntervene (and the "Human"
+    /// observer), the retained intervention segments, adaptation rounds (lambda_mix = 2/3, the
+    /// memory rebuilt with each round's encoder, recalibration), "Additional Full Data", and
+    /// unassisted success per round with 95% Wilson intervals. Resumable from its folder.
+    Demo(Box<crate::sim_demo::DemoArgs>),
 }
 
 /// Who decides the handoffs in a rollout.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum MonitorKind {
+    /// The policy alone (unassisted success): the monitor only scores and nobody takes over;
+    /// a fault holds the arms until the time limit.
+    None,
     /// The AutoIntervene monitor (support and risk against the calibrated thresholds).
     Autointervene,
     /// The paper's "Human" baseline: the monitor only scores; the observing expert switches.
@@ -55,6 +70,37 @@ pub struct RolloutArgs {
     /// Episode index (with the seed, it picks the layout and the perturbation's draw).
     #[arg(long, default_value_t = 0)]
     pub episode: u64,
+    #[command(flatten)]
+    pub deploy: PolicyArgs,
+}
+
+/// `sim eval`
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 25)]
+    pub episodes: u64,
+    /// First episode index (the default keeps clear of the demonstrations' layouts: training
+    /// 0.., calibration 100000..).
+    #[arg(long, default_value_t = EVAL_EPISODES)]
+    pub first_episode: u64,
+    /// Stop once this many episodes have succeeded with at least one intervention (collecting
+    /// a round's intervention data: the paper keeps five successful rollouts per round);
+    /// `--episodes` is then the most to run.
+    #[arg(long, value_name = "K")]
+    pub until: Option<u64>,
+    #[command(flatten)]
+    pub deploy: PolicyArgs,
+}
+
+/// First episode index of `sim eval`.
+pub const EVAL_EPISODES: u64 = 200_000;
+
+/// The policy, its memory and monitor, and who switches: what a rollout deploys.
+#[derive(Debug, Args)]
+pub struct PolicyArgs {
     /// The policy package (policy.toml and its networks); its cameras are the sim's three, in
     /// the order overhead, left_wrist, right_wrist.
     #[arg(long, value_name = "PKG")]
@@ -68,7 +114,7 @@ pub struct RolloutArgs {
     /// Deployment config: the engine's tables and [runtime].
     #[arg(long, value_name = "CFG")]
     pub config: PathBuf,
-    /// Directory for the recording (`rollout-EPISODE.mcap`).
+    /// Directory for the recordings (`rollout-EPISODE.mcap`).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Who decides the handoffs.
@@ -100,18 +146,33 @@ fn parse_task(s: &str) -> Result<TaskKind, String> {
     })
 }
 
-/// A perturbation or none, as the command line names it.
+/// A perturbation plan, as the command line names it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct PerturbationArg(pub Option<PerturbationKind>);
+pub struct PerturbationArg(pub PerturbationPlan);
+
+impl PerturbationArg {
+    /// The plan's name: `none`, `random` or the perturbation's.
+    pub fn name(&self) -> &'static str {
+        match self.0 {
+            PerturbationPlan::None => "none",
+            PerturbationPlan::Random => "random",
+            PerturbationPlan::Always(p) => p.name(),
+        }
+    }
+}
 
 fn parse_perturbation(s: &str) -> Result<PerturbationArg, String> {
-    if s == "none" {
-        return Ok(PerturbationArg(None));
+    match s {
+        "none" => return Ok(PerturbationArg(PerturbationPlan::None)),
+        "random" => return Ok(PerturbationArg(PerturbationPlan::Random)),
+        _ => {}
     }
     PerturbationKind::from_name(s)
-        .map(|p| PerturbationArg(Some(p)))
+        .map(|p| PerturbationArg(PerturbationPlan::Always(p)))
         .ok_or_else(|| {
-            format!("unknown perturbation {s:?} (none, box_shift, lowered_object, knock_out)")
+            format!(
+                "unknown perturbation {s:?} (none, random, box_shift, lowered_object, knock_out)"
+            )
         })
 }
 
@@ -125,7 +186,9 @@ pub struct SceneArgs {
     /// both).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Perturbation of every episode: none, box_shift, lowered_object, knock_out.
+    /// Perturbation of every episode: none, box_shift, lowered_object, knock_out; or random
+    /// (per episode, one of the task's perturbations or none, with equal probability, drawn
+    /// from the episode's seed).
     #[arg(long, value_parser = parse_perturbation, default_value = "none")]
     pub perturbation: PerturbationArg,
     /// Camera image width, pixels.
@@ -140,17 +203,14 @@ impl SceneArgs {
     fn config(&self) -> SimConfig {
         let mut c = SimConfig::new(self.task);
         c.seed = self.seed;
-        c.perturbation = match self.perturbation.0 {
-            Some(p) => PerturbationPlan::Always(p),
-            None => PerturbationPlan::None,
-        };
+        c.perturbation = self.perturbation.0;
         c.width = self.width;
         c.height = self.height;
         c
     }
 
     fn check(&self) -> Result<()> {
-        if let Some(p) = self.perturbation.0 {
+        if let PerturbationPlan::Always(p) = self.perturbation.0 {
             if !self.task.perturbations().contains(&p) {
                 bail!("task {} has no perturbation {}", self.task.name(), p.name());
             }
@@ -183,9 +243,13 @@ pub struct RenderArgs {
 pub struct DemosArgs {
     #[command(flatten)]
     pub scene: SceneArgs,
-    /// Successful training demonstrations to keep (DIR/train, episodes 0, 1, ...).
+    /// Successful training demonstrations to keep (DIR/train, episodes FIRST, FIRST+1, ...).
     #[arg(long, default_value_t = 30)]
     pub episodes: u64,
+    /// First episode index of the training set (another value gives other layouts, e.g. for
+    /// additional demonstrations beside an earlier set).
+    #[arg(long, default_value_t = 0)]
+    pub first_episode: u64,
     /// Successful calibration demonstrations to keep (DIR/calibration, episodes
     /// 100000, 100001, ...: other layouts than the training ones).
     #[arg(long, default_value_t = 6)]
@@ -213,6 +277,8 @@ pub fn run(cmd: SimCmd) -> Result<()> {
         SimCmd::Render(a) => render(a),
         SimCmd::Demos(a) => demos(a),
         SimCmd::Rollout(a) => rollout(*a),
+        SimCmd::Eval(a) => eval(*a),
+        SimCmd::Demo(a) => crate::sim_demo::run(*a),
     }
 }
 
@@ -233,7 +299,7 @@ fn demos(a: DemosArgs) -> Result<()> {
     let (mut env, mut rig) = sim::build(&a.scene.config()).context("building the simulated rig")?;
     let mut expert = env.expert(ExpertMode::Demo);
     for (set, wanted, first) in [
-        ("train", a.episodes, 0),
+        ("train", a.episodes, a.first_episode),
         ("calibration", a.calibration, CALIBRATION_EPISODES),
     ] {
         if wanted == 0 {
@@ -287,8 +353,13 @@ fn demos(a: DemosArgs) -> Result<()> {
     Ok(())
 }
 
-fn rollout(a: RolloutArgs) -> Result<()> {
-    a.scene.check()?;
+/// A policy under its monitor, ready for the loop, and the expert's role beside it.
+struct Prepared {
+    deployed: Deployed,
+    mode: Option<ExpertMode>,
+}
+
+fn prepare(a: &PolicyArgs) -> Result<(DeployConfig, Prepared)> {
     let cfg = deploy_config(Some(&a.config))?;
     for (name, v) in [
         ("--reaction-s", a.reaction_s),
@@ -315,13 +386,17 @@ fn rollout(a: RolloutArgs) -> Result<()> {
         opened.thresholds,
     );
     let mode = match a.monitor {
-        MonitorKind::Autointervene => ExpertMode::Operator,
+        MonitorKind::Autointervene => Some(ExpertMode::Operator),
         MonitorKind::Human => {
             monitor.set_switching(false);
-            ExpertMode::Human(HumanDelays {
+            Some(ExpertMode::Human(HumanDelays {
                 reaction: Duration::from_secs_f64(a.reaction_s),
                 handback: Duration::from_secs_f64(a.handback_s),
-            })
+            }))
+        }
+        MonitorKind::None => {
+            monitor.set_switching(false);
+            None
         }
     };
     let cameras = policy.config().cameras.clone();
@@ -343,37 +418,356 @@ fn rollout(a: RolloutArgs) -> Result<()> {
         &a.memory,
     )
     .with_context(|| format!("reading {} and {}", a.policy.display(), a.memory.display()))?;
-    let sink = McapSink::new(&a.out, ROLLOUT_PREFIX, WriterOptions::default())?;
-    let (mut env, mut rig) = sim::build(&a.scene.config()).context("building the simulated rig")?;
-    let mut expert = env.expert(mode);
-    let mut lp = Loop::new(cfg, Some(deployed), Box::new(sink), true);
-    let mut parts = Parts {
-        env: &mut env,
-        rig: &mut rig,
-        operator: &mut expert,
-    };
-    let s = lp.run_episode(&mut parts, a.episode)?;
+    Ok((cfg, Prepared { deployed, mode }))
+}
+
+/// One rollout's result, as `sim rollout` prints it and `sim eval` lists it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RolloutResult {
+    /// The recording.
+    pub recording: String,
+    /// Task name.
+    pub task: String,
+    /// Episode index.
+    pub episode: u64,
+    /// The perturbation plan (`none`, `random` or a perturbation).
+    pub plan: String,
+    /// The episode's perturbation, if any (a `random` plan's draw).
+    pub perturbation: Option<String>,
+    /// Who switched.
+    pub monitor: String,
+    /// How it ended.
+    pub outcome: Outcome,
+    /// Who judged it.
+    pub judged_by: String,
+    /// Steps executed (30 Hz).
+    pub steps: u64,
+    /// Steps under operator authority.
+    pub operator_steps: u64,
+    /// Cut-ins by the monitor.
+    pub cut_ins: u64,
+    /// Cut-outs by the monitor.
+    pub cut_outs: u64,
+    /// Faults.
+    pub faults: u64,
+    /// Wall-clock seconds the episode took.
+    pub wall_s: f64,
+}
+
+fn monitor_name(m: MonitorKind) -> String {
+    format!("{m:?}").to_lowercase()
+}
+
+/// Runs episodes `episodes` of `scene` with `prep`, recording into `out`; `done` is called
+/// after each with its result.
+fn run_rollouts(
+    scene: &SceneArgs,
+    cfg: DeployConfig,
+    prep: Prepared,
+    monitor: MonitorKind,
+    out: &Path,
+    episodes: impl IntoIterator<Item = u64>,
+    mut done: impl FnMut(&RolloutResult) -> Result<Flow>,
+) -> Result<()> {
+    let sink = McapSink::new(out, ROLLOUT_PREFIX, WriterOptions::default())?;
+    let (mut env, mut rig) = sim::build(&scene.config()).context("building the simulated rig")?;
+    let mut expert = prep.mode.map(|m| env.expert(m));
+    let mut silent = robot::operator::SilentOperator;
+    let mut lp = Loop::new(cfg, Some(prep.deployed), Box::new(sink), true);
+    for episode in episodes {
+        let t = std::time::Instant::now();
+        let operator: &mut dyn robot::operator::OperatorInput = match expert.as_mut() {
+            Some(e) => e,
+            None => &mut silent,
+        };
+        let mut parts = Parts {
+            env: &mut env,
+            rig: &mut rig,
+            operator,
+        };
+        let s = lp.run_episode(&mut parts, episode)?;
+        let st = &s.end.stats;
+        let r = RolloutResult {
+            recording: out
+                .join(format!("{ROLLOUT_PREFIX}-{episode:06}.mcap"))
+                .display()
+                .to_string(),
+            task: scene.task.name().to_string(),
+            episode,
+            plan: scene.perturbation.name().to_string(),
+            perturbation: env.perturbation().map(|p| p.name().to_string()),
+            monitor: monitor_name(monitor),
+            outcome: s.end.outcome,
+            judged_by: s.end.judged_by.clone(),
+            steps: s.end.steps,
+            operator_steps: st.operator_steps,
+            cut_ins: st.cut_ins,
+            cut_outs: st.cut_outs,
+            faults: st.faults,
+            wall_s: t.elapsed().as_secs_f64(),
+        };
+        if done(&r)? == Flow::Stop {
+            break;
+        }
+    }
     lp.finish()?;
-    let st = &s.end.stats;
-    let path = a
-        .out
-        .join(format!("{ROLLOUT_PREFIX}-{:06}.mcap", a.episode));
-    println!(
-        "{}",
-        serde_json::json!({
-            "recording": path.display().to_string(),
-            "task": a.scene.task.name(),
-            "episode": a.episode,
-            "perturbation": a.scene.perturbation.0.map(|p| p.name()),
-            "monitor": format!("{:?}", a.monitor).to_lowercase(),
-            "outcome": s.end.outcome,
-            "judged_by": s.end.judged_by,
-            "steps": s.end.steps,
-            "operator_steps": st.operator_steps,
-            "cut_ins": st.cut_ins,
-            "cut_outs": st.cut_outs,
-            "faults": st.faults,
-        })
+    Ok(())
+}
+
+/// Whether [`run_rollouts`] goes on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Flow {
+    Continue,
+    Stop,
+}
+
+fn rollout(a: RolloutArgs) -> Result<()> {
+    a.scene.check()?;
+    let (cfg, prep) = prepare(&a.deploy)?;
+    run_rollouts(
+        &a.scene,
+        cfg,
+        prep,
+        a.deploy.monitor,
+        &a.deploy.out,
+        [a.episode],
+        |r| {
+            println!("{}", serde_json::to_string(r)?);
+            Ok(Flow::Continue)
+        },
+    )
+}
+
+/// `sim eval`'s summary (DIR/summary.json).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalSummary {
+    /// Task name.
+    pub task: String,
+    /// The perturbation plan (`none`, `random` or a perturbation).
+    pub plan: String,
+    /// Who switched.
+    pub monitor: String,
+    /// The policy package.
+    pub policy: String,
+    /// Base seed.
+    pub seed: u64,
+    /// Episode indices run, first..=last.
+    pub episodes: [u64; 2],
+    /// Success with its 95% Wilson interval.
+    pub success: runtime::metrics::Rate,
+    /// Success per drawn perturbation (`none` for nominal episodes).
+    pub by_perturbation: std::collections::BTreeMap<String, runtime::metrics::Rate>,
+    /// Successful episodes with at least one intervention (what a round's data keeps).
+    pub successful_with_intervention: u64,
+    /// Mean fraction of steps under operator authority.
+    pub operator_fraction: f64,
+    /// Mean seconds under operator authority per episode (steps at 30 Hz).
+    pub operator_s: f64,
+    /// Mean cut-ins per episode.
+    pub cut_ins: f64,
+    /// Episodes that ended in a fault.
+    pub faulted: u64,
+    /// Wall-clock seconds of the episodes run (this invocation and earlier ones).
+    pub wall_s: f64,
+}
+
+fn read_results(path: &Path) -> Result<Vec<RolloutResult>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        // A line cut short by an interruption is the last one; it is run again.
+        match serde_json::from_str::<RolloutResult>(line) {
+            Ok(r) => out.push(r),
+            Err(e) if n + 1 == text.lines().count() => {
+                tracing::warn!("{}: ignoring an incomplete last line ({e})", path.display())
+            }
+            Err(e) => bail!("{} line {}: {e}", path.display(), n + 1),
+        }
+    }
+    Ok(out)
+}
+
+fn summarize(a: &EvalArgs, results: &[RolloutResult]) -> EvalSummary {
+    let n = results.len().max(1) as f64;
+    let successes = results
+        .iter()
+        .filter(|r| r.outcome == Outcome::Success)
+        .count() as u64;
+    EvalSummary {
+        task: a.scene.task.name().to_string(),
+        plan: a.scene.perturbation.name().to_string(),
+        monitor: monitor_name(a.deploy.monitor),
+        policy: a.deploy.policy.display().to_string(),
+        seed: a.scene.seed,
+        episodes: [
+            results.first().map_or(a.first_episode, |r| r.episode),
+            results.last().map_or(a.first_episode, |r| r.episode),
+        ],
+        success: runtime::metrics::Rate::new(successes, results.len() as u64),
+        by_perturbation: {
+            let mut m = std::collections::BTreeMap::<String, (u64, u64)>::new();
+            for r in results {
+                let e = m
+                    .entry(r.perturbation.clone().unwrap_or_else(|| "none".into()))
+                    .or_default();
+                e.0 += u64::from(r.outcome == Outcome::Success);
+                e.1 += 1;
+            }
+            m.into_iter()
+                .map(|(k, (s, n))| (k, runtime::metrics::Rate::new(s, n)))
+                .collect()
+        },
+        successful_with_intervention: results
+            .iter()
+            .filter(|r| r.outcome == Outcome::Success && r.cut_ins > 0)
+            .count() as u64,
+        operator_fraction: results
+            .iter()
+            .map(|r| r.operator_steps as f64 / r.steps.max(1) as f64)
+            .sum::<f64>()
+            / n,
+        operator_s: results
+            .iter()
+            .map(|r| r.operator_steps as f64 / 30.0)
+            .sum::<f64>()
+            / n,
+        cut_ins: results.iter().map(|r| r.cut_ins as f64).sum::<f64>() / n,
+        faulted: results.iter().filter(|r| r.judged_by == "fault").count() as u64,
+        wall_s: results.iter().map(|r| r.wall_s).sum(),
+    }
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    a.scene.check()?;
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    std::fs::create_dir_all(&a.deploy.out)
+        .with_context(|| format!("creating {}", a.deploy.out.display()))?;
+    let list = a.deploy.out.join("episodes.jsonl");
+    let mut results = read_results(&list)?;
+    let wanted: Vec<u64> = (a.first_episode..a.first_episode + a.episodes).collect();
+    for r in &results {
+        if r.task != a.scene.task.name()
+            || r.plan != a.scene.perturbation.name()
+            || r.monitor != monitor_name(a.deploy.monitor)
+        {
+            bail!(
+                "{} holds episodes of another evaluation ({} / {} / {}); use another --out",
+                list.display(),
+                r.task,
+                r.plan,
+                r.monitor
+            );
+        }
+    }
+    results.retain(|r| wanted.contains(&r.episode));
+    // Rewrite the list with only the complete, wanted lines (an interrupted run may have left
+    // half a line).
+    let mut body = String::new();
+    for r in &results {
+        body.push_str(&serde_json::to_string(r)?);
+        body.push('\n');
+    }
+    write_atomic(&list, body.as_bytes())?;
+    let todo: Vec<u64> = wanted
+        .iter()
+        .copied()
+        .filter(|e| !results.iter().any(|r| r.episode == *e))
+        .collect();
+    let collected = |rs: &[RolloutResult]| {
+        rs.iter()
+            .filter(|r| r.outcome == Outcome::Success && r.cut_ins > 0)
+            .count() as u64
+    };
+    let enough = |rs: &[RolloutResult]| a.until.is_some_and(|k| collected(rs) >= k);
+    if !todo.is_empty() && !enough(&results) {
+        if !results.is_empty() {
+            tracing::info!(
+                "resuming: {} of {} episodes already in {}",
+                results.len(),
+                wanted.len(),
+                list.display()
+            );
+        }
+        let bar = indicatif::ProgressBar::new(wanted.len() as u64);
+        if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        }
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} {msg} (ETA {eta})",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar.set_prefix(format!(
+            "{} {}",
+            a.scene.task.name(),
+            a.scene.perturbation.name()
+        ));
+        bar.set_position(results.len() as u64);
+        let (cfg, prep) = prepare(&a.deploy)?;
+        let mut file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&list)
+            .with_context(|| format!("opening {}", list.display()))?;
+        run_rollouts(
+            &a.scene,
+            cfg,
+            prep,
+            a.deploy.monitor,
+            &a.deploy.out,
+            todo,
+            |r| {
+                writeln!(file, "{}", serde_json::to_string(r)?)?;
+                file.sync_data()?;
+                results.push(r.clone());
+                let ok = results
+                    .iter()
+                    .filter(|r| r.outcome == Outcome::Success)
+                    .count();
+                bar.inc(1);
+                bar.set_message(format!("{ok}/{} succeeded", results.len()));
+                tracing::info!(
+                    "episode {}: {:?} ({}), {} steps, {} under the operator",
+                    r.episode,
+                    r.outcome,
+                    r.judged_by,
+                    r.steps,
+                    r.operator_steps
+                );
+                Ok(if enough(&results) {
+                    Flow::Stop
+                } else {
+                    Flow::Continue
+                })
+            },
+        )?;
+        bar.finish_and_clear();
+    }
+    results.sort_by_key(|r| r.episode);
+    let summary = summarize(&a, &results);
+    write_atomic(
+        &a.deploy.out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
+    println!("{}", serde_json::to_string(&summary)?);
+    eprintln!(
+        "{} {} ({}): success {}, operator time {:.1}% ({:.1} s per episode)",
+        summary.task,
+        summary.plan,
+        summary.monitor,
+        summary.success,
+        100.0 * summary.operator_fraction,
+        summary.operator_s
     );
     Ok(())
 }

@@ -1,0 +1,674 @@
+//! `autointervene sim demo`: the whole method on the simulated rig, one command. Wiring only:
+//! every stage is one of the command line's own commands (`sim demos`, `adapt plan`, `train`,
+//! `memory build --policy`, `calibrate --policy`, `sim eval`, `segments extract`), parsed and
+//! run in this process, each writing its output into the demo's folder; a stage whose output
+//! exists is not run again, so an interrupted demo resumes where it stopped.
+//!
+//! Per task (DIR/TASK):
+//! * `demos/` — 30 training and 6 calibration demonstrations of the scripted expert (nominal
+//!   layouts); `extra-demos/` — 10 more (other layouts) for "Additional Full Data";
+//! * `r0/` — Initial: manifest, policy (trained from scratch), memory (its encoder over the
+//!   training demonstrations), thresholds (its encoder over the calibration set), `eval/`
+//!   (unassisted success on the deployment distribution: per episode one of the task's
+//!   perturbations or none), `collect-autointervene/` and `collect-human/` (rollouts under
+//!   the monitor or the "Human" observer until five succeed with an intervention) and their
+//!   `segments-*`;
+//! * `autointervene-rK/`, `human-rK/` — round K of each intervention method: the manifest
+//!   D(K) = D(K-1) + segments with lambda_mix = 2/3, the policy fine-tuned from round K-1's,
+//!   the memory rebuilt with the new encoder over the demonstrations and every retained
+//!   segment, recalibration on the fixed calibration set, evaluation, and (before the last
+//!   round) the next collection;
+//! * `additional-full-data/` — trained from scratch on the 40 demonstrations;
+//! * `results.json`, `results.md` — the table: success with 95% Wilson intervals and the
+//!   recorded control-data time (demonstrations for Initial and Additional Full Data, the
+//!   cumulative retained operator-control time for the intervention methods).
+
+use anyhow::{bail, Context as _, Result};
+use clap::Args;
+use runtime::metrics::Rate;
+use serde::{Deserialize, Serialize};
+use sim::TaskKind;
+use std::path::{Path, PathBuf};
+
+/// `sim demo`
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Task (default potato_transfer); see --all-tasks.
+    #[arg(long, default_value = "potato_transfer")]
+    pub task: String,
+    /// Every task, one after the other (overrides --task).
+    #[arg(long)]
+    pub all_tasks: bool,
+    /// The policy head: act, diffusion or flow_matching.
+    #[arg(long, default_value = "act")]
+    pub head: String,
+    /// Adaptation rounds after the initial policy (2: R0..R2; 3 adds R3).
+    #[arg(long, default_value_t = 2)]
+    pub rounds: u32,
+    /// Unassisted evaluation rollouts per policy.
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Successful rollouts with an intervention retained per round.
+    #[arg(long)]
+    pub collect: Option<u64>,
+    /// The most collection rollouts per round.
+    #[arg(long)]
+    pub max_collect: Option<u64>,
+    /// Training demonstrations (D(0)).
+    #[arg(long)]
+    pub demos: Option<u64>,
+    /// Calibration demonstrations (D_cal).
+    #[arg(long)]
+    pub calibration: Option<u64>,
+    /// Additional full demonstrations for the "Additional Full Data" baseline.
+    #[arg(long)]
+    pub extra: Option<u64>,
+    /// Optimiser steps of a policy trained from scratch.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Optimiser steps of a round's fine-tuning.
+    #[arg(long)]
+    pub finetune_steps: Option<u64>,
+    /// Network input size HxW.
+    #[arg(long)]
+    pub image: Option<String>,
+    /// Camera size WxH of the simulated cameras.
+    #[arg(long)]
+    pub cameras: Option<String>,
+    /// Leave out the "Human" baseline.
+    #[arg(long)]
+    pub no_human: bool,
+    /// Leave out "Additional Full Data".
+    #[arg(long)]
+    pub no_additional: bool,
+    /// Episode time limit, seconds (default: the task's, 60 s Transfer, 90 s the others).
+    #[arg(long)]
+    pub time_limit_s: Option<f64>,
+    /// A few-minute run of every stage at toy sizes (CI): 3+2 demonstrations, 1 extra, 48x64
+    /// cameras, 24x32 network input, 40 training steps, 2 evaluation rollouts, 20 s episodes,
+    /// one round.
+    #[arg(long)]
+    pub quick: bool,
+    /// Base seed of layouts, perturbations and training.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Deployment config (the engine's tables and [runtime]); default: the paper's values
+    /// (`examples/sim.toml`, embedded) with the task's time limit.
+    #[arg(long, value_name = "CFG")]
+    pub config: Option<PathBuf>,
+    /// The output folder (resumed when it holds an earlier run's stages).
+    #[arg(long, value_name = "DIR", default_value = "out/sim-demo")]
+    pub out: PathBuf,
+}
+
+/// The paper's monitor, schedule and calibration for the simulated rig.
+pub const DEFAULT_CONFIG: &str = include_str!("../../examples/sim.toml");
+
+/// Resolved sizes.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Plan {
+    head: String,
+    rounds: u32,
+    episodes: u64,
+    collect: u64,
+    max_collect: u64,
+    demos: u64,
+    calibration: u64,
+    extra: u64,
+    steps: u64,
+    finetune_steps: u64,
+    image: String,
+    width: usize,
+    height: usize,
+    seed: u64,
+    human: bool,
+    additional: bool,
+    /// Episode time limit, seconds (default: the task's).
+    time_limit_s: Option<f64>,
+}
+
+impl Plan {
+    fn new(a: &DemoArgs) -> Result<Plan> {
+        let q = a.quick;
+        let pick =
+            |v: Option<u64>, quick: u64, full: u64| v.unwrap_or(if q { quick } else { full });
+        let cameras = a
+            .cameras
+            .clone()
+            .unwrap_or_else(|| if q { "64x48" } else { "320x240" }.into());
+        let (w, h) = cameras
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+            .with_context(|| format!("--cameras {cameras:?}: expected WxH, e.g. 320x240"))?;
+        let p = Plan {
+            head: a.head.clone(),
+            rounds: if q && a.rounds == 2 { 1 } else { a.rounds },
+            episodes: pick(a.episodes, 2, 25),
+            collect: pick(a.collect, 1, 5),
+            max_collect: pick(a.max_collect, 3, 20),
+            demos: pick(a.demos, 3, 30),
+            calibration: pick(a.calibration, 2, 6),
+            extra: pick(a.extra, 1, 10),
+            steps: pick(a.steps, 40, 2000),
+            finetune_steps: pick(a.finetune_steps, 20, 1000),
+            image: a
+                .image
+                .clone()
+                .unwrap_or_else(|| if q { "24x32" } else { "96x128" }.into()),
+            width: w,
+            height: h,
+            seed: a.seed,
+            human: !a.no_human,
+            additional: !a.no_additional,
+            time_limit_s: a.time_limit_s.or(if q { Some(20.0) } else { None }),
+        };
+        if p.rounds == 0 {
+            bail!("--rounds must be at least 1");
+        }
+        if p.episodes == 0 || p.demos == 0 || p.calibration == 0 {
+            bail!("--episodes, --demos and --calibration must be at least 1");
+        }
+        Ok(p)
+    }
+}
+
+/// One row of the results table.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Row {
+    /// Task name.
+    pub task: String,
+    /// `Initial`, `AutoIntervene`, `Human`, `Additional Full Data`.
+    pub method: String,
+    /// `R0`, `R1`, ... (Additional Full Data: `-`).
+    pub round: String,
+    /// Unassisted success on the deployment distribution.
+    pub success: Rate,
+    /// Success per drawn perturbation.
+    pub by_perturbation: std::collections::BTreeMap<String, Rate>,
+    /// Recorded control-data time, seconds: the demonstrations' for Initial and Additional
+    /// Full Data; the cumulative retained operator-control time for the intervention methods.
+    pub control_data_s: f64,
+    /// The evaluated policy package.
+    pub policy: String,
+}
+
+/// DIR/results.json.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Results {
+    /// The command line that made it.
+    pub command: String,
+    /// Sizes and seeds.
+    plan: Plan,
+    /// The rows.
+    pub rows: Vec<Row>,
+}
+
+/// Runs one stage's command unless `done` exists.
+fn stage(name: &str, done: &Path, argv: Vec<String>) -> Result<()> {
+    if done.exists() {
+        tracing::info!("[{name}] done earlier ({})", done.display());
+        return Ok(());
+    }
+    tracing::info!("[{name}] autointervene {}", argv.join(" "));
+    crate::dispatch(&argv).with_context(|| format!("stage {name}"))
+}
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// Seconds of recorded steps in the recordings under `dirs` (30 Hz steps).
+fn recorded_seconds(dirs: &[PathBuf]) -> Result<f64> {
+    let mut steps = 0u64;
+    for p in runtime::recording::expand_paths(dirs)? {
+        let rec = runtime::recording::Recording::open(&p)?;
+        steps += rec.steps.len() as u64;
+    }
+    Ok(steps as f64 / 30.0)
+}
+
+struct Task<'a> {
+    plan: &'a Plan,
+    task: TaskKind,
+    dir: PathBuf,
+    /// The engine's tables (memory, calibrate).
+    engine: PathBuf,
+    /// The engine's tables and [runtime] (demonstrations, rollouts).
+    deploy: PathBuf,
+}
+
+impl Task<'_> {
+    fn scene(&self) -> Vec<String> {
+        vec![
+            "--task".into(),
+            self.task.name().into(),
+            "--seed".into(),
+            self.plan.seed.to_string(),
+            "--width".into(),
+            self.plan.width.to_string(),
+            "--height".into(),
+            self.plan.height.to_string(),
+        ]
+    }
+
+    /// Demonstrations into `dir` (train and calibration), marked done by `dir/DONE`.
+    fn demos(&self, name: &str, dir: &Path, train: u64, cal: u64, first: u64) -> Result<()> {
+        let done = dir.join("DONE");
+        if !done.exists() && dir.exists() {
+            // An interrupted recording: the expert is deterministic, so it is recorded anew.
+            std::fs::remove_dir_all(dir)
+                .with_context(|| format!("removing the incomplete {}", dir.display()))?;
+        }
+        let mut argv = vec!["sim".into(), "demos".into()];
+        argv.extend(self.scene());
+        argv.extend([
+            "--episodes".into(),
+            train.to_string(),
+            "--first-episode".into(),
+            first.to_string(),
+            "--calibration".into(),
+            cal.to_string(),
+            "--config".into(),
+            s(&self.deploy),
+            "--out".into(),
+            s(dir),
+        ]);
+        stage(name, &done, argv)?;
+        if !done.exists() {
+            std::fs::write(&done, b"")?;
+        }
+        Ok(())
+    }
+
+    /// Train (from scratch or from `init`), memory, calibration, evaluation in `dir`.
+    fn policy(
+        &self,
+        name: &str,
+        dir: &Path,
+        manifest: &Path,
+        init: Option<&Path>,
+        memory_inputs: &[PathBuf],
+    ) -> Result<()> {
+        let p = self.plan;
+        let pkg = dir.join("policy");
+        let mut argv: Vec<String> = vec![
+            "train".into(),
+            "--head".into(),
+            p.head.clone(),
+            "--manifest".into(),
+            s(manifest),
+            "--out".into(),
+            s(&pkg),
+            "--seed".into(),
+            p.seed.to_string(),
+            "--image".into(),
+            p.image.clone(),
+            "--steps".into(),
+            (if init.is_some() {
+                p.finetune_steps
+            } else {
+                p.steps
+            })
+            .to_string(),
+        ];
+        if let Some(i) = init {
+            argv.extend(["--init".into(), s(i)]);
+        }
+        stage(&format!("{name} train"), &pkg, argv)?;
+        let mem = dir.join("memory.aimem");
+        let mut argv: Vec<String> = vec![
+            "memory".into(),
+            "build".into(),
+            "--config".into(),
+            s(&self.engine),
+            "--policy".into(),
+            s(&pkg),
+            "--out".into(),
+            s(&mem),
+        ];
+        argv.extend(memory_inputs.iter().map(|p| s(p)));
+        stage(&format!("{name} memory"), &mem, argv)?;
+        let th = dir.join("thresholds.json");
+        stage(
+            &format!("{name} calibrate"),
+            &th,
+            vec![
+                "calibrate".into(),
+                "--backend".into(),
+                "cpu".into(),
+                "--config".into(),
+                s(&self.engine),
+                "--policy".into(),
+                s(&pkg),
+                "--memory".into(),
+                s(&mem),
+                "--out".into(),
+                s(&th),
+                s(&self.dir.join("demos/calibration")),
+            ],
+        )?;
+        self.rollouts(&format!("{name} eval"), dir, "eval", "none", None)
+    }
+
+    /// `sim eval` of `dir`'s policy into `dir/sub`.
+    fn rollouts(
+        &self,
+        name: &str,
+        dir: &Path,
+        sub: &str,
+        monitor: &str,
+        until: Option<u64>,
+    ) -> Result<()> {
+        let p = self.plan;
+        let out = dir.join(sub);
+        let mut argv = vec!["sim".into(), "eval".into()];
+        argv.extend(self.scene());
+        argv.extend([
+            "--perturbation".into(),
+            "random".into(),
+            "--policy".into(),
+            s(&dir.join("policy")),
+            "--memory".into(),
+            s(&dir.join("memory.aimem")),
+            "--thresholds".into(),
+            s(&dir.join("thresholds.json")),
+            "--config".into(),
+            s(&self.deploy),
+            "--monitor".into(),
+            monitor.into(),
+            "--out".into(),
+            s(&out),
+        ]);
+        match until {
+            Some(k) => argv.extend([
+                "--episodes".into(),
+                p.max_collect.to_string(),
+                "--until".into(),
+                k.to_string(),
+                // Collection layouts differ from the evaluation ones.
+                "--first-episode".into(),
+                (crate::sim::EVAL_EPISODES + 100_000).to_string(),
+            ]),
+            None => argv.extend(["--episodes".into(), p.episodes.to_string()]),
+        }
+        // `sim eval` resumes by itself; its summary marks it complete.
+        stage(name, &out.join("summary.json"), argv)
+    }
+
+    /// Collects with `monitor` from `dir`'s policy and cuts the segments into `segs`.
+    fn collect(&self, name: &str, dir: &Path, monitor: &str, segs: &Path) -> Result<()> {
+        let sub = format!("collect-{monitor}");
+        self.rollouts(
+            &format!("{name} collect"),
+            dir,
+            &sub,
+            monitor,
+            Some(self.plan.collect),
+        )?;
+        let done = segs.join("DONE");
+        if !done.exists() && segs.exists() {
+            std::fs::remove_dir_all(segs)?;
+        }
+        stage(
+            &format!("{name} segments"),
+            &done,
+            vec![
+                "segments".into(),
+                "extract".into(),
+                "--out".into(),
+                s(segs),
+                s(&dir.join(&sub)),
+            ],
+        )?;
+        if !done.exists() {
+            std::fs::create_dir_all(segs)?;
+            std::fs::write(&done, b"")?;
+        }
+        Ok(())
+    }
+
+    fn row(&self, method: &str, round: &str, dir: &Path, control_data_s: f64) -> Result<Row> {
+        let path = dir.join("eval/summary.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let sum: crate::sim::EvalSummary =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        Ok(Row {
+            task: self.task.name().into(),
+            method: method.into(),
+            round: round.into(),
+            success: sum.success,
+            by_perturbation: sum.by_perturbation,
+            control_data_s,
+            policy: s(&dir.join("policy")),
+        })
+    }
+
+    fn run(&self) -> Result<Vec<Row>> {
+        let p = self.plan;
+        let d = &self.dir;
+        let demos = d.join("demos");
+        self.demos("demos", &demos, p.demos, p.calibration, 0)?;
+        let train = demos.join("train");
+        let demo_s = recorded_seconds(std::slice::from_ref(&train))?;
+        let mut rows = Vec::new();
+
+        // R0: the initial policy.
+        let r0 = d.join("r0");
+        std::fs::create_dir_all(&r0)?;
+        let m0 = r0.join("manifest.json");
+        stage(
+            "R0 plan",
+            &m0,
+            vec![
+                "adapt".into(),
+                "plan".into(),
+                "--out".into(),
+                s(&m0),
+                "--base".into(),
+                s(&train),
+            ],
+        )?;
+        self.policy("R0", &r0, &m0, None, std::slice::from_ref(&train))?;
+        rows.push(self.row("Initial", "R0", &r0, demo_s)?);
+
+        let mut methods = vec![("autointervene", "AutoIntervene")];
+        if p.human {
+            methods.push(("human", "Human"));
+        }
+        for (monitor, label) in methods {
+            let mut prev = r0.clone();
+            let mut manifest = m0.clone();
+            let mut memory_inputs = vec![train.clone()];
+            let mut segments: Vec<PathBuf> = Vec::new();
+            for k in 1..=p.rounds {
+                let name = format!("{label} R{k}");
+                let segs = prev.join(format!("segments-{monitor}"));
+                self.collect(&format!("{label} R{}", k - 1), &prev, monitor, &segs)?;
+                let have = runtime::recording::expand_paths(std::slice::from_ref(&segs))
+                    .is_ok_and(|v| !v.is_empty());
+                if have {
+                    segments.push(segs.clone());
+                    memory_inputs.push(segs.clone());
+                } else {
+                    tracing::warn!(
+                        "{label} R{}: no successful rollout with an intervention in {} \
+                         rollouts: round {k} trains on the previous round's data alone",
+                        k - 1,
+                        p.max_collect
+                    );
+                }
+                let dir = d.join(format!("{monitor}-r{k}"));
+                std::fs::create_dir_all(&dir)?;
+                let m = dir.join("manifest.json");
+                let mut argv: Vec<String> = vec![
+                    "adapt".into(),
+                    "plan".into(),
+                    "--out".into(),
+                    s(&m),
+                    "--previous".into(),
+                    s(&manifest),
+                ];
+                if have {
+                    argv.extend(["--segments".into(), s(&segs)]);
+                }
+                stage(&format!("{name} plan"), &m, argv)?;
+                self.policy(&name, &dir, &m, Some(&prev.join("policy")), &memory_inputs)?;
+                rows.push(self.row(label, &format!("R{k}"), &dir, recorded_seconds(&segments)?)?);
+                prev = dir;
+                manifest = m;
+            }
+        }
+
+        if p.additional {
+            let extra = d.join("extra-demos");
+            self.demos("extra demos", &extra, p.extra, 0, 300_000)?;
+            let dir = d.join("additional-full-data");
+            std::fs::create_dir_all(&dir)?;
+            let m = dir.join("manifest.json");
+            let extra_train = extra.join("train");
+            stage(
+                "Additional Full Data plan",
+                &m,
+                vec![
+                    "adapt".into(),
+                    "plan".into(),
+                    "--out".into(),
+                    s(&m),
+                    "--base".into(),
+                    s(&train),
+                    s(&extra_train),
+                ],
+            )?;
+            let inputs = [train.clone(), extra_train.clone()];
+            self.policy("Additional Full Data", &dir, &m, None, &inputs)?;
+            rows.push(self.row(
+                "Additional Full Data",
+                "-",
+                &dir,
+                recorded_seconds(&inputs)?,
+            )?);
+        }
+        Ok(rows)
+    }
+}
+
+/// The results as a Markdown table.
+pub fn markdown(rows: &[Row]) -> String {
+    let mut out = String::from(
+        "| task | method | round | success [95% Wilson] | by perturbation | control data (s) |\n\
+         | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for r in rows {
+        let by: Vec<String> = r
+            .by_perturbation
+            .iter()
+            .map(|(k, v)| format!("{k} {}/{}", v.successes, v.episodes))
+            .collect();
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {:.1} |\n",
+            r.task,
+            r.method,
+            r.round,
+            r.success,
+            by.join(", "),
+            r.control_data_s
+        ));
+    }
+    out
+}
+
+/// Runs `sim demo`.
+pub fn run(a: DemoArgs) -> Result<()> {
+    let plan = Plan::new(&a)?;
+    let tasks: Vec<TaskKind> = if a.all_tasks {
+        TaskKind::ALL.to_vec()
+    } else {
+        vec![TaskKind::from_name(&a.task).with_context(|| {
+            let names: Vec<&str> = TaskKind::ALL.iter().map(|t| t.name()).collect();
+            format!("unknown task {:?} (one of {})", a.task, names.join(", "))
+        })?]
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    // The plan is part of the folder: resuming with other sizes would mix runs.
+    let plan_path = a.out.join("plan.json");
+    let plan_json = serde_json::to_string_pretty(&plan)?;
+    match std::fs::read_to_string(&plan_path) {
+        Ok(old) if old != plan_json => bail!(
+            "{} was made with other settings ({}); use another --out or the same settings",
+            a.out.display(),
+            plan_path.display()
+        ),
+        Ok(_) => tracing::info!("resuming {}", a.out.display()),
+        Err(_) => crate::stage2::write_atomic(&plan_path, plan_json.as_bytes())?,
+    }
+    let mut rows = Vec::new();
+    for task in tasks {
+        let dir = a.out.join(task.name());
+        std::fs::create_dir_all(&dir)?;
+        let (engine_cfg, deploy_cfg) = (dir.join("engine.toml"), dir.join("deploy.toml"));
+        if !deploy_cfg.exists() {
+            // The engine's commands (memory, calibrate) take the engine's tables only; the
+            // rollouts take them with [runtime].
+            let mut table: toml::Table = match &a.config {
+                Some(p) => {
+                    let text = std::fs::read_to_string(p)
+                        .with_context(|| format!("reading {}", p.display()))?;
+                    text.parse()
+                        .with_context(|| format!("{}: not TOML", p.display()))?
+                }
+                None => DEFAULT_CONFIG
+                    .parse()
+                    .context("the embedded examples/sim.toml")?,
+            };
+            let mut rt = match table.remove("runtime") {
+                Some(toml::Value::Table(t)) => t,
+                Some(_) => bail!("[runtime] must be a table"),
+                None => toml::Table::new(),
+            };
+            crate::stage2::write_atomic(&engine_cfg, toml::to_string(&table)?.as_bytes())?;
+            if let Some(t) = plan.time_limit_s {
+                rt.insert("time_limit_s".into(), toml::Value::Float(t));
+            } else if a.config.is_none() {
+                rt.insert(
+                    "time_limit_s".into(),
+                    toml::Value::Float(task.time_limit_s()),
+                );
+            }
+            table.insert("runtime".into(), toml::Value::Table(rt));
+            crate::stage2::write_atomic(&deploy_cfg, toml::to_string(&table)?.as_bytes())?;
+        }
+        let t = Task {
+            plan: &plan,
+            task,
+            dir,
+            engine: engine_cfg,
+            deploy: deploy_cfg,
+        };
+        rows.extend(t.run()?);
+        write_results(&a, &plan, &rows)?;
+    }
+    println!("{}", markdown(&rows));
+    Ok(())
+}
+
+fn write_results(a: &DemoArgs, plan: &Plan, rows: &[Row]) -> Result<()> {
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let results = Results {
+        command: command.clone(),
+        plan: plan.clone(),
+        rows: rows.to_vec(),
+    };
+    crate::stage2::write_atomic(
+        &a.out.join("results.json"),
+        serde_json::to_string_pretty(&results)?.as_bytes(),
+    )?;
+    let md = format!(
+        "# AutoIntervene on the simulated rig\n\nCommand: `{command}`\n\nSuccess over unassisted \
+         rollouts on the deployment distribution (per episode one of the task's perturbations \
+         or none, equally likely, drawn from the seed), with 95% Wilson intervals.\n\n{}",
+        markdown(rows)
+    );
+    crate::stage2::write_atomic(&a.out.join("results.md"), md.as_bytes())?;
+    Ok(())
+}
