@@ -99,6 +99,8 @@ fn headless(bin: &Path, profile: &Path, args: &[String], page: &Path) -> Vec<u8>
             "--disable-gpu",
             "--hide-scrollbars",
             "--no-first-run",
+            // Containers often give /dev/shm only 64 MB.
+            "--disable-dev-shm-usage",
             "--force-device-scale-factor=1",
         ])
         .arg(format!("--user-data-dir={}", profile.display()))

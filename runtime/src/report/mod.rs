@@ -32,6 +32,25 @@
 //! };
 //! write_html(&report, std::path::Path::new("out/report.html")).unwrap();
 //! ```
+//!
+//! The same as JSON ([`Report::from_json_file`]; `notes`, `success`, `handoff`, `rollouts`,
+//! `control_data_s`, `by_perturbation` and `label` may be left out):
+//!
+//! ```json
+//! {"title": "Lidded Box Packing, ACT", "command": "autointervene sim demo --task lidded_box",
+//!  "seeds": [0, 1, 2],
+//!  "success": [{"method": "AutoIntervene", "round": "R0", "head": "act", "task": "lidded_box",
+//!               "condition": "perturbed",
+//!               "success": {"successes": 9, "episodes": 25, "rate": 0.36,
+//!                           "low": 0.2025, "high": 0.5548},
+//!               "operator_time_fraction": 0.12, "operator_time_s": 4.1}],
+//!  "handoff": [{"method": "LazyDAgger", "cut_in_recall": 0.8, "cut_in_precision": null,
+//!               "cut_out_recall": null, "cut_out_precision": null,
+//!               "false_trigger_rate": 0.1}],
+//!  "rollouts": [{"path": "out/rollouts/run-000003.mcap"}]}
+//! ```
+//!
+//! [`SuccessRow::from_recordings`] computes a row from a round's rollout recordings.
 
 mod svg;
 pub mod timeline;

@@ -195,6 +195,20 @@ fn frames_at_a_switch_are_the_recorded_images_of_that_step() {
         );
     }
     assert!(frames_at(&rec, 1000).unwrap().is_none());
+    // A step without frames of its own takes the next recorded one.
+    let big = tempfile::tempdir().unwrap();
+    let mut ep = SyntheticEpisode::rollout();
+    ep.width = 400;
+    ep.height = 300;
+    let rec = Recording::open(&recorded(big.path(), &ep)).unwrap();
+    // 400 px wide -> factor ceil(400 / 160) = 3 -> 133 x 100.
+    let f = frames_at(&rec, 10).unwrap().unwrap();
+    for im in &f.images {
+        assert_eq!((im.width, im.height), (133, 100));
+        let (w, h, _) = crate::recording::decode_jpeg(&im.jpeg).unwrap();
+        assert_eq!((w, h), (133, 100));
+        assert!(im.jpeg.len() < 20_000, "{} bytes", im.jpeg.len());
+    }
 }
 
 #[test]
@@ -480,4 +494,24 @@ fn control_data_and_the_perturbation_split_are_shown_where_given() {
         e.contains("perturbation \"lowered\"") && e.contains("5 successes of 2"),
         "{e}"
     );
+}
+
+#[test]
+fn the_json_example_of_the_module_docs_reads() {
+    let src = include_str!("mod.rs");
+    let start = src.find("//! ```json\n").unwrap() + "//! ```json\n".len();
+    let end = start + src[start..].find("//! ```\n").unwrap();
+    let json: String = src[start..end]
+        .lines()
+        .map(|l| l.trim_start_matches("//!"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let r: Report = serde_json::from_str(&json).unwrap();
+    r.check().unwrap();
+    // Its rate is what Rate::new makes of 9/25 (to the 4 digits written).
+    let got = r.success[0].success;
+    let want = Rate::new(9, 25);
+    assert!((got.low - want.low).abs() < 1e-4 && (got.high - want.high).abs() < 1e-4);
+    assert_eq!(r.handoff.unwrap()[0].cut_in_precision, None);
+    assert_eq!(r.rollouts[0].label, None);
 }
