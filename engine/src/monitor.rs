@@ -179,7 +179,8 @@ pub enum MonitorError {
     NotGlobal,
 }
 
-/// The result of one evaluation.
+/// The result of one evaluation. Baseline monitors fill the same fields in their own reading
+/// (`crate::baselines` has the table).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Evaluation {
     /// The step `t` this evaluation decides.

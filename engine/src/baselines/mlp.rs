@@ -27,10 +27,25 @@ pub struct Linear {
 }
 
 /// A ReLU MLP (no activation on the output layer).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Clone, PartialEq)]
 pub struct Mlp {
     /// The layers, input first.
     pub layers: Vec<Linear>,
+}
+
+impl std::fmt::Debug for Mlp {
+    /// Layer widths and parameter count, not the weights (a monitor's `Debug` stays short).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let params: usize = self
+            .layers
+            .iter()
+            .map(|l| l.weight.len() + l.bias.len())
+            .sum();
+        f.debug_struct("Mlp")
+            .field("sizes", &self.sizes())
+            .field("parameters", &params)
+            .finish()
+    }
 }
 
 /// Forward activations of a batch, kept for the backward pass.

@@ -190,6 +190,9 @@ pub struct OpenOptions {
     pub dwell: Option<usize>,
     /// RND-DAgger: `lambda = multiple x mean training score`, instead of the file's multiple.
     pub lambda_multiple: Option<f64>,
+    /// LazyDAgger: how many steps the operator's latest action may lag an evaluation,
+    /// instead of the file's `max_action_lag`.
+    pub max_action_lag: Option<u64>,
 }
 
 impl Default for OpenOptions {
@@ -198,13 +201,15 @@ impl Default for OpenOptions {
             start: Mode::Policy,
             dwell: None,
             lambda_multiple: None,
+            max_action_lag: None,
         }
     }
 }
 
 /// Opens a fitted baseline file as a monitor, for `deploy` / `sim rollout --monitor KIND`.
 /// The file's kind must be `kind` (a clear error otherwise); `options` may override RND's
-/// dwell and `lambda` multiple (LazyDAgger takes neither, and refuses them).
+/// dwell and `lambda` multiple and LazyDAgger's action lag (an option of the other kind is
+/// refused).
 pub fn open(
     kind: BaselineKind,
     path: &Path,
@@ -228,6 +233,11 @@ pub fn open_baseline(
     }
     match &mut b {
         Baseline::Rnd(f) => {
+            if options.max_action_lag.is_some() {
+                return Err(BaselineError::Settings(
+                    "max_action_lag is a LazyDAgger setting; RND-DAgger compares no actions".into(),
+                ));
+            }
             if let Some(w) = options.dwell {
                 f.settings.dwell = w;
             }
@@ -236,12 +246,15 @@ pub fn open_baseline(
             }
             f.settings.validate()?;
         }
-        Baseline::LazyDagger(_) => {
+        Baseline::LazyDagger(f) => {
             if options.dwell.is_some() || options.lambda_multiple.is_some() {
                 return Err(BaselineError::Settings(
                     "the dwell and lambda multiple are RND-DAgger settings; LazyDAgger has neither"
                         .into(),
                 ));
+            }
+            if let Some(lag) = options.max_action_lag {
+                f.settings.max_action_lag = lag;
             }
         }
     }

@@ -224,6 +224,74 @@ fn replay_gives_lazydagger_the_recorded_operator_actions() {
     assert!(events[0].scores.as_ref().unwrap().action_risk < 1e-12);
 }
 
+#[test]
+fn rnd_replays_a_trajectory_on_the_schedule() {
+    // Trained on the very trajectory it replays, RND under policy authority stays below
+    // lambda on most evaluations; under operator authority it hands back after W_rec
+    // consecutive low ones at the operator rate (every step at 30 Hz), not before.
+    let spec = Spec {
+        trajectories: 1,
+        steps: 90,
+        views: 2,
+        dim: 8,
+        horizon: 4,
+        ..Spec::default()
+    };
+    let t = synthetic::trajectories(&spec).remove(0);
+    let settings = RndSettings {
+        hidden: vec![32],
+        out_dim: 8,
+        steps: 300,
+        batch: 32,
+        dwell: 5,
+        ..Default::default()
+    };
+    let fit = RndFit::fit(std::slice::from_ref(&t), &settings).unwrap();
+    let memory = Memory::build(
+        std::slice::from_ref(&t),
+        BuildOptions {
+            chunk_steps: 4,
+            dtype: Dtype::F32,
+            shard_entries: None,
+        },
+    )
+    .unwrap();
+    let mut m = RndDagger::new(fit, Mode::Operator);
+    m.set_switching(true);
+    let mut q = Query::with_shape(2, 8, 4, 14);
+    let mut events = Vec::new();
+    crate::replay::replay(
+        &mut m,
+        &memory,
+        &t,
+        &ScheduleConfig::default(),
+        Mode::Operator,
+        &mut q,
+        &mut |e| events.push(e.clone()),
+    )
+    .unwrap();
+    // The first switch back is at the first evaluation that completes 5 consecutive lows.
+    let lambda = m.fit().lambda();
+    let mut run = 0;
+    let mut expected = None;
+    for (i, e) in events.iter().enumerate() {
+        let s = e.scores.as_ref().unwrap().action_risk;
+        run = if s <= lambda { run + 1 } else { 0 };
+        if run == 5 {
+            expected = Some(i);
+            break;
+        }
+    }
+    let first = events.iter().position(|e| e.switched);
+    assert_eq!(first, expected);
+    let i = first.expect("hands back within the trajectory");
+    assert_eq!(
+        events[i].step, i as u64,
+        "operator evaluations are every step"
+    );
+    assert!(events[..i].iter().all(|e| e.authority == Mode::Operator));
+}
+
 fn rnd_with_lambda(mean: f64, dwell: usize) -> RndDagger {
     let mut rng = Rng::new(0);
     let net = Mlp::new(&[2, 1, 1], &mut rng);
@@ -545,6 +613,7 @@ fn files_round_trip_and_open_as_monitors() {
         start: Mode::Operator,
         dwell: Some(30),
         lambda_multiple: Some(3.0),
+        max_action_lag: None,
     };
     match open_baseline(BaselineKind::Rnd, &pr, &opts).unwrap() {
         Baseline::Rnd(f) => {
@@ -561,6 +630,16 @@ fn files_round_trip_and_open_as_monitors() {
     };
     let e = open_err(BaselineKind::LazyDagger, &pl, &opts);
     assert!(e.contains("RND-DAgger settings"), "{e}");
+    let lag = OpenOptions {
+        max_action_lag: Some(3),
+        ..OpenOptions::default()
+    };
+    match open_baseline(BaselineKind::LazyDagger, &pl, &lag).unwrap() {
+        Baseline::LazyDagger(f) => assert_eq!(f.settings.max_action_lag, 3),
+        other => panic!("{other:?}"),
+    }
+    let e = open_err(BaselineKind::Rnd, &pr, &lag);
+    assert!(e.contains("max_action_lag is a LazyDAgger setting"), "{e}");
     let e = open_err(BaselineKind::LazyDagger, &pr, &OpenOptions::default());
     assert!(
         e.contains("rnd.safetensors") && e.contains("holds a rnd baseline, not lazydagger"),
