@@ -677,22 +677,32 @@ pub(crate) fn timeline_plot(id: &str, title: &str, tl: &Timeline) -> String {
         );
     }
     out.push_str("</g><g class=\"switches\">");
+    // Labels only where they do not run into the previous one (every rule keeps its tooltip).
+    let mut last_label = f64::NEG_INFINITY;
     for sw in &tl.switches {
         let x = top.x(sw.time);
         let label = match sw.to {
             Authority::Operator => "cut-in",
             Authority::Policy => "cut-out",
         };
+        let text = if x - last_label >= 40.0 {
+            last_label = x;
+            format!(
+                r#"<text x="{:.1}" y="{:.1}" font-size="9">{label}</text>"#,
+                x + 2.0,
+                top.top - 4.0
+            )
+        } else {
+            String::new()
+        };
         let _ = write!(
             out,
-            r##"<g class="switch"><title>{label} ({}) at {:.2} s, step {}</title><line x1="{x:.1}" y1="{:.1}" x2="{x:.1}" y2="{:.1}" stroke="#000" stroke-width="1.5"/><text x="{:.1}" y="{:.1}" font-size="9">{label}</text></g>"##,
+            r##"<g class="switch"><title>{label} ({}) at {:.2} s, step {}</title><line x1="{x:.1}" y1="{:.1}" x2="{x:.1}" y2="{:.1}" stroke="#000" stroke-width="1.5"/>{text}</g>"##,
             esc(&sw.cause),
             sw.time,
             sw.step,
             top.top - 2.0,
             bottom.bottom(),
-            x + 2.0,
-            top.top - 4.0
         );
     }
     out.push_str("</g>");
