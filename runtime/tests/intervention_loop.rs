@@ -877,6 +877,14 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
     }
     assert_eq!(html.matches("<figure id=").count(), 2);
     assert_eq!(html.matches("src=\"data:image/jpeg;base64,").count(), 6);
+    // The thresholds this test calibrated, as the page states them.
+    assert!(html.contains(&format!(
+        "thresholds: policy theta_s {:.4}, theta_r {:.4}; operator theta_s {:.4}, theta_r {:.4}",
+        th.policy.visual_support,
+        th.policy.action_risk,
+        th.operator.visual_support,
+        th.operator.action_risk
+    )));
     let memory = memory();
     let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).unwrap();
     let mut monitor = Monitor::new(

@@ -660,6 +660,32 @@ fn rollout_section(h: &mut String, r: usize, rollout: &RolloutRef) -> Result<(),
         cut_ins,
         tl.switches.len() - cut_ins
     );
+    // What was deployed, as the recording names it.
+    let id = |i: &Option<crate::record::Identity>| {
+        i.as_ref().map_or_else(
+            || "none".to_string(),
+            |i| format!("{} ({})", esc(&i.path), esc(&i.hash)),
+        )
+    };
+    let thresholds = rec.start.thresholds.map_or_else(
+        || "not recorded".to_string(),
+        |t| {
+            format!(
+                "policy theta_s {:.4}, theta_r {:.4}; operator theta_s {:.4}, theta_r {:.4}",
+                t.policy.visual_support,
+                t.policy.action_risk,
+                t.operator.visual_support,
+                t.operator.action_risk
+            )
+        },
+    );
+    let _ = writeln!(
+        h,
+        "<p class=\"rollout-identity\">policy {} &middot; memory {} &middot; thresholds: {}</p>",
+        id(&rec.start.policy),
+        id(&rec.start.memory),
+        thresholds
+    );
     h.push_str(&svg::timeline_plot(
         &ids::timeline_plot(r),
         "Visual support and smoothed risk against their thresholds",

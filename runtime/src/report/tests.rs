@@ -342,6 +342,10 @@ fn the_page_is_self_contained_and_holds_every_part() {
         page.contains("[0.20, 0.55]"),
         "9/25: Wilson [0.2025, 0.5548]"
     );
+    // The synthetic episode's identities; it records no thresholds in its start.
+    assert!(page.contains("policy packages/act (00112233aabbccdd)"));
+    assert!(page.contains("memory memory.aim (ffeeddccbbaa9988)"));
+    assert!(page.contains("thresholds: not recorded"));
     // Two frames (2 cameras) at each of the 3 switches.
     assert_eq!(page.matches("src=\"data:image/jpeg;base64,").count(), 6);
     // Shading: 2 panels x 4 intervals + the reference strip's 4.
