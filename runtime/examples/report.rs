@@ -16,10 +16,6 @@ fn main() {
             Report {
                 title: "Rollouts".into(),
                 command: std::env::args().collect::<Vec<_>>().join(" "),
-                seeds: vec![],
-                notes: vec![],
-                success: vec![],
-                handoff: None,
                 rollouts: recordings
                     .iter()
                     .map(|p| RolloutRef {
@@ -27,6 +23,7 @@ fn main() {
                         label: None,
                     })
                     .collect(),
+                ..Default::default()
             },
             PathBuf::from(out),
         ),

@@ -221,8 +221,9 @@ pub struct RolloutRef {
     pub label: Option<String>,
 }
 
-/// What a report shows. Everything is rendered in the order given.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// What a report shows. Everything is rendered in the order given. `Default` is an empty
+/// report (`Report { title, command, seeds, ..Default::default() }`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Report {
     /// Page title.
