@@ -65,7 +65,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-pub use timeline::{frames_at, timeline, Timeline};
+pub use timeline::{frames_at, frames_at_steps, timeline, Timeline};
 
 /// The evaluation condition of a success row.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -700,8 +700,10 @@ fn rollout_section(h: &mut String, r: usize, rollout: &RolloutRef) -> Result<(),
     if !tl.switches.is_empty() {
         h.push_str("<h3>Camera frames at each switch</h3>\n<div class=\"switch-frames\">");
     }
-    for (k, sw) in tl.switches.iter().take(MAX_SWITCH_FRAMES).enumerate() {
-        let Some(frames) = frames_at(&rec, sw.step)? else {
+    let shown: Vec<&timeline::Switch> = tl.switches.iter().take(MAX_SWITCH_FRAMES).collect();
+    let frames = frames_at_steps(&rec, &shown.iter().map(|s| s.step).collect::<Vec<_>>())?;
+    for (k, (sw, frames)) in shown.iter().zip(frames).enumerate() {
+        let Some(frames) = frames else {
             continue;
         };
         let _ = write!(h, "<figure id=\"{}\">", ids::switch_frames(r, k));

@@ -195,6 +195,16 @@ fn frames_at_a_switch_are_the_recorded_images_of_that_step() {
         );
     }
     assert!(frames_at(&rec, 1000).unwrap().is_none());
+    // The one-pass reading (stored images decoded here) gives the thumbnails of the reader's
+    // own decoding, step by step.
+    let many = frames_at_steps(&rec, &[40, 10, 1000, 25]).unwrap();
+    let one: Vec<_> = [40, 10, 1000, 25]
+        .iter()
+        .map(|s| frames_at(&rec, *s).unwrap())
+        .collect();
+    assert_eq!(many, one);
+    assert!(many[2].is_none() && many[0].as_ref().unwrap().step == 40);
+    assert_eq!(frames_at_steps(&rec, &[]).unwrap(), vec![]);
     // A step without frames of its own takes the next recorded one.
     let big = tempfile::tempdir().unwrap();
     let mut ep = SyntheticEpisode::rollout();

@@ -311,3 +311,68 @@ pub fn frames_at(rec: &Recording, step: u64) -> Result<Option<SwitchFrames>, Rep
     }
     Ok(Some(SwitchFrames { step: at, images }))
 }
+
+/// [`frames_at`] for many steps in one pass over the recording (the stored images are read
+/// without decoding, and only the chosen ones are decoded): entry `k` is the frames at
+/// `steps[k]`, or `None` when no step at or after it has frames.
+pub fn frames_at_steps(
+    rec: &Recording,
+    steps: &[u64],
+) -> Result<Vec<Option<SwitchFrames>>, ReportError> {
+    let path = rec.path.display().to_string();
+    // The recorded step whose frames each request shows.
+    let chosen: Vec<Option<u64>> = steps
+        .iter()
+        .map(|s| rec.frame_sets.iter().find(|f| f.step >= *s).map(|f| f.step))
+        .collect();
+    let (Some(lo), Some(hi)) = (
+        chosen.iter().flatten().min().copied(),
+        chosen.iter().flatten().max().copied(),
+    ) else {
+        return Ok(vec![None; steps.len()]);
+    };
+    let mut found: std::collections::BTreeMap<u64, SwitchFrames> = Default::default();
+    for set in rec.encoded_frames(lo..hi + 1)? {
+        let set = set?;
+        let step = set.info.step;
+        if found.contains_key(&step) || !chosen.contains(&Some(step)) {
+            continue;
+        }
+        let mut images = Vec::new();
+        for ((camera, info), message) in rec
+            .start
+            .cameras
+            .iter()
+            .zip(&set.info.frames)
+            .zip(&set.messages)
+        {
+            let bad = |reason: String| ReportError::Recording {
+                path: path.clone(),
+                reason: format!("camera {camera} at step {step}: {reason}"),
+            };
+            let image = crate::recording::decode_compressed_image(message).map_err(bad)?;
+            let (w, h, rgb) = crate::recording::decode_jpeg(&image.data).map_err(bad)?;
+            if (w, h) != (info.width, info.height) {
+                return Err(bad(format!(
+                    "a {w}x{h} image where /frames says {}x{}",
+                    info.width, info.height
+                )));
+            }
+            let (tw, th, small) = shrink(&rgb, w, h, THUMBNAIL_WIDTH);
+            let mut jpeg = Vec::new();
+            crate::recording::encode_jpeg(&mut jpeg, &small, tw, th, THUMBNAIL_QUALITY)
+                .map_err(bad)?;
+            images.push(Thumbnail {
+                camera: camera.clone(),
+                width: tw,
+                height: th,
+                jpeg,
+            });
+        }
+        found.insert(step, SwitchFrames { step, images });
+    }
+    Ok(chosen
+        .iter()
+        .map(|c| c.and_then(|s| found.get(&s).cloned()))
+        .collect())
+}
