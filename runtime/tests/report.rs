@@ -211,10 +211,11 @@ fn the_report_renders_in_headless_chromium() {
     assert_eq!(dom.matches("class=\"world-event\"").count(), 4);
     assert_eq!(dom.matches("<g class=\"switch\">").count(), 3);
     // 5 success rows: 5 error bars, 5 operator-time bars and 2 control-data bars; 12
-    // evaluations: 12 references.
+    // evaluations: a point on each panel and 12 references.
     assert_eq!(dom.matches("<g class=\"point\">").count(), 5);
     assert_eq!(dom.matches("<g class=\"bar\">").count(), 7);
     assert_eq!(dom.matches("class=\"reference\"").count(), 12);
+    assert_eq!(dom.matches("<circle class=\"evaluation\"").count(), 2 * 12);
 
     // The screenshot: not blank, and the plots' fills on screen.
     let shot = match std::env::var_os("AUTOINTERVENE_REPORT_SHOT") {

@@ -640,7 +640,7 @@ pub(crate) fn timeline_plot(id: &str, title: &str, tl: &Timeline) -> String {
             let fill = if e.accepted { colour } else { "#fff" };
             let _ = write!(
                 out,
-                r#"<circle cx="{:.1}" cy="{:.1}" r="2.5" fill="{fill}" stroke="{colour}"><title>step {} ({} mode, {:.2} s): s {} / theta_s {}, r_bar {} / theta_r {}, {}{}{}</title></circle>"#,
+                r#"<circle class="evaluation" cx="{:.1}" cy="{:.1}" r="2.5" fill="{fill}" stroke="{colour}"><title>step {} ({} mode, {:.2} s): s {} / theta_s {}, r_bar {} / theta_r {}, {}{}{}</title></circle>"#,
                 f.x(e.time),
                 f.y(v),
                 e.frame,

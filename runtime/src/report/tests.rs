@@ -529,3 +529,64 @@ fn the_json_example_of_the_module_docs_reads() {
     assert_eq!(r.handoff.unwrap()[0].cut_in_precision, None);
     assert_eq!(r.rollouts[0].label, None);
 }
+
+/// The synthetic rollout with its records changed by `edit`, written by the real writer.
+fn recorded_with(dir: &Path, edit: impl FnOnce(&mut Vec<crate::record::Record>)) -> PathBuf {
+    let ep = SyntheticEpisode::rollout();
+    let (mut records, _) = ep.records();
+    edit(&mut records);
+    let mut sink = McapSink::new(dir, "run", WriterOptions::default()).unwrap();
+    for r in &records {
+        sink.write(r).unwrap();
+    }
+    sink.close().unwrap();
+    sink.path_of(ep.episode)
+}
+
+#[test]
+fn evaluations_without_scores_break_the_lines() {
+    use crate::record::Record;
+    let dir = tempfile::tempdir().unwrap();
+    // The evaluation of step 20 found no candidates (`empty`): no s, no r_bar.
+    let path = recorded_with(dir.path(), |records| {
+        for r in records.iter_mut() {
+            if let Record::Evaluation(e) = r {
+                if e.frame == 20 {
+                    e.visual_support = None;
+                    e.action_risk_smoothed = None;
+                    e.reason = "empty".into();
+                }
+            }
+        }
+    });
+    let rec = Recording::open(&path).unwrap();
+    let tl = timeline(&rec).unwrap();
+    assert_eq!(tl.evaluations[4].frame, 20);
+    assert_eq!(tl.evaluations[4].visual_support, None);
+    let page = render_html(&report(vec![RolloutRef { path, label: None }])).unwrap();
+    // Steps 0..15 and 25..55: two runs of each line; 11 points on each panel.
+    assert_eq!(page.matches("class=\"visual-support\"").count(), 2);
+    assert_eq!(page.matches("class=\"risk-smoothed\"").count(), 2);
+    assert_eq!(page.matches("<circle class=\"evaluation\"").count(), 2 * 11);
+}
+
+#[test]
+fn steps_out_of_order_are_refused_by_name() {
+    use crate::record::Record;
+    let dir = tempfile::tempdir().unwrap();
+    let path = recorded_with(dir.path(), |records| {
+        for r in records.iter_mut() {
+            if let Record::Step(s) = r {
+                if s.step == 5 {
+                    s.step = 3;
+                }
+            }
+        }
+    });
+    let rec = Recording::open(&path).unwrap();
+    let e = timeline(&rec).unwrap_err().to_string();
+    assert!(
+        e.contains("run-000000.mcap") && e.contains("/step 3") && e.contains("follows step 4"),
+        "{e}"
+    );
+}
