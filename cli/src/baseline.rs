@@ -56,6 +56,10 @@ pub struct FitArgs {
     /// 256,256).
     #[arg(long, value_delimiter = ',')]
     hidden: Option<Vec<usize>>,
+    /// Standardise each input dimension by the training mean and standard deviation (RND
+    /// also clips to [-5, 5], as RND's observation normalisation); off by default.
+    #[arg(long)]
+    standardize: bool,
     /// LazyDAgger: tau_sup (safety threshold = tau_sup x sum of squared action ranges).
     #[arg(long, default_value_t = 0.008)]
     tau_sup: f64,
@@ -144,6 +148,7 @@ fn fit(a: FitArgs) -> Result<()> {
                 batch: a.batch,
                 lr: a.lr,
                 seed: a.seed,
+                standardize: a.standardize,
                 max_action_lag: a.max_action_lag,
             };
             let pb = bar(s.steps as u64, "lazydagger classifier");
@@ -181,6 +186,7 @@ fn fit(a: FitArgs) -> Result<()> {
                 batch: a.batch,
                 lr: a.lr,
                 seed: a.seed,
+                standardize: a.standardize,
                 lambda_multiple: a.lambda_multiple,
                 dwell: a.dwell,
             };

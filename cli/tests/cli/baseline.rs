@@ -80,6 +80,13 @@ fn baseline_fit_writes_files_that_open_as_monitors() {
         e.contains("C = 3 views") && e.contains("monitor.views = 2"),
         "{e}"
     );
+    // --standardize stores the input statistics.
+    let st = dir.path().join("rnd-st.safetensors");
+    run_ok(fit("rnd", &st, "3").arg("--standardize"));
+    match Baseline::load(&st).unwrap() {
+        Baseline::Rnd(f) => assert!(f.settings.standardize && f.input.is_some()),
+        other => panic!("{other:?}"),
+    }
     let e = run_err(fit("rnd", &out, "0").args(["--dwell", "0"]));
     assert!(e.contains("dwell (W_rec) = 0"), "{e}");
     assert!(!out.exists());

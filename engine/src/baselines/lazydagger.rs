@@ -37,7 +37,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::mlp::{Adam, Grads, Mlp, Trace};
+use super::mlp::{Adam, Grads, Mlp, Standardizer, Trace};
 use super::{
     check_hidden, check_shape, check_training, observations, save_file, Authority, BaselineError,
     BaselineKind, NetworkFile,
@@ -65,6 +65,10 @@ pub struct LazyDaggerSettings {
     pub lr: f64,
     /// Seed of the initialisation and the batches.
     pub seed: u64,
+    /// Standardise each input dimension by the training observations' mean and standard
+    /// deviation before the classifier (off by default, as in the original; an option for
+    /// embeddings whose views lie in a narrow cone).
+    pub standardize: bool,
     /// The operator action of step `s` serves an evaluation at step `t` if
     /// `0 <= t - s <= max_action_lag` (the live loop learns the operator's action of a step
     /// after that step's observation was sent to the policy, so it can be one step behind).
@@ -81,6 +85,7 @@ impl Default for LazyDaggerSettings {
             batch: 100,
             lr: 1e-3,
             seed: 0,
+            standardize: false,
             max_action_lag: 1,
         }
     }
@@ -170,6 +175,8 @@ pub struct LazyDaggerFit {
     pub unsafe_fraction: f64,
     /// Share of training steps the classifier labels correctly (at 0.5).
     pub train_accuracy: f64,
+    /// The classifier's input standardisation (`settings.standardize`).
+    pub input: Option<Standardizer>,
     /// `pi_safe`: `[C * D] -> hidden -> 1` logit.
     pub classifier: Mlp,
 }
@@ -253,9 +260,16 @@ impl LazyDaggerFit {
                     .into(),
             ));
         }
-        let (views, dim, x) = observations(trajectories)?;
+        let (views, dim, mut x) = observations(trajectories)?;
         let width = views * dim;
         let n = disc.len();
+        let input = settings
+            .standardize
+            .then(|| Standardizer::fit(&x, width, None));
+        if let Some(st) = &input {
+            let raw = x.clone();
+            st.apply(&raw, &mut x);
+        }
         debug_assert_eq!(x.len(), n * width);
         let y: Vec<f32> = disc
             .iter()
@@ -321,6 +335,7 @@ impl LazyDaggerFit {
             samples: n,
             unsafe_fraction: f32_exact(unsafe_fraction),
             train_accuracy: f32_exact(correct as f64 / n as f64),
+            input,
             classifier,
         })
     }
@@ -328,7 +343,8 @@ impl LazyDaggerFit {
     /// `pi_safe(o)`: the probability that the policy's action at `o` is safe (`[C * D]`,
     /// normalised as a query's).
     pub fn classify(&self, observation: &[f32], trace: &mut Trace) -> f64 {
-        self.classifier.forward(observation, 1, trace);
+        self.classifier
+            .forward_with(observation, 1, self.input.as_ref(), trace);
         sigmoid(trace.output()[0])
     }
 
@@ -371,6 +387,7 @@ impl LazyDaggerFit {
             BaselineKind::LazyDagger,
             &stored,
             &[("classifier", &self.classifier)],
+            self.input.as_ref(),
         )
     }
 
@@ -410,6 +427,7 @@ impl LazyDaggerFit {
         sizes.extend(&s.settings.hidden);
         sizes.push(1);
         let classifier = file.network("classifier", &sizes)?;
+        let input = file.input(s.settings.standardize, s.views * s.dim, None)?;
         Ok(Self {
             settings: s.settings,
             views: s.views,
@@ -421,6 +439,7 @@ impl LazyDaggerFit {
             samples: s.samples,
             unsafe_fraction: f32_exact(s.unsafe_fraction),
             train_accuracy: f32_exact(s.train_accuracy),
+            input,
             classifier,
         })
     }

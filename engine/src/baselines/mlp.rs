@@ -112,10 +112,27 @@ impl Mlp {
 
     /// Forward pass of `n` rows `x` (`[n][in]`) into `trace`.
     pub fn forward(&self, x: &[f32], n: usize, trace: &mut Trace) {
+        self.forward_with(x, n, None, trace);
+    }
+
+    /// Forward pass of `n` rows `x`, standardised by `input` first (when given).
+    pub fn forward_with(
+        &self,
+        x: &[f32],
+        n: usize,
+        input: Option<&Standardizer>,
+        trace: &mut Trace,
+    ) {
         debug_assert_eq!(x.len(), n * self.inputs());
         trace.acts.resize_with(self.layers.len() + 1, Vec::new);
         trace.acts[0].clear();
-        trace.acts[0].extend_from_slice(x);
+        match input {
+            None => trace.acts[0].extend_from_slice(x),
+            Some(s) => {
+                trace.acts[0].resize(x.len(), 0.0);
+                s.apply(x, &mut trace.acts[0]);
+            }
+        }
         let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter().enumerate() {
             let (head, tail) = trace.acts.split_at_mut(l + 1);
@@ -193,6 +210,70 @@ impl Mlp {
         self.layers
             .iter()
             .all(|l| l.weight.iter().chain(&l.bias).all(|v| v.is_finite()))
+    }
+}
+
+/// Per-dimension standardisation of a network's input, `(x - mean) / std`, optionally
+/// clipped to `[-clip, clip]` (RND's observation normalisation); statistics from the training
+/// rows (population standard deviation; a dimension that does not vary gets `std = 1`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Standardizer {
+    /// Per-dimension mean.
+    pub mean: Vec<f32>,
+    /// Per-dimension standard deviation (> 0).
+    pub std: Vec<f32>,
+    /// Clip bound after standardising.
+    pub clip: Option<f32>,
+}
+
+impl Standardizer {
+    /// Statistics of the rows of `x` (`[n][width]`), accumulated in f64.
+    pub fn fit(x: &[f32], width: usize, clip: Option<f32>) -> Self {
+        let n = (x.len() / width).max(1) as f64;
+        let mut sum = vec![0.0f64; width];
+        for row in x.chunks_exact(width) {
+            for (s, v) in sum.iter_mut().zip(row) {
+                *s += *v as f64;
+            }
+        }
+        let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+        let mut var = vec![0.0f64; width];
+        for row in x.chunks_exact(width) {
+            for ((q, v), m) in var.iter_mut().zip(row).zip(&mean) {
+                let d = *v as f64 - m;
+                *q += d * d;
+            }
+        }
+        let std = var
+            .iter()
+            .map(|q| {
+                let s = (q / n).sqrt() as f32;
+                if s > 1e-6 {
+                    s
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        Self {
+            mean: mean.iter().map(|m| *m as f32).collect(),
+            std,
+            clip,
+        }
+    }
+
+    /// Standardises `x` (any number of rows) into `out` (same length).
+    pub fn apply(&self, x: &[f32], out: &mut [f32]) {
+        let w = self.mean.len();
+        for (orow, row) in out.chunks_exact_mut(w).zip(x.chunks_exact(w)) {
+            for (((o, v), m), s) in orow.iter_mut().zip(row).zip(&self.mean).zip(&self.std) {
+                let z = (v - m) / s;
+                *o = match self.clip {
+                    Some(c) => z.clamp(-c, c),
+                    None => z,
+                };
+            }
+        }
     }
 }
 

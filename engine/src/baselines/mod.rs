@@ -53,7 +53,7 @@ use crate::scoring::Scores;
 use crate::trajectory::Trajectory;
 
 pub use lazydagger::{LazyDagger, LazyDaggerFit, LazyDaggerSettings};
-pub use mlp::Mlp;
+pub use mlp::{Mlp, Standardizer};
 pub use rnd::{RndDagger, RndFit, RndSettings};
 
 /// The `format` of a baseline file (in its [`META_KEY`] metadata).
@@ -480,6 +480,47 @@ impl NetworkFile {
             .map_err(|e| self.error(format!("metadata `settings`: {e}")))
     }
 
+    /// The input standardisation of width `width` (`input.mean`, `input.std`), when
+    /// `present`; the file must hold it exactly then.
+    fn input(
+        &self,
+        present: bool,
+        width: usize,
+        clip: Option<f32>,
+    ) -> Result<Option<Standardizer>, BaselineError> {
+        let names = ["input.mean", "input.std"];
+        if !present {
+            if let Some(n) = names.iter().find(|n| self.tensors.contains_key(**n)) {
+                return Err(self.error(format!(
+                    "tensor {n} exists but the settings say standardize = false"
+                )));
+            }
+            return Ok(None);
+        }
+        let take = |name: &str| -> Result<Vec<f32>, BaselineError> {
+            let (s, v) = self.tensors.get(name).ok_or_else(|| {
+                self.error(format!(
+                    "tensor {name} is missing (the settings say standardize = true)"
+                ))
+            })?;
+            if *s != [width] {
+                return Err(
+                    self.error(format!("tensor {name} has shape {s:?}, expected [{width}]"))
+                );
+            }
+            Ok(v.clone())
+        };
+        let mean = take(names[0])?;
+        let std = take(names[1])?;
+        if let Some(i) = std.iter().position(|v| *v <= 0.0) {
+            return Err(self.error(format!(
+                "tensor input.std holds {} at index {i}; every value must be positive",
+                std[i]
+            )));
+        }
+        Ok(Some(Standardizer { mean, std, clip }))
+    }
+
     /// The network saved under `prefix`, with layer widths `sizes`.
     fn network(&self, prefix: &str, sizes: &[usize]) -> Result<Mlp, BaselineError> {
         let mut layers = Vec::new();
@@ -522,6 +563,7 @@ fn save_file(
     kind: BaselineKind,
     settings: &impl serde::Serialize,
     networks: &[(&str, &Mlp)],
+    input: Option<&Standardizer>,
 ) -> Result<(), BaselineError> {
     use safetensors::tensor::TensorView;
     let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
@@ -539,6 +581,11 @@ fn save_file(
                 bytes(&layer.bias),
             ));
         }
+    }
+    if let Some(st) = input {
+        let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        buffers.push(("input.mean".into(), vec![st.mean.len()], bytes(&st.mean)));
+        buffers.push(("input.std".into(), vec![st.std.len()], bytes(&st.std)));
     }
     let bad = |e: safetensors::SafeTensorError| file_error(path, e.to_string());
     let mut views = Vec::new();

@@ -18,7 +18,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::mlp::{Adam, Grads, Mlp, Trace};
+use super::mlp::{Adam, Grads, Mlp, Standardizer, Trace};
 use super::{
     check_hidden, check_shape, check_training, observations, save_file, Authority, BaselineError,
     BaselineKind, NetworkFile,
@@ -44,6 +44,12 @@ pub struct RndSettings {
     pub lr: f64,
     /// Seed of both initialisations and the batches.
     pub seed: u64,
+    /// Standardise each input dimension by the training observations' mean and standard
+    /// deviation and clip to `[-5, 5]`, as RND's observation normalisation (Burda et al.).
+    /// Off by default: on L2-normalised embeddings it made held-out in-distribution steps
+    /// cross `lambda` more often in our synthetic checks (the predictor fits standardised
+    /// noise), with out-of-distribution detection unchanged.
+    pub standardize: bool,
     /// `lambda = lambda_multiple x mean training score`.
     pub lambda_multiple: f64,
     /// `W_rec`: consecutive evaluations with `m_t <= lambda` before the policy resumes.
@@ -59,6 +65,7 @@ impl Default for RndSettings {
             batch: 100,
             lr: 1e-3,
             seed: 0,
+            standardize: false,
             lambda_multiple: 2.0,
             dwell: 5,
         }
@@ -98,6 +105,9 @@ impl RndSettings {
     }
 }
 
+/// The clip bound of RND's standardised observations.
+const CLIP: f32 = 5.0;
+
 /// `‖a − b‖²` in f64.
 fn squared(a: &[f32], b: &[f32]) -> f64 {
     a.iter()
@@ -127,6 +137,8 @@ pub struct RndFit {
     pub mean_score: f64,
     /// Training samples (steps).
     pub samples: usize,
+    /// The input standardisation of both networks (`settings.standardize`).
+    pub input: Option<Standardizer>,
     /// `f_targ` (frozen).
     pub target: Mlp,
     /// `f_pred`.
@@ -156,9 +168,16 @@ impl RndFit {
         progress: &mut dyn FnMut(usize, f64),
     ) -> Result<Self, BaselineError> {
         settings.validate()?;
-        let (views, dim, x) = observations(trajectories)?;
+        let (views, dim, mut x) = observations(trajectories)?;
         let width = views * dim;
         let n = x.len() / width;
+        let input = settings
+            .standardize
+            .then(|| Standardizer::fit(&x, width, Some(CLIP)));
+        if let Some(st) = &input {
+            let raw = x.clone();
+            st.apply(&raw, &mut x);
+        }
         let sizes = settings.sizes(width);
         let target = Mlp::new(&sizes, &mut Rng::new(settings.seed));
         let mut predictor = Mlp::new(&sizes, &mut Rng::new(settings.seed ^ 0x0DD5_EED0_F00D_0001));
@@ -218,6 +237,7 @@ impl RndFit {
             // f32 precision: the value goes through the JSON settings and must load equal.
             mean_score: mean_score(&scores) as f32 as f64,
             samples: n,
+            input,
             target,
             predictor,
         })
@@ -236,8 +256,10 @@ impl RndFit {
         target: &mut Trace,
         predictor: &mut Trace,
     ) -> f64 {
-        self.target.forward(observation, 1, target);
-        self.predictor.forward(observation, 1, predictor);
+        let input = self.input.as_ref();
+        self.target.forward_with(observation, 1, input, target);
+        self.predictor
+            .forward_with(observation, 1, input, predictor);
         squared(predictor.output(), target.output())
     }
 
@@ -276,6 +298,7 @@ impl RndFit {
             BaselineKind::Rnd,
             &stored,
             &[("target", &self.target), ("predictor", &self.predictor)],
+            self.input.as_ref(),
         )
     }
 
@@ -299,12 +322,14 @@ impl RndFit {
         let sizes = s.settings.sizes(s.views * s.dim);
         let target = file.network("target", &sizes)?;
         let predictor = file.network("predictor", &sizes)?;
+        let input = file.input(s.settings.standardize, s.views * s.dim, Some(CLIP))?;
         Ok(Self {
             settings: s.settings,
             views: s.views,
             dim: s.dim,
             mean_score: s.mean_score as f32 as f64,
             samples: s.samples,
+            input,
             target,
             predictor,
         })

@@ -56,9 +56,32 @@ fn crafted_lazydagger(start: Mode) -> LazyDagger {
         samples: 0,
         unsafe_fraction: 0.0,
         train_accuracy: 1.0,
+        input: None,
         classifier,
     };
     LazyDagger::new(fit, start)
+}
+
+#[test]
+fn standardizer_matches_hand_computed_statistics() {
+    // Rows [1, 2], [3, 2]: mean [2, 2], population std [1, 0 -> 1 (constant dimension)].
+    let st = Standardizer::fit(&[1.0, 2.0, 3.0, 2.0], 2, None);
+    assert_eq!(
+        (st.mean.clone(), st.std.clone()),
+        (vec![2.0, 2.0], vec![1.0, 1.0])
+    );
+    let mut out = [0.0; 4];
+    st.apply(&[5.0, 2.0, -4.0, 3.5], &mut out);
+    assert_eq!(out, [3.0, 0.0, -6.0, 1.5]);
+    let clipped = Standardizer {
+        clip: Some(2.0),
+        ..st
+    };
+    clipped.apply(&[5.0, 2.0, -4.0, 3.5], &mut out);
+    assert_eq!(out, [2.0, 0.0, -2.0, 1.5]);
+    // Rows [0], [4]: std 2.
+    let st = Standardizer::fit(&[0.0, 4.0], 1, None);
+    assert_eq!((st.mean[0], st.std[0]), (2.0, 2.0));
 }
 
 #[test]
@@ -304,6 +327,7 @@ fn rnd_with_lambda(mean: f64, dwell: usize) -> RndDagger {
         dim: 2,
         mean_score: mean,
         samples: 1,
+        input: None,
         target: net.clone(),
         predictor: net,
     };
@@ -410,12 +434,26 @@ fn rnd_lambda_is_twice_the_mean_training_score_of_a_naive_reference() {
         out_dim: 3,
         steps: 20,
         batch: 2,
+        standardize: true,
         ..Default::default()
     };
     let fit = RndFit::fit(&[t], &settings).unwrap();
+    // RND's observation normalisation by hand: per-dimension mean and population standard
+    // deviation of the three normalised rows, then clipped to [-5, 5].
+    let rows: Vec<Vec<f64>> = (0..3)
+        .map(|s| naive_normalised(&emb[s * 4..(s + 1) * 4], 2, 2))
+        .collect();
+    let mean: Vec<f64> = (0..4)
+        .map(|k| rows.iter().map(|r| r[k]).sum::<f64>() / 3.0)
+        .collect();
+    let sd: Vec<f64> = (0..4)
+        .map(|k| (rows.iter().map(|r| (r[k] - mean[k]).powi(2)).sum::<f64>() / 3.0).sqrt())
+        .collect();
     let scores: Vec<f64> = (0..3)
         .map(|s| {
-            let x = naive_normalised(&emb[s * 4..(s + 1) * 4], 2, 2);
+            let x: Vec<f64> = (0..4)
+                .map(|k| ((rows[s][k] - mean[k]) / sd[k]).clamp(-5.0, 5.0))
+                .collect();
             let a = naive_forward(&fit.target, &x);
             let b = naive_forward(&fit.predictor, &x);
             a.iter()
@@ -561,6 +599,7 @@ fn small_rnd(seed: u64) -> RndFit {
         steps: 30,
         batch: 16,
         seed,
+        standardize: true,
         ..Default::default()
     };
     RndFit::fit(&synthetic::trajectories(&spec), &settings).unwrap()
@@ -712,6 +751,12 @@ fn bad_files_are_named_errors() {
         e.contains("classifier.0.weight has shape [8, 32], expected [9, 32]"),
         "{e}"
     );
+
+    let mut unstandardized = small_rnd(1);
+    unstandardized.input = None;
+    unstandardized.save(&p).unwrap();
+    let e = err(&p);
+    assert!(e.contains("tensor input.mean is missing"), "{e}");
 
     let mut settings = lazy.clone();
     settings.settings.tau_auto = -1.0;
