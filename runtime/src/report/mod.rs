@@ -505,6 +505,34 @@ pub fn write_html(report: &Report, path: &Path) -> Result<(), ReportError> {
     })
 }
 
+/// The rollout most worth drawing among `recordings` (files, or directories of `*.mcap`): the
+/// first with a cut-in by the monitor followed by a cut-out by the monitor (a whole handoff
+/// cycle), else the one with the most switches (the first of equals), else the first; `None`
+/// for no recordings.
+pub fn choose_rollout<P: AsRef<Path>>(recordings: &[P]) -> Result<Option<PathBuf>, ReportError> {
+    let mut best: Option<(usize, PathBuf)> = None;
+    for path in crate::recording::expand_paths(recordings)? {
+        let tl = timeline(&Recording::open(&path)?)?;
+        let by_monitor = |to: Authority| {
+            tl.switches
+                .iter()
+                .position(|s| s.to == to && s.cause == "monitor")
+        };
+        if let Some(cut_in) = by_monitor(Authority::Operator) {
+            let cycle = tl.switches[cut_in..]
+                .iter()
+                .any(|s| s.to == Authority::Policy && s.cause == "monitor");
+            if cycle {
+                return Ok(Some(path));
+            }
+        }
+        if best.as_ref().is_none_or(|(n, _)| tl.switches.len() > *n) {
+            best = Some((tl.switches.len(), path));
+        }
+    }
+    Ok(best.map(|(_, p)| p))
+}
+
 /// Distinct values in order of first appearance.
 fn ordered<'a>(values: impl Iterator<Item = &'a str>) -> Vec<String> {
     let mut out: Vec<String> = Vec::new();

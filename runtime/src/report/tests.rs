@@ -590,3 +590,33 @@ fn steps_out_of_order_are_refused_by_name() {
         "{e}"
     );
 }
+
+#[test]
+fn the_chosen_rollout_has_a_whole_monitor_cycle() {
+    // The synthetic episode's switches at even steps are the monitor's, at odd steps the
+    // operator's.
+    let episode = |dir: &Path, index: u64, operator: Vec<std::ops::Range<u64>>| {
+        let mut ep = SyntheticEpisode::rollout();
+        ep.episode = index;
+        ep.operator = operator;
+        recorded(dir, &ep)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let none = episode(dir.path(), 0, vec![]);
+    // Cut-ins by the operator (11, 31) and by the monitor (40), cut-outs by the operator only.
+    let manual = episode(dir.path(), 1, vec![11..25, 31..35, 40..60]);
+    let cycle = episode(dir.path(), 2, vec![10..20]);
+    assert_eq!(
+        choose_rollout(&[&none, &manual, &cycle]).unwrap(),
+        Some(cycle.clone())
+    );
+    assert_eq!(choose_rollout(&[dir.path()]).unwrap(), Some(cycle));
+    // Without a whole cycle: the most switches.
+    assert_eq!(
+        choose_rollout(&[&none, &manual]).unwrap(),
+        Some(manual.clone())
+    );
+    assert_eq!(choose_rollout(&[&none]).unwrap(), Some(none));
+    let empty: [&Path; 0] = [];
+    assert_eq!(choose_rollout(&empty).unwrap(), None);
+}
