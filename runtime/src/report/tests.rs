@@ -605,7 +605,7 @@ fn the_chosen_rollout_has_a_whole_monitor_cycle() {
     let none = episode(dir.path(), 0, vec![]);
     // Cut-ins by the operator (11, 31) and by the monitor (40), cut-outs by the operator only.
     let manual = episode(dir.path(), 1, vec![11..25, 31..35, 40..60]);
-    let cycle = episode(dir.path(), 2, vec![10..20]);
+    let cycle = episode(dir.path(), 2, std::iter::once(10..20).collect());
     assert_eq!(
         choose_rollout(&[&none, &manual, &cycle]).unwrap(),
         Some(cycle.clone())
