@@ -12,6 +12,7 @@ use engine::baselines::{
 use engine::trajectory::{expand_paths, Role, Trajectory};
 use engine::Config;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use runtime::recording::encode::Keep;
 
 /// `baseline` subcommands.
 #[derive(Debug, Subcommand)]
@@ -36,10 +37,16 @@ pub struct FitArgs {
     /// The baseline file to write (replaced whole).
     #[arg(long)]
     out: PathBuf,
-    /// Trajectory files or directories of them (safetensors). For LazyDAgger use
-    /// demonstrations the policy was not trained on where possible (its unsafe examples).
+    /// Trajectory files or directories of them (safetensors), or with --policy recordings
+    /// (MCAP files or directories). For LazyDAgger use demonstrations the policy was not
+    /// trained on where possible (its unsafe examples).
     #[arg(required = true)]
     trajectories: Vec<PathBuf>,
+    /// Re-encode recordings (demonstrations, intervention segments; successful ones) with this
+    /// policy package, as `calibrate --policy` does: embeddings and, for LazyDAgger, the
+    /// proposals the policy makes at every recorded step.
+    #[arg(long)]
+    policy: Option<PathBuf>,
     /// Seed of the initialisation and the batches.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -116,10 +123,26 @@ fn fit(a: FitArgs) -> Result<()> {
         BaselineKind::LazyDagger => Role::Query { chunk_steps: 1 },
         BaselineKind::Rnd => Role::Memory,
     };
-    let paths = expand_paths(&a.trajectories)?;
-    let mut trajectories = Vec::with_capacity(paths.len());
-    for p in &paths {
-        let t = Trajectory::load(p, role)?;
+    let loaded = match &a.policy {
+        Some(package) => {
+            let keep = match a.kind {
+                BaselineKind::LazyDagger => Keep::Proposals,
+                BaselineKind::Rnd => Keep::Memory,
+            };
+            crate::engine_cmds::encode_recordings(package, &a.trajectories, keep)?
+        }
+        None => {
+            let paths = expand_paths(&a.trajectories)?;
+            let mut out = Vec::with_capacity(paths.len());
+            for p in &paths {
+                out.push(Trajectory::load(p, role)?);
+            }
+            out
+        }
+    };
+    let mut trajectories = Vec::with_capacity(loaded.len());
+    for t in loaded {
+        let p = &t.path;
         if t.views != config.monitor.views {
             bail!(
                 "{}: C = {} views but {} sets monitor.views = {}",

@@ -372,7 +372,11 @@ fn open_monitor(
 
 /// Re-encodes recordings with a policy package (`memory build --policy`, `calibrate
 /// --policy`): demonstrations and intervention segments only, successful ones only.
-fn encode_recordings(package: &Path, args: &[PathBuf], keep: Keep) -> Result<Vec<Trajectory>> {
+pub(crate) fn encode_recordings(
+    package: &Path,
+    args: &[PathBuf],
+    keep: Keep,
+) -> Result<Vec<Trajectory>> {
     let mut policy =
         policy_adapters::Policy::load(package, &policy_adapters::LoadOptions::default())
             .with_context(|| format!("cannot load the policy package {}", package.display()))?;

@@ -91,3 +91,68 @@ fn baseline_fit_writes_files_that_open_as_monitors() {
     assert!(e.contains("dwell (W_rec) = 0"), "{e}");
     assert!(!out.exists());
 }
+
+#[test]
+fn baseline_fit_re_encodes_recordings_with_a_policy() {
+    use runtime::record::RecordSink;
+    use runtime::recording::synthetic::SyntheticEpisode;
+    use runtime::recording::{McapSink, Recording, WriterOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let w = dir.path();
+    let pkg = w.join("pkg");
+    run_ok(
+        super::fixtures::python()
+            .arg(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../runtime/tests/stage2_package.py"),
+            )
+            .arg("make")
+            .arg(&pkg),
+    );
+    let demos = w.join("demos");
+    let mut sink = McapSink::new(&demos, "run", WriterOptions::default()).unwrap();
+    for e in 0..2 {
+        let mut d = SyntheticEpisode::demonstration();
+        d.episode = e;
+        d.seed = 5 + e;
+        for r in &d.records().0 {
+            sink.write(r).unwrap();
+        }
+    }
+    sink.close().unwrap();
+    // The independent expectation: the recorded /step actions, read back from the files.
+    let mut steps = 0;
+    let mut low = vec![f64::INFINITY; 14];
+    let mut high = vec![f64::NEG_INFINITY; 14];
+    for p in runtime::recording::expand_paths(&[&demos]).unwrap() {
+        let rec = Recording::open(&p).unwrap();
+        steps += rec.steps.len();
+        for s in &rec.steps {
+            for k in 0..14 {
+                low[k] = low[k].min(s.action[k] as f64);
+                high[k] = high[k].max(s.action[k] as f64);
+            }
+        }
+    }
+    let cfg = write_config(w, "c.toml", "[monitor]\nviews = 2\nchunk_steps = 8\n");
+    for kind in ["lazydagger", "rnd"] {
+        let out = w.join(format!("{kind}.safetensors"));
+        run_ok(
+            bin()
+                .args(["baseline", "fit", "--kind", kind, "--config"])
+                .arg(&cfg)
+                .arg("--out")
+                .arg(&out)
+                .args(["--steps", "10", "--hidden", "8", "--policy"])
+                .arg(&pkg)
+                .arg(&demos),
+        );
+        match Baseline::load(&out).unwrap() {
+            Baseline::LazyDagger(f) => {
+                assert_eq!((f.views, f.samples, f.action_dim), (2, steps, 14));
+                assert_eq!((f.low.clone(), f.high.clone()), (low.clone(), high.clone()));
+            }
+            Baseline::Rnd(f) => assert_eq!((f.views, f.samples), (2, steps)),
+        }
+    }
+}
