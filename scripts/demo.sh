@@ -1,40 +1,35 @@
 #!/usr/bin/env bash
-# The main job on the bundled example data: build a visual-action memory from demonstrations,
-# calibrate per-mode thresholds on held-out demonstrations, and replay two recorded rollouts
-# through the monitor (a nominal one, and one where the scene is perturbed mid-task so the
-# policy must hand control to the operator and get it back).
+# The main job: the whole method on the simulated bimanual PiPER rig (`autointervene sim demo`):
+# expert demonstrations, the initial policy (ACT by default), its visual-action memory and
+# calibrated thresholds, deployment under perturbations where the monitor hands control to the
+# scripted operator and back, the retained intervention segments, adaptation rounds R1 and R2,
+# the "Human" and "Additional Full Data" baselines, and unassisted success per round with 95%
+# Wilson intervals (out/sim-demo/results.md). Resumable: run it again after an interruption.
 #
-#   scripts/demo.sh            (writes into out/)
+#   scripts/demo.sh                 the default run (potato_transfer, ACT, R0..R2)
+#   scripts/demo.sh --quick         every stage at toy sizes, a few minutes
+#   scripts/demo.sh --head diffusion --all-tasks --out out/dp    (any `sim demo` option)
+#
+# Installs what it needs first: Debian packages (libclang for the build's V4L2 bindings, Mesa's
+# EGL for the simulator's headless rendering, python3-venv) and a Python venv in .venv with
+# scripts/requirements-demo.txt (torch for training, onnxruntime, mujoco; about 5 GB).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The binary includes the simulator, which links libmujoco (from the mujoco wheel, into .venv).
-scripts/setup-mujoco.sh
-cargo build --release -q -p autointervene
-bin=target/release/autointervene
-data=examples/data
-mkdir -p out
-
-"$bin" memory build --config examples/config.toml --out out/example.aimem "$data/demos"
-"$bin" memory info out/example.aimem
-"$bin" calibrate --config examples/config.toml --memory out/example.aimem \
-  --out out/thresholds.json "$data/calibration"
-echo "thresholds (out/thresholds.json):"
-cat out/thresholds.json
-
-for rollout in nominal perturbed; do
-  "$bin" replay --config examples/config.toml --memory out/example.aimem \
-    --thresholds out/thresholds.json --start policy "$data/rollouts/$rollout.safetensors" \
-    > "out/$rollout.jsonl"
-  python3 - "out/$rollout.jsonl" <<'PY'
-import json, sys
-events = [json.loads(line) for line in open(sys.argv[1])]
-switches = [(e["frame"], e["authority"]) for prev, e in zip([None] + events, events)
-            if prev is not None and prev["authority"] != e["authority"]]
-op = sum(1 for e in events if e["mode"] == "operator")
-print(f"{sys.argv[1]}: {len(events)} evaluations, {op} under operator control")
-for frame, who in switches:
-    print(f"  frame {frame}: control -> {who}")
-if not switches:
-    print("  the policy kept control throughout")
-PY
+missing=""
+for p in libclang-dev libegl1 libegl-mesa0 libgl1-mesa-dri python3-venv; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"
 done
+if [ -n "$missing" ]; then
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $missing
+fi
+[ -x .venv/bin/python ] || python3 -m venv .venv
+if ! .venv/bin/python -c 'import torch, onnx, onnxruntime, safetensors, mujoco' 2>/dev/null; then
+  echo "== pip install -r scripts/requirements-demo.txt"
+  .venv/bin/python -m pip install -q -r scripts/requirements-demo.txt
+fi
+scripts/setup-mujoco.sh
+source scripts/test-env.sh
+cargo build --release -q -p autointervene
+exec target/release/autointervene sim demo "$@"

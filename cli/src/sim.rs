@@ -56,8 +56,13 @@ pub enum MonitorKind {
     /// The policy alone (unassisted success): the monitor only scores and nobody takes over;
     /// a fault holds the arms until the time limit.
     None,
-    /// The AutoIntervene monitor (support and risk against the calibrated thresholds).
+    /// The AutoIntervene monitor (support and risk against the calibrated thresholds; see
+    /// --ablation).
     Autointervene,
+    /// LazyDAgger (a fitted `baseline fit --kind lazydagger` file in --baseline).
+    Lazydagger,
+    /// RND-DAgger (a fitted `baseline fit --kind rnd` file in --baseline; --dwell sets W_rec).
+    Rnd,
     /// The paper's "Human" baseline: the monitor only scores; the observing expert switches.
     Human,
 }
@@ -120,6 +125,17 @@ pub struct PolicyArgs {
     /// Who decides the handoffs.
     #[arg(long, value_enum, default_value = "autointervene")]
     pub monitor: MonitorKind,
+    /// AutoIntervene without one of its parts: full, no_visual_support, no_action_risk,
+    /// no_window_updates (the paper's ablations).
+    #[arg(long, default_value = "full")]
+    pub ablation: String,
+    /// LazyDAgger / RND-DAgger: the fitted baseline file (`autointervene baseline fit`).
+    #[arg(long, value_name = "FILE")]
+    pub baseline: Option<PathBuf>,
+    /// RND-DAgger: W_rec, consecutive low-novelty evaluations before the hand-back (default:
+    /// the file's).
+    #[arg(long)]
+    pub dwell: Option<usize>,
     /// Human baseline: seconds from a failure becoming visible to the take-over.
     #[arg(long, default_value_t = 0.8)]
     pub reaction_s: f64,
@@ -379,26 +395,58 @@ fn prepare(a: &PolicyArgs) -> Result<(DeployConfig, Prepared)> {
         &a.policy,
         &LoadOptions::default(),
     )?;
-    let (policy, mut monitor, memory, thresholds) = (
+    let (policy, mut monitor, memory, mut thresholds) = (
         opened.policy,
         opened.monitor,
         opened.memory,
         opened.thresholds,
     );
-    let mode = match a.monitor {
-        MonitorKind::Autointervene => Some(ExpertMode::Operator),
-        MonitorKind::Human => {
-            monitor.set_switching(false);
-            Some(ExpertMode::Human(HumanDelays {
-                reaction: Duration::from_secs_f64(a.reaction_s),
-                handback: Duration::from_secs_f64(a.handback_s),
-            }))
-        }
-        MonitorKind::None => {
-            monitor.set_switching(false);
-            None
-        }
+    let ablation = engine::monitor::Ablation::parse(&a.ablation)
+        .map_err(|e| anyhow::anyhow!("--ablation: {e}"))?;
+    if ablation != engine::monitor::Ablation::default() && a.monitor != MonitorKind::Autointervene {
+        bail!("--ablation applies to --monitor autointervene only");
+    }
+    monitor.set_ablation(ablation);
+    let baseline_kind = match a.monitor {
+        MonitorKind::Lazydagger => Some(engine::baselines::BaselineKind::LazyDagger),
+        MonitorKind::Rnd => Some(engine::baselines::BaselineKind::Rnd),
+        _ => None,
     };
+    if baseline_kind.is_none() && (a.baseline.is_some() || a.dwell.is_some()) {
+        bail!("--baseline and --dwell apply to --monitor lazydagger or rnd only");
+    }
+    let (mode, monitor): (Option<ExpertMode>, Box<dyn engine::monitor::HandoffMonitor>) =
+        match a.monitor {
+            MonitorKind::Autointervene => (Some(ExpertMode::Operator), Box::new(monitor)),
+            MonitorKind::Human => {
+                monitor.set_switching(false);
+                let delays = HumanDelays {
+                    reaction: Duration::from_secs_f64(a.reaction_s),
+                    handback: Duration::from_secs_f64(a.handback_s),
+                };
+                (Some(ExpertMode::Human(delays)), Box::new(monitor))
+            }
+            MonitorKind::None => {
+                monitor.set_switching(false);
+                (None, Box::new(monitor))
+            }
+            MonitorKind::Lazydagger | MonitorKind::Rnd => {
+                let kind = baseline_kind.expect("a baseline kind");
+                let path = a
+                    .baseline
+                    .as_deref()
+                    .with_context(|| format!("--monitor {kind} needs --baseline FILE"))?;
+                let options = engine::baselines::OpenOptions {
+                    dwell: a.dwell,
+                    ..engine::baselines::OpenOptions::default()
+                };
+                let b = engine::baselines::open_baseline(kind, path, &options)
+                    .with_context(|| format!("opening the baseline {}", path.display()))?;
+                // The recorded thresholds are the baseline's, in its reading.
+                thresholds = b.thresholds();
+                (Some(ExpertMode::Operator), b.into_monitor(options.start))
+            }
+        };
     let cameras = policy.config().cameras.clone();
     let sim_cameras = sim::camera::CAMERA_NAMES;
     if cameras.len() != sim_cameras.len() {
@@ -411,7 +459,7 @@ fn prepare(a: &PolicyArgs) -> Result<(DeployConfig, Prepared)> {
     }
     let deployed = Deployed::from_files(
         Box::new(policy),
-        Box::new(monitor),
+        monitor,
         &memory,
         Some(thresholds),
         &a.policy,

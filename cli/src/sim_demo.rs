@@ -85,7 +85,7 @@ pub struct DemoArgs {
     #[arg(long)]
     pub time_limit_s: Option<f64>,
     /// A few-minute run of every stage at toy sizes (CI): 3+2 demonstrations, 1 extra, 48x64
-    /// cameras, 24x32 network input, 40 training steps, 2 evaluation rollouts, 20 s episodes,
+    /// cameras, 24x32 network input, 40 training steps, 2 evaluation rollouts, 30 s episodes,
     /// one round.
     #[arg(long)]
     pub quick: bool,
@@ -160,7 +160,7 @@ impl Plan {
             seed: a.seed,
             human: !a.no_human,
             additional: !a.no_additional,
-            time_limit_s: a.time_limit_s.or(if q { Some(20.0) } else { None }),
+            time_limit_s: a.time_limit_s.or(if q { Some(30.0) } else { None }),
         };
         if p.rounds == 0 {
             bail!("--rounds must be at least 1");

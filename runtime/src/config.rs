@@ -70,6 +70,10 @@ pub struct RuntimeConfig {
     pub record_commands: bool,
     /// Episodes to run (`deploy`).
     pub episodes: u64,
+    /// End the episode (as `failure`, judged by `handoff_cycles`) after this many complete
+    /// handoff cycles, i.e. hand-backs to the policy by the monitor or the operator (the
+    /// paper's handoff protocol stops at five); 0: no limit.
+    pub max_handoff_cycles: u64,
 }
 
 impl Default for RuntimeConfig {
@@ -87,6 +91,7 @@ impl Default for RuntimeConfig {
             recorder_queue: 4096,
             record_commands: true,
             episodes: 1,
+            max_handoff_cycles: 0,
         }
     }
 }

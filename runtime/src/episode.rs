@@ -192,6 +192,8 @@ struct Episode {
     wall0: Instant,
     commands: Vec<OperatorCommand>,
     world: Vec<WorldEvent>,
+    /// Hand-backs to the policy by the monitor or the operator (complete handoff cycles).
+    handbacks: u64,
 }
 
 /// The first step whose authority is still open: the current step when its row has not been
@@ -347,6 +349,7 @@ impl Loop {
             wall0: Instant::now(),
             commands: Vec::new(),
             world: Vec::new(),
+            handbacks: 0,
         };
         let d = self.deployed.as_ref();
         self.recorder
@@ -437,6 +440,10 @@ impl Loop {
                     ep.end = Some((o, "checker"));
                 } else if now.saturating_sub(ep.t0) >= limit {
                     ep.end = Some((Outcome::Timeout, "time_limit"));
+                } else if self.cfg.runtime.max_handoff_cycles > 0
+                    && ep.handbacks >= self.cfg.runtime.max_handoff_cycles
+                {
+                    ep.end = Some((Outcome::Failure, "handoff_cycles"));
                 }
             }
             if self.recorder.failed() && ep.end.is_none() {
@@ -511,6 +518,9 @@ impl Loop {
     }
 
     fn record_authority(&mut self, ep: &mut Episode, now: Duration, to: Authority, cause: &str) {
+        if to == Authority::Policy && (cause == "monitor" || cause == "operator") {
+            ep.handbacks += 1;
+        }
         self.recorder.send(Record::Authority(AuthorityRecord {
             time: now,
             step: next_step(ep),
@@ -732,6 +742,10 @@ impl Loop {
         ep.recorded = Some(step);
         if ep.authority == Authority::Operator {
             ep.stats.operator_steps += 1;
+            if let Some(d) = &self.deployed {
+                // A stopped worker is noticed (and faulted) by the next request.
+                let _ = d.worker.send(Job::OperatorAction { step, action });
+            }
         }
         self.recorder.send(Record::Step(StepRecord {
             step,

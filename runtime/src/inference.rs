@@ -52,6 +52,16 @@ pub enum Job {
     Force(Mode),
     /// A new episode: `HandoffMonitor::reset(start)` and `PolicyAdapter::reset`.
     NewEpisode(Mode),
+    /// `HandoffMonitor::observe_operator_action`: the action executed at `step` under
+    /// operator authority, sent when the step is recorded. The evaluation at a step decides who
+    /// executes it and so comes before its action: the evaluation of `step + 1` is the first to
+    /// see it (LazyDAgger's cut-out compares the background proposal with it).
+    OperatorAction {
+        /// The step.
+        step: u64,
+        /// The executed action (the leaders' positions), robot units.
+        action: [f32; ACTION_DIM],
+    },
 }
 
 /// A successful proposal.
@@ -171,6 +181,9 @@ impl Worker {
                         Job::NewEpisode(mode) => {
                             w.monitor.reset(mode);
                             w.adapter.reset();
+                        }
+                        Job::OperatorAction { step, action } => {
+                            w.monitor.observe_operator_action(step, &action)
                         }
                     }
                 }

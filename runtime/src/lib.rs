@@ -4,6 +4,7 @@
 //! * [`episode`]: the intervention loop ([`episode::Loop`]), one episode at a time;
 //! * [`identity`]: content hashes of the deployed policy and memory;
 //! * [`metrics`]: success rates with Wilson intervals;
+//! * [`handoff`]: cut-in / cut-out recall and precision and false triggers from ground truth;
 //! * [`inference`]: the worker thread that owns the policy adapter and the monitor;
 //! * [`recorder`]: the recorder thread in front of a [`record::RecordSink`];
 //! * [`record`]: what the loop records;
@@ -21,6 +22,7 @@ pub mod adapt;
 pub mod config;
 pub mod episode;
 pub mod export;
+pub mod handoff;
 pub mod identity;
 pub mod inference;
 pub mod metrics;

@@ -471,6 +471,18 @@ pub fn deployed(
     knobs: Knobs,
     horizon: usize,
 ) -> crate::episode::Deployed {
+    deployed_with(cfg, memory, thresholds, knobs, horizon, |m| Box::new(m))
+}
+
+/// [`deployed`], with the monitor handed to `wrap` first (a test's probe around it).
+pub fn deployed_with(
+    cfg: &crate::config::DeployConfig,
+    memory: Arc<engine::memory::Memory>,
+    thresholds: engine::monitor::Thresholds,
+    knobs: Knobs,
+    horizon: usize,
+    wrap: impl FnOnce(engine::monitor::Monitor) -> Box<dyn engine::monitor::HandoffMonitor>,
+) -> crate::episode::Deployed {
     use engine::monitor::{Mode, Monitor};
     use engine::retrieval::{CpuBackend, CpuOptions};
     let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).expect("cpu backend");
@@ -488,7 +500,7 @@ pub fn deployed(
     };
     crate::episode::Deployed::new(
         Box::new(policy),
-        Box::new(monitor),
+        wrap(monitor),
         &memory,
         Some(thresholds),
         id("scripted"),

@@ -918,3 +918,131 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
     .unwrap();
     assert_eq!(n, rec.evaluations.len());
 }
+
+/// What [`Probe`] saw: the call, its step, the action (for `observe`).
+type ProbeLog = Arc<std::sync::Mutex<Vec<(&'static str, u64, Vec<f32>)>>>;
+
+/// Delegates to the monitor and logs the calls a baseline relies on, in order.
+struct Probe {
+    inner: Monitor,
+    log: ProbeLog,
+}
+
+impl engine::monitor::HandoffMonitor for Probe {
+    fn evaluate(
+        &mut self,
+        query: &engine::query::Query,
+        step: u64,
+    ) -> Result<&engine::monitor::Evaluation, engine::monitor::MonitorError> {
+        let mode = self.inner.authority();
+        self.log.lock().unwrap().push((
+            match mode {
+                Mode::Policy => "evaluate_policy",
+                Mode::Operator => "evaluate_operator",
+            },
+            step,
+            Vec::new(),
+        ));
+        self.inner.evaluate(query, step)
+    }
+    fn authority(&self) -> Mode {
+        self.inner.authority()
+    }
+    fn reset(&mut self, start: Mode) {
+        self.inner.reset(start)
+    }
+    fn force_authority(&mut self, mode: Mode) {
+        self.inner.force_authority(mode)
+    }
+    fn observe_operator_action(&mut self, step: u64, action: &[f32]) {
+        self.log
+            .lock()
+            .unwrap()
+            .push(("observe", step, action.to_vec()));
+    }
+}
+
+#[test]
+fn the_monitor_is_told_every_operator_action_before_the_next_evaluation() {
+    // The drift scenario: under operator authority the loop tells the monitor each step's
+    // executed action (LazyDAgger's cut-out compares the background proposal with it).
+    let cfg = config("[runtime]\ntime_limit_s = 8.0\n");
+    let th = calibrated(&cfg);
+    let knobs = Knobs::default();
+    let hands = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let mut op = recovering(&knobs, hands.clone());
+    let log: ProbeLog = Arc::default();
+    let probe_log = log.clone();
+    let deployed = testkit::deployed_with(&cfg, memory(), th, knobs, HORIZON, move |m| {
+        Box::new(Probe {
+            inner: m,
+            log: probe_log,
+        })
+    });
+    let sink = MemorySink::default();
+    let (mut env, mut rig) = BenchEnvironment::new();
+    *hands.lock().unwrap() = (0..2).map(|s| env.sim().arms[s][1].hand()).collect();
+    let mut lp = Loop::new(cfg, Some(deployed), Box::new(sink.clone()), true);
+    let mut parts = Parts {
+        env: &mut env,
+        rig: &mut rig,
+        operator: &mut op,
+    };
+    let summary = lp.run_episode(&mut parts, 0).unwrap();
+    lp.finish().unwrap();
+    let records = sink.records.lock().unwrap().clone();
+    let r = Run { records, summary };
+    assert_eq!(r.summary.end.stats.cut_ins, 1);
+    let log = log.lock().unwrap().clone();
+    let observed: Vec<(u64, Vec<f32>)> = log
+        .iter()
+        .filter(|e| e.0 == "observe")
+        .map(|e| (e.1, e.2.clone()))
+        .collect();
+    // Exactly the operator-executed steps, with the actions the recording holds.
+    let op_steps: Vec<(u64, Vec<f32>)> = steps(&r)
+        .iter()
+        .filter(|s| s.authority == Authority::Operator)
+        .map(|s| (s.step, s.action.clone()))
+        .collect();
+    assert!(!op_steps.is_empty());
+    assert_eq!(observed, op_steps);
+    // An evaluation at step t decides who executes step t (SPEC section 6), so it is made
+    // before step t's action exists: each background evaluation of step t comes after the
+    // operator's action of step t - 1 (the first one, one step after the cut-in, included).
+    for (i, e) in log.iter().enumerate() {
+        if e.0 == "evaluate_operator" {
+            assert!(
+                log[..i].iter().any(|o| o.0 == "observe" && o.1 + 1 == e.1),
+                "the evaluation of step {} before the action of step {}",
+                e.1,
+                e.1 - 1
+            );
+        }
+    }
+}
+
+#[test]
+fn an_episode_ends_after_the_configured_number_of_handoff_cycles() {
+    // The drift scenario has one cut-in and one cut-out; with max_handoff_cycles = 1 the
+    // episode ends at that hand-back, as a failure judged by `handoff_cycles`.
+    let cfg = config("[runtime]\ntime_limit_s = 8.0\nmax_handoff_cycles = 1\n");
+    let th = calibrated(&cfg);
+    let knobs = Knobs::default();
+    let hands = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let mut op = recovering(&knobs, hands.clone());
+    let r = run(cfg, th, knobs.clone(), &mut op, |env, _| {
+        *hands.lock().unwrap() = (0..2).map(|s| env.sim().arms[s][1].hand()).collect();
+    });
+    let changes = authority_changes(&r);
+    assert_eq!(changes.len(), 2, "{changes:?}");
+    assert_eq!(r.summary.end.judged_by, "handoff_cycles");
+    assert_eq!(r.summary.end.outcome, robot::operator::Outcome::Failure);
+    // It ends within a rig cycle of the hand-back, long before the 8 s limit (240 steps).
+    let back = changes[1].0;
+    assert!(
+        r.summary.end.steps <= back + 1,
+        "{} steps, hand-back at {back}",
+        r.summary.end.steps
+    );
+}
