@@ -50,7 +50,8 @@
 //!  "rollouts": [{"path": "out/rollouts/run-000003.mcap"}]}
 //! ```
 //!
-//! [`SuccessRow::from_recordings`] computes a row from a round's rollout recordings.
+//! [`SuccessRow::from_recordings`] computes a row from a round's rollout recordings and
+//! [`choose_rollout`] picks the rollout to draw.
 
 mod svg;
 pub mod timeline;
