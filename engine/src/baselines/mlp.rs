@@ -164,7 +164,7 @@ impl Mlp {
     }
 
     /// Backward pass: given `d loss / d output` (`[n][out]`) of the batch in `trace`, the
-    /// gradients of every weight and bias, in the layout of [`Mlp::parameters`].
+    /// gradients of every weight and bias, in the layout of [`Grads`] (per layer, as [`Mlp::layers`]).
     pub fn backward(&self, trace: &Trace, grad_out: &[f32], n: usize, grads: &mut Grads) {
         grads.resize_for(self);
         let mut delta = grad_out.to_vec();

@@ -7,7 +7,7 @@
 //! originals' low-dimensional observations, the observation here is the policy's visual
 //! embedding alone. The trained networks are small ReLU MLPs ([`mlp`]) trained with Adam in
 //! f32, deterministic for a seed, saved with their settings in one safetensors file
-//! ([`save`]/[`open`]).
+//! ([`Baseline::save`]/[`open`]).
 //!
 //! | | cut-in (to the operator) | cut-out (back to the policy) |
 //! |---|---|---|
