@@ -10,6 +10,7 @@ mod piper;
 mod policy;
 mod sim;
 mod sim_demo;
+mod sim_handoff;
 mod stage2;
 mod train;
 

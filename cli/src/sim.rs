@@ -48,6 +48,11 @@ pub enum SimCmd {
     /// memory rebuilt with each round's encoder, recalibration), "Additional Full Data", and
     /// unassisted success per round with 95% Wilson intervals. Resumable from its folder.
     Demo(Box<crate::sim_demo::DemoArgs>),
+    /// The paper's controlled handoff benchmark: every monitor (AutoIntervene, its ablations,
+    /// LazyDAgger, RND-DAgger with W_rec 5 and 30, the Human observer) on the same perturbed
+    /// and nominal episodes; cut-in and cut-out recall and precision and the false-trigger rate
+    /// from the simulator's ground truth (handoff.json, handoff.md, report.html).
+    Handoff(Box<crate::sim_handoff::HandoffArgs>),
 }
 
 /// Who decides the handoffs in a rollout.
@@ -295,6 +300,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
         SimCmd::Rollout(a) => rollout(*a),
         SimCmd::Eval(a) => eval(*a),
         SimCmd::Demo(a) => crate::sim_demo::run(*a),
+        SimCmd::Handoff(a) => crate::sim_handoff::run(*a),
     }
 }
 

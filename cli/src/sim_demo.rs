@@ -190,6 +190,11 @@ pub struct Row {
     pub control_data_s: f64,
     /// The evaluated policy package.
     pub policy: String,
+    /// Mean fraction of steps under operator authority in the evaluation (0 for unassisted
+    /// rollouts but for faults).
+    pub operator_fraction: f64,
+    /// Mean seconds under operator authority per evaluation rollout.
+    pub operator_s: f64,
 }
 
 /// DIR/results.json.
@@ -441,6 +446,8 @@ impl Task<'_> {
             by_perturbation: sum.by_perturbation,
             control_data_s,
             policy: s(&dir.join("policy")),
+            operator_fraction: sum.operator_fraction,
+            operator_s: sum.operator_s,
         })
     }
 
@@ -670,5 +677,53 @@ fn write_results(a: &DemoArgs, plan: &Plan, rows: &[Row]) -> Result<()> {
         markdown(rows)
     );
     crate::stage2::write_atomic(&a.out.join("results.md"), md.as_bytes())?;
+    // The HTML report: the table and plots, and the timeline of the first collection rollout
+    // with a whole handoff cycle.
+    let collections: Vec<PathBuf> = rows
+        .iter()
+        .map(|r| a.out.join(&r.task).join("r0/collect-autointervene"))
+        .filter(|d| d.is_dir())
+        .collect();
+    let rollout = if collections.is_empty() {
+        None
+    } else {
+        runtime::report::choose_rollout(&collections).unwrap_or(None)
+    };
+    let report = runtime::report::Report {
+        title: "AutoIntervene on the simulated rig".into(),
+        command,
+        seeds: vec![plan.seed],
+        notes: vec![
+            "Unassisted success on the deployment distribution (per episode one of the \
+             task's perturbations or none, equally likely), 95% Wilson intervals."
+                .into(),
+        ],
+        success: rows
+            .iter()
+            .map(|r| runtime::report::SuccessRow {
+                method: r.method.clone(),
+                round: if r.round == "-" {
+                    "R0".into()
+                } else {
+                    r.round.clone()
+                },
+                head: plan.head.clone(),
+                task: r.task.clone(),
+                condition: runtime::report::Condition::Mixed,
+                success: r.success,
+                operator_time_fraction: r.operator_fraction,
+                operator_time_s: r.operator_s,
+                control_data_s: Some(r.control_data_s),
+                by_perturbation: r.by_perturbation.clone(),
+            })
+            .collect(),
+        rollouts: rollout
+            .map(|path| runtime::report::RolloutRef { path, label: None })
+            .into_iter()
+            .collect(),
+        ..Default::default()
+    };
+    runtime::report::write_html(&report, &a.out.join("report.html"))
+        .context("writing the report")?;
     Ok(())
 }

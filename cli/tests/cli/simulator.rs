@@ -351,3 +351,93 @@ fn the_human_baseline_leaves_switching_to_the_observer() {
         .skip(1)
         .all(|s| s.authority == Authority::Policy));
 }
+
+/// The outcomes recorded in a `sim eval` folder's rollouts, read back from the MCAP files.
+fn recorded_successes(dir: &Path) -> (u64, u64) {
+    let mut n = (0, 0);
+    for f in files(dir).iter().filter(|f| f.ends_with(".mcap")) {
+        let rec = Recording::open(&dir.join(f)).unwrap();
+        n.0 += u64::from(rec.end.outcome == Outcome::Success);
+        n.1 += 1;
+    }
+    n
+}
+
+#[test]
+fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
+    let work = tempfile::tempdir().unwrap();
+    let out = work.path().join("demo");
+    let run = || run_ok(bin().args(["sim", "demo", "--quick", "--out"]).arg(&out));
+    run();
+    let results: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    let rows = results["rows"].as_array().unwrap();
+    let names: Vec<(String, String)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["method"].as_str().unwrap().to_string(),
+                r["round"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    let want = [
+        ("Initial", "R0"),
+        ("AutoIntervene", "R1"),
+        ("Human", "R1"),
+        ("Additional Full Data", "-"),
+    ];
+    assert_eq!(
+        names,
+        want.map(|(a, b)| (a.to_string(), b.to_string())).to_vec()
+    );
+    let task = out.join("potato_transfer");
+    // Each row's rate is what its evaluation's recordings say, 2 rollouts each.
+    for (row, dir) in
+        rows.iter()
+            .zip(["r0", "autointervene-r1", "human-r1", "additional-full-data"])
+    {
+        let (ok, n) = recorded_successes(&task.join(dir).join("eval"));
+        assert_eq!(n, 2, "{dir}");
+        assert_eq!(row["success"]["episodes"], n, "{dir}");
+        assert_eq!(row["success"]["successes"], ok, "{dir}");
+        assert!(task.join(dir).join("policy/policy.toml").is_file());
+        assert!(task.join(dir).join("memory.aimem").is_file());
+    }
+    // Initial's control data is the demonstrations' recorded time (3 demos of 30 Hz steps).
+    let mut demo_steps = 0;
+    for f in files(&task.join("demos/train")) {
+        demo_steps += Recording::open(&task.join("demos/train").join(f))
+            .unwrap()
+            .steps
+            .len();
+    }
+    let initial_s = rows[0]["control_data_s"].as_f64().unwrap();
+    assert!((initial_s - demo_steps as f64 / 30.0).abs() < 1e-9);
+    assert!(std::fs::read_to_string(out.join("results.md"))
+        .unwrap()
+        .contains("| potato_transfer | Initial | R0 |"));
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<svg") && html.contains("Additional Full Data"));
+
+    // A second run finds every stage done and writes the same table.
+    let before = std::fs::read(out.join("results.json")).unwrap();
+    let o = run();
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !log.contains("training "),
+        "nothing is trained again: {log}"
+    );
+    let after: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    let before: serde_json::Value = serde_json::from_slice(&before).unwrap();
+    assert_eq!(after["rows"], before["rows"]);
+    // Other settings in the same folder are refused.
+    let o = bin()
+        .args(["sim", "demo", "--quick", "--episodes", "3", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("other settings"));
+}
