@@ -164,7 +164,7 @@ impl Architecture {
             action_dim: crate::ACTION_DIM,
             horizon: opts.horizon,
             embedding_dim: opts.embedding_dim,
-            width: 32,
+            width: 16,
             keypoints: 32,
             d_model: 128,
             heads: 4,

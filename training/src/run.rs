@@ -242,9 +242,8 @@ pub fn train(
         .iter()
         .zip(&ds.example_sets)
         .filter(|(_, s)| **s == Set::New)
-        .map(|(w, _)| w)
-        .sum::<f64>()
-        / ds.example_weights.iter().sum::<f64>();
+        .fold(0.0, |acc, (w, _)| acc + w)
+        / ds.example_weights.iter().fold(0.0, |acc, w| acc + w);
 
     // Staging directory beside the output.
     let parent = opts
