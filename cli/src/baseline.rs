@@ -64,9 +64,10 @@ pub struct FitArgs {
     #[arg(long, value_delimiter = ',')]
     hidden: Option<Vec<usize>>,
     /// Standardise each input dimension by the training mean and standard deviation (RND
-    /// also clips to [-5, 5], as RND's observation normalisation); off by default.
+    /// also clips to [-5, 5], as RND's observation normalisation). Default: true for
+    /// lazydagger, false for rnd (engine::baselines documents the measurements behind both).
     #[arg(long)]
-    standardize: bool,
+    standardize: Option<bool>,
     /// LazyDAgger: tau_sup (safety threshold = tau_sup x sum of squared action ranges).
     #[arg(long, default_value_t = 0.008)]
     tau_sup: f64,
@@ -171,7 +172,9 @@ fn fit(a: FitArgs) -> Result<()> {
                 batch: a.batch,
                 lr: a.lr,
                 seed: a.seed,
-                standardize: a.standardize,
+                standardize: a
+                    .standardize
+                    .unwrap_or(LazyDaggerSettings::default().standardize),
                 max_action_lag: a.max_action_lag,
             };
             let pb = bar(s.steps as u64, "lazydagger classifier");
@@ -209,7 +212,7 @@ fn fit(a: FitArgs) -> Result<()> {
                 batch: a.batch,
                 lr: a.lr,
                 seed: a.seed,
-                standardize: a.standardize,
+                standardize: a.standardize.unwrap_or(RndSettings::default().standardize),
                 lambda_multiple: a.lambda_multiple,
                 dwell: a.dwell,
             };

@@ -53,6 +53,7 @@ fn baseline_fit_writes_files_that_open_as_monitors() {
             Baseline::LazyDagger(f) => {
                 assert_eq!((f.views, f.dim, f.action_dim, f.samples), (3, 32, 14, 120));
                 assert_eq!(f.settings.hidden, vec![16]);
+                assert!(f.settings.standardize && f.input.is_some());
             }
             Baseline::Rnd(f) => {
                 assert_eq!((f.views, f.dim, f.samples), (3, 32, 120));
@@ -80,11 +81,18 @@ fn baseline_fit_writes_files_that_open_as_monitors() {
         e.contains("C = 3 views") && e.contains("monitor.views = 2"),
         "{e}"
     );
-    // --standardize stores the input statistics.
+    // --standardize true stores the input statistics (RND's default is false, LazyDAgger's
+    // true).
     let st = dir.path().join("rnd-st.safetensors");
-    run_ok(fit("rnd", &st, "3").arg("--standardize"));
+    run_ok(fit("rnd", &st, "3").args(["--standardize", "true"]));
     match Baseline::load(&st).unwrap() {
         Baseline::Rnd(f) => assert!(f.settings.standardize && f.input.is_some()),
+        other => panic!("{other:?}"),
+    }
+    let st = dir.path().join("ld-raw.safetensors");
+    run_ok(fit("lazydagger", &st, "3").args(["--standardize", "false"]));
+    match Baseline::load(&st).unwrap() {
+        Baseline::LazyDagger(f) => assert!(!f.settings.standardize && f.input.is_none()),
         other => panic!("{other:?}"),
     }
     let e = run_err(fit("rnd", &out, "0").args(["--dwell", "0"]));

@@ -25,7 +25,8 @@
 //! `actions[t]`), so the classifier learns exactly the quantity the cut-out tests.
 //!
 //! Where this differs from the original: the observation is the normalised visual embedding
-//! (the query holds no state; see [`super`]); the policy is not trained here, so its
+//! (the query holds no state; see [`super`]), standardised per dimension by default
+//! ([`LazyDaggerSettings::standardize`] has the measurement that decided it); the policy is not trained here, so its
 //! discrepancies come from the proposals recorded in the trajectories (fit on demonstrations
 //! the policy was not trained on, such as the calibration set, to give the classifier the
 //! unsafe examples the original's 30 % held-out share gives it); the original executes the
@@ -66,8 +67,11 @@ pub struct LazyDaggerSettings {
     /// Seed of the initialisation and the batches.
     pub seed: u64,
     /// Standardise each input dimension by the training observations' mean and standard
-    /// deviation before the classifier (off by default, as in the original; an option for
-    /// embeddings whose views lie in a narrow cone).
+    /// deviation before the classifier. Not in the original (its low-dimensional states have
+    /// commensurate scales), but on by default: on the simulator's ACT embeddings (3 x 64,
+    /// about 2-7 % unsafe steps) the unstandardised classifier learned the majority class and
+    /// caught none of the held-out unsafe steps (0/31, 0/23), the standardised one 10/31 and
+    /// 14/23 (with 48 and 0 false alarms in about 1000 safe steps).
     pub standardize: bool,
     /// The operator action of step `s` serves an evaluation at step `t` if
     /// `0 <= t - s <= max_action_lag` (the live loop learns the operator's action of a step
@@ -85,7 +89,7 @@ impl Default for LazyDaggerSettings {
             batch: 100,
             lr: 1e-3,
             seed: 0,
-            standardize: false,
+            standardize: true,
             max_action_lag: 1,
         }
     }

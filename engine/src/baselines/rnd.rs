@@ -47,8 +47,9 @@ pub struct RndSettings {
     /// Standardise each input dimension by the training observations' mean and standard
     /// deviation and clip to `[-5, 5]`, as RND's observation normalisation (Burda et al.).
     /// Off by default: on L2-normalised embeddings it made held-out in-distribution steps
-    /// cross `lambda` more often in our synthetic checks (the predictor fits standardised
-    /// noise), with out-of-distribution detection unchanged.
+    /// cross `lambda` far more often (the simulator's ACT embeddings: 77 % of the held-out
+    /// demonstrations' steps instead of 8 %; synthetic checks likewise), the predictor fitting
+    /// standardised noise.
     pub standardize: bool,
     /// `lambda = lambda_multiple x mean training score`.
     pub lambda_multiple: f64,
