@@ -634,6 +634,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 None => toml::Table::new(),
             };
             crate::stage2::write_atomic(&engine_cfg, toml::to_string(&table)?.as_bytes())?;
+            if a.config.is_none() {
+                // Half the 40-step chunk per proposal (Diffusion Policy's 8 of 16). With the
+                // runtime's default 6, an ACT policy trained here stopped for good at the
+                // expert's short pauses: its chunk there holds still for about 10 steps and
+                // moves after, so each 6-action prefix ends where it began and the next
+                // proposal repeats it (BENCHMARKS.md, training).
+                rt.insert("actions_per_chunk".into(), toml::Value::Integer(20));
+            }
             if let Some(t) = plan.time_limit_s {
                 rt.insert("time_limit_s".into(), toml::Value::Float(t));
             } else if a.config.is_none() {

@@ -197,8 +197,9 @@ fn demos_are_loop_recordings_of_successful_expert_episodes_and_identical_for_a_s
     assert_eq!(again.commands, rec.commands);
 }
 
-fn rollout(monitor: &str, runtime: &str, out: &Path) -> Recording {
-    let work = out.parent().unwrap();
+/// A policy package (`sim_package.py`), its memory over the shared demonstrations and its
+/// thresholds on their calibration set, made once in `work`: (package, memory, thresholds).
+fn deployment(work: &Path) -> (PathBuf, PathBuf, PathBuf) {
     let pkg = work.join("pkg");
     if !pkg.exists() {
         run_ok(
@@ -235,6 +236,12 @@ fn rollout(monitor: &str, runtime: &str, out: &Path) -> Recording {
                 .arg(demos.join("calibration")),
         );
     }
+    (pkg, mem, th)
+}
+
+fn rollout(monitor: &str, runtime: &str, out: &Path) -> Recording {
+    let work = out.parent().unwrap();
+    let (pkg, mem, th) = deployment(work);
     let cfg = write_config(
         work,
         &format!("{monitor}.toml"),
@@ -440,4 +447,137 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("other settings"));
+}
+
+#[test]
+fn the_handoff_benchmark_runs_every_monitor_on_the_same_episodes() {
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    let (pkg, mem, th) = deployment(w);
+    let engine_cfg = w.join("engine.toml");
+    let demos = shared_demos();
+    let mut fitted = Vec::new();
+    for kind in ["lazydagger", "rnd"] {
+        let f = w.join(format!("{kind}.safetensors"));
+        run_ok(
+            bin()
+                .args([
+                    "baseline", "fit", "--kind", kind, "--steps", "50", "--config",
+                ])
+                .arg(&engine_cfg)
+                .arg("--policy")
+                .arg(&pkg)
+                .arg("--out")
+                .arg(&f)
+                .arg(demos.join("train")),
+        );
+        fitted.push(f);
+    }
+    let cfg = write_config(
+        w,
+        "deploy.toml",
+        &format!("{ROLLOUT_ENGINE}[runtime]\ntime_limit_s = 5.0\n"),
+    );
+    let out = w.join("handoff");
+    run_ok(
+        bin()
+            .args([
+                "sim",
+                "handoff",
+                "--task",
+                "transfer",
+                "--perturbation",
+                "box_shift",
+                "--rollouts",
+                "1",
+                "--seed",
+                "5",
+                "--width",
+                "48",
+                "--height",
+                "36",
+                "--policy",
+            ])
+            .arg(&pkg)
+            .arg("--memory")
+            .arg(&mem)
+            .arg("--thresholds")
+            .arg(&th)
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--lazydagger")
+            .arg(&fitted[0])
+            .arg("--rnd")
+            .arg(&fitted[1])
+            .arg("--out")
+            .arg(&out),
+    );
+    let table: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("handoff.json")).unwrap()).unwrap();
+    let rows = table["rows"].as_array().unwrap();
+    let methods: Vec<&str> = rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert_eq!(
+        methods,
+        [
+            "AutoIntervene",
+            "w/o visual support",
+            "w/o action risk",
+            "LazyDAgger",
+            "RND-DAgger (W_rec = 5)",
+            "RND-DAgger (W_rec = 30)",
+            "Human"
+        ]
+    );
+    let dirs = [
+        "autointervene",
+        "no-visual-support",
+        "no-action-risk",
+        "lazydagger",
+        "rnd-w5",
+        "rnd-w30",
+        "human",
+    ];
+    let mut layouts = Vec::new();
+    for (row, dir) in rows.iter().zip(dirs) {
+        for cond in ["perturbed", "nominal"] {
+            let d = out.join(format!("{dir}-{cond}"));
+            let names = files(&d)
+                .into_iter()
+                .filter(|f| f.ends_with(".mcap"))
+                .collect::<Vec<_>>();
+            assert_eq!(names, ["rollout-400000.mcap"], "{dir}-{cond}");
+            let rec = Recording::open(&d.join(&names[0])).unwrap();
+            // The protocol's limits reached every rollout's config.
+            assert!(rec.end.steps <= 5 * 30 + 1, "{}", rec.end.steps);
+            layouts.push((cond, rec.start.setup.seed));
+            if cond == "nominal" {
+                // The false-trigger rate of one nominal rollout: 1 if the monitor or the
+                // operator (the Human observer) took control, else 0 (a fault's hold and the
+                // episode's end are no cut-ins).
+                let triggered = rec.authority.iter().any(|a| {
+                    a.to == Authority::Operator && (a.cause == "monitor" || a.cause == "operator")
+                });
+                assert_eq!(
+                    row["metrics"]["false_trigger_rate"].as_f64(),
+                    Some(if triggered { 1.0 } else { 0.0 }),
+                    "{dir}"
+                );
+            }
+        }
+        assert_eq!(row["metrics"]["perturbed"], 1);
+        assert_eq!(row["metrics"]["nominal"], 1);
+    }
+    // The same layouts for every method.
+    for cond in ["perturbed", "nominal"] {
+        let seeds: Vec<_> = layouts
+            .iter()
+            .filter(|l| l.0 == cond)
+            .map(|l| l.1)
+            .collect();
+        assert!(seeds.windows(2).all(|w| w[0] == w[1]), "{cond}: {seeds:?}");
+    }
+    let md = std::fs::read_to_string(out.join("handoff.md")).unwrap();
+    assert!(md.contains("| RND-DAgger (W_rec = 30) |"));
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<svg") || html.contains("<table"));
 }
