@@ -887,13 +887,17 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
     )));
     let memory = memory();
     let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).unwrap();
-    let mut monitor = Monitor::new(
-        Box::new(backend),
-        &cfg.engine.monitor,
-        Some(th),
-        Mode::Policy,
-    )
-    .unwrap();
+    let log: ProbeLog = Arc::default();
+    let mut monitor = Probe {
+        inner: Monitor::new(
+            Box::new(backend),
+            &cfg.engine.monitor,
+            Some(th),
+            Mode::Policy,
+        )
+        .unwrap(),
+        log: log.clone(),
+    };
     let mut query = engine::query::Query::with_shape(3, testkit::DIM, 10, 14);
     let mut n = 0;
     runtime::recording::replay::replay(
@@ -917,6 +921,28 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
     )
     .unwrap();
     assert_eq!(n, rec.evaluations.len());
+    // The replay tells the monitor the operator's recorded actions as the loop did: every
+    // operator step before the last evaluation, each before the evaluation of the next step.
+    let log = log.lock().unwrap().clone();
+    let last = rec.evaluations.last().unwrap().frame;
+    let observed: Vec<(u64, Vec<f32>)> = log
+        .iter()
+        .filter(|e| e.0 == "observe")
+        .map(|e| (e.1, e.2.clone()))
+        .collect();
+    let expected: Vec<(u64, Vec<f32>)> = rec
+        .steps
+        .iter()
+        .filter(|s| s.authority == Authority::Operator && s.step < last)
+        .map(|s| (s.step, s.action.clone()))
+        .collect();
+    assert!(!expected.is_empty());
+    assert_eq!(observed, expected);
+    for (i, e) in log.iter().enumerate() {
+        if e.0 == "evaluate_operator" {
+            assert!(log[..i].iter().any(|o| o.0 == "observe" && o.1 + 1 == e.1));
+        }
+    }
 }
 
 /// What [`Probe`] saw: the call, its step, the action (for `observe`).

@@ -77,7 +77,17 @@ pub fn replay(
         .map(|(i, p)| (p.id, i))
         .collect();
     monitor.reset(start);
+    // The operator's executed actions reach the monitor as they did live: each operator
+    // step's action once its row is recorded, so the evaluation of step t sees those of the
+    // steps before t (LazyDAgger's cut-out compares them with the background proposal).
+    let mut fed = 0;
     for e in &rec.evaluations {
+        while let Some(s) = rec.steps.get(fed).filter(|s| s.step < e.frame) {
+            if s.authority == robot::rig::Authority::Operator {
+                monitor.observe_operator_action(s.step, &s.action);
+            }
+            fed += 1;
+        }
         let Some(&i) = by_id.get(&e.proposal) else {
             return Err(ReplayError::Mismatch {
                 path,
