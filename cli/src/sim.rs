@@ -832,25 +832,10 @@ pub const ROLLOUT_PREFIX: &str = "rollout";
 /// File-name prefix of demonstration recordings.
 pub const DEMO_PREFIX: &str = "demo";
 
-/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let mut tmp = tempfile::NamedTempFile::new_in(dir)
-        .with_context(|| format!("cannot write in {}", dir.display()))?;
-    tmp.write_all(bytes)?;
-    tmp.as_file().sync_all()?;
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt as _;
-        tmp.as_file()
-            .set_permissions(std::fs::Permissions::from_mode(0o644))?;
-    }
-    tmp.persist(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+/// Writes `bytes` to `path` whole or not at all (`fileio`: a temporary beside it, then a
+/// rename; only a regular file is replaced).
+fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    fileio::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn render(a: RenderArgs) -> Result<()> {

@@ -12,19 +12,10 @@ use runtime::adapt::{Examples, Item, Manifest};
 use runtime::recording::{expand_paths, Recording};
 use runtime::segments::{ExtractOptions, Extraction};
 
-/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
+/// Writes `bytes` to `path` whole or not at all (`fileio`: a temporary beside it, then a
+/// rename; only a regular file is replaced).
 pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    let mut tmp = tempfile::NamedTempFile::new_in(dir)
-        .with_context(|| format!("cannot write in {}", dir.display()))?;
-    tmp.write_all(bytes)?;
-    tmp.as_file().sync_all()?;
-    tmp.persist(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+    fileio::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn parse_fraction(s: &str) -> Result<f64, String> {
