@@ -558,6 +558,20 @@ fn run_with_env_script(
     Run { records, summary }
 }
 
+/// The drift scenario (see the test below) with `runtime` added to its [runtime] table: the
+/// run, its calibrated thresholds and the policy's knobs.
+fn drift(runtime: &str) -> (Run, Thresholds, Knobs) {
+    let cfg = config(&format!("[runtime]\ntime_limit_s = 8.0\n{runtime}"));
+    let th = calibrated(&cfg);
+    let knobs = Knobs::default();
+    let hands = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let mut op = recovering(&knobs, hands.clone());
+    let r = run(cfg, th, knobs.clone(), &mut op, |env, _| {
+        *hands.lock().unwrap() = (0..2).map(|s| env.sim().arms[s][1].hand()).collect();
+    });
+    (r, th, knobs)
+}
+
 #[test]
 fn the_monitor_cuts_in_on_a_drifting_policy_and_out_after_the_operator_recovers() {
     // Calibrated thresholds. At 3 s the policy starts proposing the left arm 0.15 rad off its
@@ -566,14 +580,7 @@ fn the_monitor_cuts_in_on_a_drifting_policy_and_out_after_the_operator_recovers(
     // demonstrated pose of 3 s (the followers track them), and lets go when the policy has
     // control again (from 4 s on it carries on with the task at the demonstrated pace); the
     // monitor cuts out after L_op = 2 accepted background evaluations.
-    let cfg = config("[runtime]\ntime_limit_s = 8.0\n");
-    let th = calibrated(&cfg);
-    let knobs = Knobs::default();
-    let hands = Arc::new(std::sync::Mutex::new(Vec::new()));
-    let mut op = recovering(&knobs, hands.clone());
-    let r = run(cfg, th, knobs.clone(), &mut op, |env, _| {
-        *hands.lock().unwrap() = (0..2).map(|s| env.sim().arms[s][1].hand()).collect();
-    });
+    let (r, th, knobs) = drift("");
     let ev = evaluations(&r);
     let changes = authority_changes(&r);
     assert_eq!(changes.len(), 2, "{changes:?}\nthresholds {th:?}");
@@ -1052,14 +1059,7 @@ fn the_monitor_is_told_every_operator_action_before_the_next_evaluation() {
 fn an_episode_ends_after_the_configured_number_of_handoff_cycles() {
     // The drift scenario has one cut-in and one cut-out; with max_handoff_cycles = 1 the
     // episode ends at that hand-back, as a failure judged by `handoff_cycles`.
-    let cfg = config("[runtime]\ntime_limit_s = 8.0\nmax_handoff_cycles = 1\n");
-    let th = calibrated(&cfg);
-    let knobs = Knobs::default();
-    let hands = Arc::new(std::sync::Mutex::new(Vec::new()));
-    let mut op = recovering(&knobs, hands.clone());
-    let r = run(cfg, th, knobs.clone(), &mut op, |env, _| {
-        *hands.lock().unwrap() = (0..2).map(|s| env.sim().arms[s][1].hand()).collect();
-    });
+    let (r, _, _) = drift("max_handoff_cycles = 1\n");
     let changes = authority_changes(&r);
     assert_eq!(changes.len(), 2, "{changes:?}");
     assert_eq!(r.summary.end.judged_by, "handoff_cycles");
