@@ -544,7 +544,21 @@ mod tests {
         use std::os::unix::process::ExitStatusExt;
         for sig in [libc::SIGTERM, libc::SIGINT] {
             let d = tmpdir("sig");
-            let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            let mut cmd = std::process::Command::new(std::env::current_exe().unwrap());
+            // A child inherits ignored signals (a test run started in the background by a
+            // non-interactive shell ignores SIGINT), and the handler is only installed where
+            // the default action is in force: give the child the defaults.
+            {
+                use std::os::unix::process::CommandExt;
+                unsafe {
+                    cmd.pre_exec(|| {
+                        libc::signal(libc::SIGINT, libc::SIG_DFL);
+                        libc::signal(libc::SIGTERM, libc::SIG_DFL);
+                        Ok(())
+                    });
+                }
+            }
+            let mut child = cmd
                 .args([
                     "--exact",
                     "tests::signals_remove_live_temporaries",
