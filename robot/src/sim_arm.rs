@@ -580,8 +580,15 @@ impl SimArm {
         }
         // Gripper.
         let st = &mut self.st;
+        let compliant = leader || drag || !st.gripper_enabled;
         let gt = match hand {
-            Some((_, g)) if leader || drag || !st.gripper_enabled => g,
+            Some((_, g)) if compliant => g,
+            // A compliant gripper nobody holds stays where it was left, as its joints do (it
+            // used to spring back to its last commanded target when the hand let go).
+            None if compliant => {
+                st.gripper_target = st.gripper;
+                st.gripper
+            }
             _ => st.gripper_target,
         };
         if st.gripper_enabled || leader || drag {

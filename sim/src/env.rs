@@ -426,7 +426,11 @@ impl SimEnv {
         let dur = (dist / 0.8).max(0.3);
         let n = (dur / CYCLE.as_secs_f64()).ceil() as usize;
         let open = 0.06;
-        for k in 0..=n + 120 {
+        // Every episode starts from the same state whatever the last one left: joints home,
+        // both grippers (leader and follower) open. A gripper opens at 0.1 m/s, slower than a
+        // short joint ramp (the first reset's arms are home already), so wait for it too.
+        let mut homed = false;
+        for k in 0..=n + 600 {
             let a = (k as f64 / n as f64).min(1.0);
             let s = a * a * (3.0 - 2.0 * a);
             for side in 0..2 {
@@ -438,21 +442,34 @@ impl SimEnv {
                 hands[side].grab(q, g);
             }
             let st = self.cycle();
-            if k > n {
+            if k > n.max(40) {
                 let sh = self.shared.borrow();
                 let near = (0..2).all(|side| {
                     let (q, _) = sh.world.arm_q(side);
-                    q.iter()
-                        .zip(&homes[side])
-                        .all(|(a, b)| (a - b).abs() < 0.01)
+                    let open_now = [
+                        sh.leaders[side].state().gripper,
+                        st.positions[7 * side + 6] as f64,
+                    ]
+                    .iter()
+                    .all(|g| (g - open).abs() < 0.001);
+                    open_now
+                        && q.iter()
+                            .zip(&homes[side])
+                            .all(|(a, b)| (a - b).abs() < 0.01)
                 });
                 if near && st.ready {
+                    homed = true;
                     break;
                 }
             }
         }
         for h in &hands {
             h.release();
+        }
+        if !homed {
+            return Err(SimError::Rig(
+                "the arms did not reach home with open grippers in time".into(),
+            ));
         }
         Ok(())
     }

@@ -52,6 +52,63 @@ fn the_expert_completes_a_nominal_transfer_and_the_rig_reports_the_physics() {
     }
 }
 
+/// Every episode starts from the same state whatever the last one left: joints home and both
+/// grippers (leaders and followers) open at 6 cm. Before, `reset` did not wait for the grippers,
+/// and a released leader gripper sprang back to a stale target: the first episode of a process
+/// started closed, later demonstrations half open, later policy rollouts fully open.
+#[test]
+fn every_episode_starts_from_the_same_state_whatever_came_before() {
+    let start = |env: &mut SimEnv, rig: &mut SimRig| {
+        env.reset(2).unwrap();
+        let s = rig.cycle().clone();
+        (s.positions, s.leader_positions)
+    };
+    let (mut env, mut rig) = build(&cfg(TaskKind::Transfer, false)).unwrap();
+    let fresh = start(&mut env, &mut rig);
+    // Another process: episode 0 first, then the operator's hand closes both grippers and
+    // lets go.
+    let (mut env, mut rig) = build(&cfg(TaskKind::Transfer, false)).unwrap();
+    env.reset(0).unwrap();
+    let hands = env.shared().borrow().hands.clone();
+    let q = [0, 1].map(|s| env.shared().borrow().leaders[s].state().q);
+    for _ in 0..200 {
+        for s in 0..2 {
+            hands[s].grab(q[s], 0.0);
+        }
+        rig.cycle();
+        env.advance(sim::env::CYCLE);
+    }
+    for h in &hands {
+        h.release();
+    }
+    let closed = rig.cycle().positions;
+    assert!(closed[6] < 0.01 && closed[13] < 0.01, "{closed:?}");
+    let after = start(&mut env, &mut rig);
+    for (name, a, b) in [("follower", fresh.0, after.0), ("leader", fresh.1, after.1)] {
+        for side in 0..2 {
+            let g = 7 * side + 6;
+            assert!(
+                (a[g] - 0.06).abs() < 1e-3,
+                "fresh {name} gripper {side}: {}",
+                a[g]
+            );
+            assert!(
+                (b[g] - 0.06).abs() < 1e-3,
+                "{name} gripper {side} after others: {}",
+                b[g]
+            );
+        }
+        for i in 0..14 {
+            assert!(
+                (a[i] - b[i]).abs() < 2e-3,
+                "{name} dim {i}: {} vs {}",
+                a[i],
+                b[i]
+            );
+        }
+    }
+}
+
 #[test]
 fn an_episode_is_bit_identical_for_a_seed() {
     let run = || {
@@ -283,11 +340,16 @@ fn the_human_observer_takes_over_a_reaction_after_the_failure_shows_and_hands_ba
     // The replay carries the potato into the knock-out; the observer (reaction 0.5 s,
     // hand-back 1 s) takes over when the potato lies on the table, picks it up again, and
     // hands back once it is lifted (recovered) and its skill is finished.
-    let actions = nominal_actions(TaskKind::Transfer, 1);
+    // Episode 2: the knocked potato lands on the right arm's side. (In episode 1 it lands in the
+    // middle of the table since the episodes start with open grippers; the observer then picks
+    // it up with the left arm, which is the handover itself, and finishes the task without
+    // handing back, which is right too but not what this test looks at.)
+    let ep = 2;
+    let actions = nominal_actions(TaskKind::Transfer, ep);
     let mut c = cfg(TaskKind::Transfer, false);
     c.perturbation = PerturbationPlan::Always(PerturbationKind::KnockOut);
     let (mut env, mut rig) = build(&c).unwrap();
-    env.reset(1).unwrap();
+    env.reset(ep).unwrap();
     let delays = HumanDelays {
         reaction: Duration::from_millis(500),
         handback: Duration::from_millis(1000),
