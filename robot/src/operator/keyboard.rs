@@ -173,6 +173,10 @@ impl KeyboardOperator {
                  (run in a terminal, not with standard input redirected)"
             )));
         }
+        // Counted before raw mode begins, not when the thread first runs: a panic between the
+        // two (a loaded machine can start the thread late) would otherwise go unnoticed and
+        // the terminal would stay restored.
+        let hooks_seen = raw::hooks_ran();
         let mode = raw::RawMode::enter(fd)?;
         let (tx, rx) = mpsc::channel();
         let stop = Arc::new(AtomicBool::new(false));
@@ -180,7 +184,7 @@ impl KeyboardOperator {
         let modes = mode.modes();
         let thread = std::thread::Builder::new()
             .name("keyboard".into())
-            .spawn(move || raw::read_loop(fd, modes, &s, &tx))?;
+            .spawn(move || raw::read_loop(fd, modes, hooks_seen, &s, &tx))?;
         Ok(Self::with(rx, stop, thread, true, Some(mode)))
     }
 
@@ -421,12 +425,22 @@ mod raw {
         }
     }
 
+    /// How many times the panic hook has run so far.
+    pub(super) fn hooks_ran() -> u64 {
+        HOOK_RAN.load(Ordering::SeqCst)
+    }
+
     /// Reads the terminal until told to stop, waking every 20 ms to check (and to put raw
-    /// mode back after a panic the process survived).
-    pub(super) fn read_loop(fd: RawFd, modes: Modes, stop: &AtomicBool, tx: &Sender<Event>) {
+    /// mode back after a panic the process survived, counting from `hooks_seen` hook runs).
+    pub(super) fn read_loop(
+        fd: RawFd,
+        modes: Modes,
+        mut hooks_seen: u64,
+        stop: &AtomicBool,
+        tx: &Sender<Event>,
+    ) {
         let mut parser = KeyParser::new();
         let mut buf = [0u8; 64];
-        let mut hooks_seen = HOOK_RAN.load(Ordering::SeqCst);
         let mut hook_at: Option<Instant> = None;
         while !stop.load(Ordering::Relaxed) {
             let h = HOOK_RAN.load(Ordering::SeqCst);
