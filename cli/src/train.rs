@@ -48,6 +48,10 @@ pub struct TrainArgs {
     /// Random image shift in pixels (augmentation; 0 = off).
     #[arg(long, default_value_t = 4)]
     augment_shift: usize,
+    /// Leave out idle steps: neither the action nor the joint and gripper positions moved by more
+    /// than this (rad, m) since the step before, as in an operator's pause (0 keeps every step).
+    #[arg(long, default_value_t = 1e-3)]
+    idle_tolerance: f32,
     /// Torch threads (0: every core).
     #[arg(long, default_value_t = 0)]
     threads: usize,
@@ -83,6 +87,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     o.horizon = a.horizon;
     o.embedding_dim = a.embedding_dim;
     o.augment_shift = a.augment_shift;
+    o.idle_tolerance = a.idle_tolerance;
     o.threads = a.threads;
     if let Some(p) = a.python {
         o.python = p;

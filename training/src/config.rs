@@ -79,6 +79,10 @@ pub struct TrainOptions {
     pub embedding_dim: usize,
     /// Random image shift in pixels (DrQ-style augmentation; 0 = off).
     pub augment_shift: usize,
+    /// Idle steps (neither the action nor the positions moved by more than this since the step
+    /// before) are left out of the training set ([`crate::data::idle_steps`]); 0 keeps every
+    /// step.
+    pub idle_tolerance: f32,
     /// Torch intra-op threads (0: every core).
     pub threads: usize,
     /// The Python with torch 2.x, safetensors and onnx.
@@ -91,7 +95,7 @@ pub struct TrainOptions {
 
 impl TrainOptions {
     /// Defaults for one round on the simulator's cameras: 96x128 input, H = 40, D = 64,
-    /// 2000 steps of 32 examples.
+    /// 2000 steps of 32 examples, idle steps (1e-3 rad) left out.
     pub fn new(head: HeadKind, manifest: PathBuf, out: PathBuf) -> TrainOptions {
         TrainOptions {
             head,
@@ -106,6 +110,7 @@ impl TrainOptions {
             horizon: 40,
             embedding_dim: 64,
             augment_shift: 4,
+            idle_tolerance: 1e-3,
             threads: 0,
             python: std::env::var_os("AUTOINTERVENE_PYTHON")
                 .map(PathBuf::from)

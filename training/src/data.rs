@@ -32,7 +32,11 @@ pub struct Trajectory {
     pub rows: Range<usize>,
     /// Valid examples (the first `examples` rows).
     pub examples: usize,
-    /// Sampling weight of each of its examples (the manifest's).
+    /// Idle steps of the recording left out (see [`idle_steps`]).
+    pub idle_dropped: usize,
+    /// Sampling weight of each of its examples: the manifest's, times the recording's
+    /// examples over the examples left after dropping idle steps (so the trajectory, and with
+    /// it each collection, keeps the total weight the manifest gave it).
     pub sample_weight: f64,
 }
 
@@ -65,6 +69,8 @@ pub struct Dataset {
 
 /// One decoded recording.
 struct Loaded {
+    /// Steps of the recording (before idle steps were dropped).
+    steps: usize,
     images: Vec<u8>,
     states: Vec<f32>,
     actions: Vec<f32>,
@@ -102,12 +108,14 @@ impl Dataset {
     }
 
     /// Reads every recording of `manifest` (read from `manifest_path`), resizing images to
-    /// `height x width`; `progress(done, total)` after each recording.
+    /// `height x width` and, with `idle_tolerance > 0`, leaving out each recording's idle steps
+    /// ([`idle_steps`]); `progress(done, total)` after each recording.
     pub fn load(
         manifest: &Manifest,
         manifest_path: &Path,
         height: usize,
         width: usize,
+        idle_tolerance: f32,
         progress: &(dyn Fn(usize, usize) + Sync),
     ) -> Result<Dataset, TrainError> {
         if manifest.trajectories.is_empty() {
@@ -135,7 +143,7 @@ impl Dataset {
             .par_iter()
             .zip(&paths)
             .map(|(entry, path)| {
-                let l = load_one(entry, path, &cameras, height, width)?;
+                let l = load_one(entry, path, &cameras, height, width, idle_tolerance)?;
                 let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                 progress(n, total);
                 Ok(l)
@@ -160,27 +168,34 @@ impl Dataset {
             let start = ds.row_end.len();
             let t = l.states.len() / STATE_DIM;
             let end = start + t;
-            let examples = match manifest.examples {
+            let rule = |t: usize| match manifest.examples {
                 Examples::EveryStep => t,
                 Examples::FullWindows { horizon } => {
                     (t + 1).saturating_sub(horizon.max(1) as usize)
                 }
             };
-            if examples as u64 != entry.examples {
+            let recorded = rule(l.steps);
+            if recorded as u64 != entry.examples {
                 return Err(TrainError::Data(format!(
-                    "{}: the manifest counts {} examples of {}, its rule gives {examples}",
+                    "{}: the manifest counts {} examples of {}, its rule gives {recorded}",
                     manifest_path.display(),
                     entry.examples,
                     path.display()
                 )));
             }
+            let examples = rule(t);
+            let sample_weight = if examples == 0 {
+                0.0
+            } else {
+                entry.sample_weight * recorded as f64 / examples as f64
+            };
             ds.images.extend_from_slice(&l.images);
             ds.states.extend_from_slice(&l.states);
             ds.actions.extend_from_slice(&l.actions);
             ds.row_end.extend(std::iter::repeat_n(end, t));
             for r in start..start + examples {
                 ds.example_rows.push(r);
-                ds.example_weights.push(entry.sample_weight);
+                ds.example_weights.push(sample_weight);
                 ds.example_sets.push(entry.set);
             }
             ds.trajectories.push(Trajectory {
@@ -190,7 +205,8 @@ impl Dataset {
                 task: l.task,
                 rows: start..end,
                 examples,
-                sample_weight: entry.sample_weight,
+                idle_dropped: l.steps - t,
+                sample_weight,
             });
         }
         if ds.example_weights.iter().all(|w| *w <= 0.0) {
@@ -209,6 +225,7 @@ fn load_one(
     cameras: &[String],
     height: usize,
     width: usize,
+    idle_tolerance: f32,
 ) -> Result<Loaded, TrainError> {
     let rec = Recording::open(path)?;
     let bad = |reason: String| TrainError::Data(format!("{}: {reason}", path.display()));
@@ -318,21 +335,72 @@ fn load_one(
             first + row as u64
         )));
     }
+    let states: Vec<f32> = rec
+        .steps
+        .iter()
+        .flat_map(|s| s.state.iter().copied())
+        .collect();
+    let actions: Vec<f32> = rec
+        .steps
+        .iter()
+        .flat_map(|s| s.action.iter().copied())
+        .collect();
+    let idle = idle_steps(&states, &actions, idle_tolerance);
+    let keep = |i: &usize| !idle[*i];
+    let pick = |v: &[f32], dim: usize| -> Vec<f32> {
+        (0..t)
+            .filter(keep)
+            .flat_map(|i| v[i * dim..][..dim].iter().copied())
+            .collect()
+    };
+    let images = if idle.iter().any(|d| *d) {
+        (0..t)
+            .filter(keep)
+            .flat_map(|i| images[i * row_len..][..row_len].iter().copied())
+            .collect()
+    } else {
+        images
+    };
     Ok(Loaded {
+        steps: t,
         images,
-        states: rec
-            .steps
-            .iter()
-            .flat_map(|s| s.state.iter().copied())
-            .collect(),
-        actions: rec
-            .steps
-            .iter()
-            .flat_map(|s| s.action.iter().copied())
-            .collect(),
+        states: pick(&states, STATE_DIM),
+        actions: pick(&actions, crate::ACTION_DIM),
         kind: rec.kind(),
         task: rec.start.setup.task.clone(),
     })
+}
+
+/// Which steps of a trajectory (`[T, 28]` states, `[T, 14]` executed actions) are idle: step
+/// `i > 0` is idle when neither the executed action nor the 14 joint-and-gripper positions
+/// moved by more than `tolerance` (radians, or metres for the grippers) in any dimension since
+/// step `i - 1`. `tolerance <= 0` marks nothing.
+///
+/// Why training leaves them out: an operator's pause (the simulator's expert pauses 0.08-0.4 s
+/// after its moves and grasps, as people do) makes chunks that hold still for a while and then
+/// move, from observations that look the same throughout the pause. A policy cannot tell how
+/// long it has waited, so it learns "hold, then go" from every frame of the pause, and a
+/// deployment that executes fewer actions than the hold lasts re-plans from the same
+/// observation into the same hold: a fixed point. Without the idle steps the chunks continue
+/// the motion; steps in which the arm still settles toward a held command (a gripper closing
+/// on an object) are not idle and stay.
+pub fn idle_steps(states: &[f32], actions: &[f32], tolerance: f32) -> Vec<bool> {
+    let t = states.len() / STATE_DIM;
+    let mut idle = vec![false; t];
+    if tolerance <= 0.0 {
+        return idle;
+    }
+    let a = crate::ACTION_DIM;
+    for i in 1..t {
+        let still = |v: &[f32], dim: usize, n: usize| {
+            v[i * dim..][..n]
+                .iter()
+                .zip(&v[(i - 1) * dim..][..n])
+                .all(|(x, y)| (x - y).abs() <= tolerance)
+        };
+        idle[i] = still(actions, a, a) && still(states, STATE_DIM, 14);
+    }
+    idle
 }
 
 /// The smallest spread a statistic may have: a dimension that never moved in the data (an
@@ -398,6 +466,31 @@ pub fn normalize_rows(norm: &Normalization, rows: &[f32], dim: usize) -> Vec<f32
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn idle_steps_are_the_pauses_and_not_the_settling() {
+        // Five steps of one joint (the other 13 positions and actions stay 0): a move (step
+        // 1), a held command while the joint still settles (step 2: not idle), a pause (steps
+        // 3, 4: the command and the position both still).
+        let q = [0.0f32, 0.1, 0.15, 0.1502, 0.1502];
+        let a = [0.0f32, 0.15, 0.15, 0.15, 0.15];
+        let mut states = vec![0f32; 5 * STATE_DIM];
+        let mut actions = vec![0f32; 5 * crate::ACTION_DIM];
+        for i in 0..5 {
+            states[i * STATE_DIM + 3] = q[i];
+            states[i * STATE_DIM + 20] = 10.0 * i as f32; // a torque: not a position
+            actions[i * crate::ACTION_DIM + 3] = a[i];
+        }
+        let idle = idle_steps(&states, &actions, 1e-3);
+        assert_eq!(idle, [false, false, false, true, true]);
+        assert_eq!(idle_steps(&states, &actions, 0.0), [false; 5]);
+        // A command that moves by more than the tolerance is never idle.
+        actions[4 * crate::ACTION_DIM + 3] = 0.152;
+        assert_eq!(
+            idle_steps(&states, &actions, 1e-3),
+            [false, false, false, true, false]
+        );
+    }
 
     #[test]
     fn statistics_against_hand_computed_values() {

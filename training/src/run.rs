@@ -178,6 +178,12 @@ pub fn train(
             "steps, batch and log interval must be positive".into(),
         ));
     }
+    if !(opts.idle_tolerance.is_finite() && opts.idle_tolerance >= 0.0) {
+        return Err(TrainError::Options(format!(
+            "idle tolerance {}: must be a finite value >= 0 (0 keeps every step)",
+            opts.idle_tolerance
+        )));
+    }
     if opts.out.exists() && !opts.force {
         return Err(TrainError::Options(format!(
             "{} exists (pass --force to replace it)",
@@ -201,9 +207,14 @@ pub fn train(
     };
 
     let manifest = Manifest::load(&opts.manifest)?;
-    let ds = Dataset::load(&manifest, &opts.manifest, h, w, &|done, total| {
-        on_event(&Event::Loading { done, total })
-    })?;
+    let ds = Dataset::load(
+        &manifest,
+        &opts.manifest,
+        h,
+        w,
+        opts.idle_tolerance,
+        &|done, total| on_event(&Event::Loading { done, total }),
+    )?;
     let arch = match init_arch {
         Some(a) => {
             if a.camera_names != ds.cameras {
@@ -479,10 +490,13 @@ pub fn train(
         "lambda_mix": manifest.lambda_mix,
         "threads": threads,
         "augment_shift": opts.augment_shift,
+        "idle_tolerance": opts.idle_tolerance,
+        "idle_dropped": ds.trajectories.iter().map(|t| t.idle_dropped).sum::<usize>(),
         "architecture": arch,
         "trajectories": ds.trajectories.iter().map(|t| serde_json::json!({
             "path": t.path, "set": t.set, "kind": t.kind, "task": t.task,
-            "steps": t.rows.len(), "examples": t.examples, "sample_weight": t.sample_weight,
+            "steps": t.rows.len(), "idle_dropped": t.idle_dropped, "examples": t.examples,
+            "sample_weight": t.sample_weight,
         })).collect::<Vec<_>>(),
     });
     write_file(

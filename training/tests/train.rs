@@ -9,8 +9,10 @@
 
 mod common;
 
+use common::record_with_pause;
 use policy_adapters::{LoadOptions, Observation, Pixels, Policy, PolicyAdapter, RuntimeKind};
-use runtime::adapt::{Manifest, Set};
+use runtime::adapt::{plan, Examples, Item, Manifest, Set, LAMBDA_MIX};
+use runtime::recording::synthetic::SyntheticEpisode;
 use runtime::recording::Recording;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -208,13 +210,56 @@ fn flow_matching_overfits_and_its_package_proposes() {
     }
 }
 
+/// A demonstration with a 12-step pause loses the pause's 11 idle steps (its first step, where
+/// the command stopped, stays), and nothing else: the other recordings move at every step. The
+/// shortened trajectory keeps the manifest's total weight, so the collections' mix is
+/// unchanged (hand-computed: 2/3 over the 60 + 49 demonstration examples left, 1/3 over the
+/// 35 segment examples); with tolerance 0 every step stays.
+#[test]
+fn idle_steps_are_left_out_and_the_mix_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut items = Vec::new();
+    for e in 0..2u64 {
+        let mut d = SyntheticEpisode::demonstration();
+        d.episode = e;
+        d.seed = 7 + e;
+        let pause = if e == 1 { 20..32 } else { 0..0 };
+        let path = record_with_pause(&dir.path().join("demos"), &d, 0.05 * e as f32, pause);
+        items.push(Item::read(&path).unwrap());
+    }
+    let m = plan(1, &items, &[], LAMBDA_MIX, Examples::EveryStep).unwrap();
+    let path = dir.path().join("m.json");
+    std::fs::write(&path, m.to_json()).unwrap();
+    let m = Manifest::load(&path).unwrap();
+
+    let ds = Dataset::load(&m, &path, 24, 32, 1e-3, &|_, _| {}).unwrap();
+    assert_eq!(ds.rows(), 60 + 49);
+    let dropped: Vec<usize> = ds.trajectories.iter().map(|t| t.idle_dropped).collect();
+    assert_eq!(dropped, [0, 11]);
+    let paused = &ds.trajectories[1];
+    assert_eq!((paused.rows.len(), paused.examples), (49, 49));
+    // The step after the pause follows the pause's first step directly.
+    let a = |row: usize| ds.actions[row * 14];
+    let first = paused.rows.start;
+    assert_eq!(a(first + 20), common::action(20, 60, 0.05)[0]);
+    assert_eq!(a(first + 21), common::action(32, 60, 0.05)[0]);
+    // Each trajectory keeps its manifest weight: 1/2 of D(k) each (no new data here).
+    for t in &ds.trajectories {
+        let total = t.sample_weight * t.examples as f64;
+        assert!((total - 0.5).abs() < 1e-12, "{}: {total}", t.path.display());
+    }
+    let all = Dataset::load(&m, &path, 24, 32, 0.0, &|_, _| {}).unwrap();
+    assert_eq!(all.rows(), 120);
+    assert!(all.trajectories.iter().all(|t| t.idle_dropped == 0));
+}
+
 /// The examples carry the manifest's weights (hand-computed: 120 demonstration steps share
 /// 2/3, 35 segment steps share 1/3), and the sampler's empirical mix matches them within four
 /// binomial standard deviations, per collection and per trajectory.
 #[test]
 fn the_sampler_draws_the_manifest_mix() {
     let m = Manifest::load(&manifest()).unwrap();
-    let ds = Dataset::load(&m, &manifest(), 24, 32, &|_, _| {}).unwrap();
+    let ds = Dataset::load(&m, &manifest(), 24, 32, 1e-3, &|_, _| {}).unwrap();
     assert_eq!(ds.rows(), 155);
     assert_eq!(ds.example_rows.len(), 155);
     for (w, s) in ds.example_weights.iter().zip(&ds.example_sets) {

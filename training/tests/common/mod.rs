@@ -28,13 +28,29 @@ pub fn action(s: u64, t: u64, off: f32) -> Vec<f32> {
 
 /// Writes `ep` with learnable contents (see the module docs); returns the file.
 pub fn record(dir: &Path, ep: &SyntheticEpisode, off: f32) -> PathBuf {
+    record_with_pause(dir, ep, off, 0..0)
+}
+
+/// [`record`], with the operator pausing over `pause`: those steps repeat the action and the
+/// positions of the pause's first step (so all but that first step are idle).
+pub fn record_with_pause(
+    dir: &Path,
+    ep: &SyntheticEpisode,
+    off: f32,
+    pause: std::ops::Range<u64>,
+) -> PathBuf {
     let (records, _) = ep.records();
     let t = ep.steps;
     let mut sink = McapSink::new(dir, "run", WriterOptions::default()).unwrap();
     for r in records {
         let r = match r {
             Record::Step(mut s) => {
-                s.action = action(s.step, t, off);
+                let k = if pause.contains(&s.step) {
+                    pause.start
+                } else {
+                    s.step
+                };
+                s.action = action(k, t, off);
                 let a = &s.action;
                 s.state = (0..28)
                     .map(|j| if j < 14 { a[j] } else { 0.3 * a[j - 14] })
