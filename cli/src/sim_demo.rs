@@ -69,10 +69,13 @@ pub struct DemoArgs {
     /// Optimiser steps of a round's fine-tuning.
     #[arg(long)]
     pub finetune_steps: Option<u64>,
-    /// Network input size HxW.
+    /// Network input size HxW (default 48x64).
     #[arg(long)]
     pub image: Option<String>,
-    /// Camera size WxH of the simulated cameras.
+    /// Random image shift of the training augmentation, pixels (default 2).
+    #[arg(long)]
+    pub augment_shift: Option<u64>,
+    /// Camera size WxH of the simulated cameras (default 128x96).
     #[arg(long)]
     pub cameras: Option<String>,
     /// Leave out the "Human" baseline.
@@ -104,6 +107,10 @@ pub struct DemoArgs {
 /// The paper's monitor, schedule and calibration for the simulated rig.
 pub const DEFAULT_CONFIG: &str = include_str!("../../examples/sim.toml");
 
+fn old_shift() -> u64 {
+    4
+}
+
 /// Resolved sizes.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct Plan {
@@ -118,6 +125,9 @@ struct Plan {
     steps: u64,
     finetune_steps: u64,
     image: String,
+    /// Training augmentation shift (pixels); plans written before it existed used 4.
+    #[serde(default = "old_shift")]
+    augment_shift: u64,
     width: usize,
     height: usize,
     seed: u64,
@@ -135,7 +145,7 @@ impl Plan {
         let cameras = a
             .cameras
             .clone()
-            .unwrap_or_else(|| if q { "64x48" } else { "320x240" }.into());
+            .unwrap_or_else(|| if q { "64x48" } else { "128x96" }.into());
         let (w, h) = cameras
             .split_once('x')
             .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
@@ -149,12 +159,15 @@ impl Plan {
             demos: pick(a.demos, 3, 30),
             calibration: pick(a.calibration, 2, 6),
             extra: pick(a.extra, 1, 10),
-            steps: pick(a.steps, 40, 2000),
-            finetune_steps: pick(a.finetune_steps, 20, 1000),
+            // The sizes that gave the first nominal successes on 2 cores (BENCHMARKS.md,
+            // training): 128x96 cameras, 48x64 input, 8000 steps, a 2-pixel shift.
+            steps: pick(a.steps, 40, 8000),
+            finetune_steps: pick(a.finetune_steps, 20, 3000),
             image: a
                 .image
                 .clone()
-                .unwrap_or_else(|| if q { "24x32" } else { "96x128" }.into()),
+                .unwrap_or_else(|| if q { "24x32" } else { "48x64" }.into()),
+            augment_shift: pick(a.augment_shift, 1, 2),
             width: w,
             height: h,
             seed: a.seed,
@@ -308,6 +321,8 @@ impl Task<'_> {
             p.seed.to_string(),
             "--image".into(),
             p.image.clone(),
+            "--augment-shift".into(),
+            p.augment_shift.to_string(),
             "--steps".into(),
             (if init.is_some() {
                 p.finetune_steps
