@@ -200,7 +200,7 @@ pub fn run(args: DeployArgs) -> Result<()> {
                 .cameras
                 .as_ref()
                 .context("--cameras is required with --rig piper")?;
-            let text = std::fs::read_to_string(list)
+            let text = fileio::read_input_to_string(list)
                 .with_context(|| format!("reading {}", list.display()))?;
             let list: CameraList =
                 toml::from_str(&text).with_context(|| format!("parsing {}", list.display()))?;

@@ -478,7 +478,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
 /// Whether `path` is an MCAP file (by its magic), i.e. a recording rather than a trajectory.
 fn is_recording(path: &Path) -> bool {
     let mut magic = [0u8; 8];
-    std::fs::File::open(path)
+    fileio::open_input(path)
         .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
         .is_ok()
         && &magic == b"\x89MCAP0\r\n"

@@ -626,7 +626,7 @@ pub struct EvalSummary {
 }
 
 fn read_results(path: &Path) -> Result<Vec<RolloutResult>> {
-    let text = match std::fs::read_to_string(path) {
+    let text = match fileio::read_input_to_string(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),

@@ -449,7 +449,7 @@ impl Task<'_> {
 
     fn row(&self, method: &str, round: &str, dir: &Path, control_data_s: f64) -> Result<Row> {
         let path = dir.join("eval/summary.json");
-        let text = std::fs::read_to_string(&path)
+        let text = fileio::read_input_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
         let sum: crate::sim::EvalSummary =
             serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
@@ -615,7 +615,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     // The plan is part of the folder: resuming with other sizes would mix runs.
     let plan_path = a.out.join("plan.json");
     let plan_json = serde_json::to_string_pretty(&plan)?;
-    match std::fs::read_to_string(&plan_path) {
+    match fileio::read_input_to_string(&plan_path) {
         Ok(old) if old != plan_json => bail!(
             "{} was made with other settings ({}); use another --out or the same settings",
             a.out.display(),
@@ -634,7 +634,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             // rollouts take them with [runtime].
             let mut table: toml::Table = match &a.config {
                 Some(p) => {
-                    let text = std::fs::read_to_string(p)
+                    let text = fileio::read_input_to_string(p)
                         .with_context(|| format!("reading {}", p.display()))?;
                     text.parse()
                         .with_context(|| format!("{}: not TOML", p.display()))?

@@ -157,7 +157,7 @@ pub fn run(a: HandoffArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     // The protocol's limits on top of the given config.
-    let text = std::fs::read_to_string(&a.config)
+    let text = fileio::read_input_to_string(&a.config)
         .with_context(|| format!("reading {}", a.config.display()))?;
     let mut table: toml::Table = text
         .parse()

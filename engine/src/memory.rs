@@ -989,6 +989,15 @@ impl Memory {
         Self::from_storage(Storage::Mapped(map), Some(path.to_path_buf()), true)
     }
 
+    /// Opens a memory from the bytes of a memory file (copied into an 8-byte aligned image),
+    /// with every check of [`Memory::open`]; errors name `<memory>`. For readers of memories
+    /// that do not come from a file (and the fuzz targets).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Memory, MemoryError> {
+        let mut v = vec![0u64; bytes.len().div_ceil(8)];
+        bytemuck::cast_slice_mut::<u64, u8>(&mut v)[..bytes.len()].copy_from_slice(bytes);
+        Self::from_storage(Storage::Owned(v, bytes.len()), None, true)
+    }
+
     fn from_storage(
         storage: Storage,
         path: Option<PathBuf>,

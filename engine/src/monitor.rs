@@ -126,18 +126,24 @@ impl Thresholds {
 
     /// Reads a thresholds JSON file and checks every number is finite.
     pub fn load(path: &std::path::Path) -> Result<Self, MonitorError> {
-        let text = std::fs::read_to_string(path).map_err(|e| MonitorError::Thresholds {
+        let text = fileio::read_input_to_string(path).map_err(|e| MonitorError::Thresholds {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
-        let t: Thresholds = serde_json::from_str(&text).map_err(|e| MonitorError::Thresholds {
-            path: path.display().to_string(),
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses thresholds JSON (the text of a file `origin` names in errors) and checks every
+    /// number is finite.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, MonitorError> {
+        let t: Thresholds = serde_json::from_str(text).map_err(|e| MonitorError::Thresholds {
+            path: origin.to_string(),
             message: e.to_string(),
         })?;
         for (mode, m) in [("policy", t.policy), ("operator", t.operator)] {
             if !m.visual_support.is_finite() || !m.action_risk.is_finite() {
                 return Err(MonitorError::Thresholds {
-                    path: path.display().to_string(),
+                    path: origin.to_string(),
                     message: format!("{mode} thresholds must be finite numbers"),
                 });
             }

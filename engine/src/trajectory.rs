@@ -362,13 +362,20 @@ impl Trajectory {
     /// Loads and validates a trajectory file for a role.
     pub fn load(path: &Path, role: Role) -> Result<Self, TrajectoryError> {
         let err = |kind| TrajectoryError::new(path, kind);
-        let file = std::fs::File::open(path).map_err(|e| err(e.into()))?;
+        let file = fileio::open_input(path).map_err(|e| err(e.into()))?;
         // SAFETY: the file is mapped read-only and only read while mapped; a concurrent writer
         // truncating it is outside our contract (as with any mmap reader).
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| err(e.into()))?;
-        let st = SafeTensors::deserialize(&map)
+        Self::from_bytes(&map, path, role)
+    }
+
+    /// Decodes and validates the bytes of a trajectory file for a role; `path` names it in
+    /// errors (and its stem is the trajectory's name). [`Trajectory::load`] without the file.
+    pub fn from_bytes(map: &[u8], path: &Path, role: Role) -> Result<Self, TrajectoryError> {
+        let err = |kind| TrajectoryError::new(path, kind);
+        let st = SafeTensors::deserialize(map)
             .map_err(|e| err(TrajectoryErrorKind::Format(e.to_string())))?;
-        let (_, header) = SafeTensors::read_metadata(&map)
+        let (_, header) = SafeTensors::read_metadata(map)
             .map_err(|e| err(TrajectoryErrorKind::Format(e.to_string())))?;
         let meta = parse_meta(header.metadata().as_ref()).map_err(err)?;
         let shape = shape_of(&st, role).map_err(err)?;
@@ -420,7 +427,7 @@ impl Trajectory {
         role: Role,
     ) -> Result<(TrajectoryShape, TrajectoryMeta), TrajectoryError> {
         let err = |kind| TrajectoryError::new(path, kind);
-        let file = std::fs::File::open(path).map_err(|e| err(e.into()))?;
+        let file = fileio::open_input(path).map_err(|e| err(e.into()))?;
         // SAFETY: read-only map, read while mapped (see `load`).
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| err(e.into()))?;
         let st = SafeTensors::deserialize(&map)

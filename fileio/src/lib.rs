@@ -89,6 +89,29 @@ pub fn open_input(path: &Path) -> io::Result<File> {
     Ok(f)
 }
 
+/// The whole of `path` if it is a regular file (see [`check_input`]); never blocks on a FIFO and
+/// never reads a device. Allocates the file's length (plus nothing), read in one pass.
+pub fn read_input(path: &Path) -> io::Result<Vec<u8>> {
+    let mut f = open_input(path)?;
+    let len = f.metadata()?.len();
+    let mut bytes = Vec::with_capacity(usize::try_from(len).unwrap_or(0));
+    io::Read::read_to_end(&mut f, &mut bytes)?;
+    Ok(bytes)
+}
+
+/// [`read_input`] as UTF-8 text (an error naming the first invalid byte's offset otherwise).
+pub fn read_input_to_string(path: &Path) -> io::Result<String> {
+    String::from_utf8(read_input(path)?).map_err(|e| {
+        io::Error::new(
+            io::ErrorKind::InvalidData,
+            format!(
+                "is not UTF-8 text (invalid byte at offset {})",
+                e.utf8_error().valid_up_to()
+            ),
+        )
+    })
+}
+
 /// Check that `path` may be replaced: absent, or a regular file (not followed if a symlink).
 /// Returns the existing file's metadata.
 pub fn check_output(path: &Path) -> io::Result<Option<Metadata>> {
@@ -184,6 +207,23 @@ impl AtomicFile {
     /// The target path.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Like [`AtomicFile::commit`], but the file only appears if nothing is at the path: an
+    /// existing file (of any kind) is an `AlreadyExists` error and stays as it was; the
+    /// temporary file is removed. (A hard link, then the temporary name unlinked: no window in
+    /// which a reader sees half a file, and no race with another writer of the same name.)
+    pub fn commit_new(mut self) -> io::Result<()> {
+        let file = self.file.take().expect("file present until commit");
+        file.sync_all()?;
+        drop(file);
+        std::fs::hard_link(&self.tmp, &self.path)?;
+        std::fs::remove_file(&self.tmp)?;
+        signals::unregister(self.slot.take());
+        if let Ok(d) = File::open(dir_of(&self.path)) {
+            let _ = d.sync_all();
+        }
+        Ok(())
     }
 
     /// Sync the data, give the file its mode, and rename it over the target (checked again to
@@ -422,9 +462,25 @@ mod tests {
             let e = open_input(Path::new("/dev/null")).unwrap_err();
             assert_eq!(e.to_string(), "is a character device, not a regular file");
         }
+        #[cfg(unix)]
+        {
+            let fifo = d.join("fifo");
+            let e = read_input(&fifo).unwrap_err();
+            assert_eq!(e.to_string(), "is a FIFO, not a regular file");
+            let e = read_input_to_string(&d).unwrap_err();
+            assert_eq!(e.to_string(), "is a directory, not a regular file");
+        }
         let f = d.join("f");
         std::fs::write(&f, b"x").unwrap();
         assert!(open_input(&f).is_ok());
+        assert_eq!(read_input(&f).unwrap(), b"x");
+        assert_eq!(read_input_to_string(&f).unwrap(), "x");
+        std::fs::write(&f, b"ab\xffc").unwrap();
+        let e = read_input_to_string(&f).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "is not UTF-8 text (invalid byte at offset 2)"
+        );
         std::fs::remove_dir_all(&d).unwrap();
     }
 

@@ -101,7 +101,7 @@ pub fn read_observation(path: &Path) -> Result<ObservationBuf> {
 /// Reads an observation file: one observation (`images` `[C, 3, H, W]`, `state` `[28]`), or a
 /// sequence in time order (`images` `[T, C, 3, H, W]`, `state` `[T, 28]`).
 pub fn read_observations(path: &Path) -> Result<Vec<ObservationBuf>> {
-    let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
+    let bytes = fileio::read_input(path).map_err(|source| PolicyError::Io {
         action: "read",
         path: path.to_path_buf(),
         source,
@@ -210,34 +210,15 @@ pub fn write_f32_tensors(path: &Path, tensors: &[(&str, Vec<usize>, &[f32])]) ->
     write_atomic(path, &data)
 }
 
-/// Writes `data` to a temporary sibling of `path`, syncs it, and renames it over `path`, so a
-/// crash never leaves half a file.
+/// Writes `data` whole or not at all ([`fileio::write_atomic`]: a temporary sibling renamed
+/// over `path`; only a regular file is replaced, with the usual mode; the temporary is removed
+/// on failure and on SIGINT/SIGTERM).
 pub fn write_atomic(path: &Path, data: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let io = |source| PolicyError::Io {
+    fileio::write_atomic(path, data).map_err(|source| PolicyError::Io {
         action: "write",
         path: path.to_path_buf(),
         source,
-    };
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    let file_name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(data)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(io)
+    })
 }
 
 /// Writes a proposal as `embeddings` `[C, D]` and `actions` `[H, A]`.

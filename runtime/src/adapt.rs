@@ -165,8 +165,17 @@ impl Manifest {
             path: path.display().to_string(),
             reason,
         };
-        let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
-        let m: Manifest = serde_json::from_slice(&bytes).map_err(|e| bad(e.to_string()))?;
+        let bytes = fileio::read_input(path).map_err(|e| bad(e.to_string()))?;
+        Self::parse(&bytes, &path.display().to_string())
+    }
+
+    /// Parses the bytes of a manifest; `origin` names it in errors.
+    pub fn parse(bytes: &[u8], origin: &str) -> Result<Manifest, AdaptError> {
+        let bad = |reason: String| AdaptError::Manifest {
+            path: origin.to_string(),
+            reason,
+        };
+        let m: Manifest = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
         if !(0.0..=1.0).contains(&m.lambda_mix) {
             return Err(bad(format!(
                 "lambda_mix = {} is outside [0, 1]",

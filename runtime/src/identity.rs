@@ -7,7 +7,7 @@ use std::path::Path;
 use xxhash_rust::xxh3::Xxh3;
 
 fn hash_file(h: &mut Xxh3, path: &Path, limit: Option<u64>) -> std::io::Result<()> {
-    let f = std::fs::File::open(path)?;
+    let f = fileio::open_input(path)?;
     let mut r: Box<dyn Read> = match limit {
         Some(n) => Box::new(f.take(n)),
         None => Box::new(f),

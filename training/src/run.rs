@@ -157,7 +157,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
 /// The architecture `--init` names (its `training/model.json`).
 pub fn read_architecture(package: &Path) -> Result<Architecture, TrainError> {
     let path = package.join(TRAINING_DIR).join("model.json");
-    let bytes = std::fs::read(&path).map_err(|e| {
+    let bytes = fileio::read_input(&path).map_err(|e| {
         TrainError::Options(format!(
             "{}: {e} (--init needs a package trained by `autointervene train`)",
             path.display()

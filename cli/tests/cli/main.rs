@@ -3,10 +3,12 @@
 //! data generated fresh for the test, and every bad input the commands must refuse.
 
 mod baseline;
+mod clean_errors;
 mod fixtures;
 mod gpu_backend;
 mod piper;
 mod simulator;
+mod special_files;
 mod stage2;
 mod train;
 

@@ -92,31 +92,6 @@ fn status_of_a_simulated_arm_reports_its_firmware_and_fresh_feedback() {
     assert_eq!(status["arms"][0]["stale"], false, "{v:#}");
 }
 
-/// Runs `cmd` to completion within 20 s (a command that blocks or spins fails the test instead
-/// of hanging it); returns (success, stdout, stderr).
-fn run_bounded(cmd: &mut std::process::Command) -> (bool, String, String) {
-    let mut child = cmd
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let start = std::time::Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        if start.elapsed() > std::time::Duration::from_secs(20) {
-            child.kill().unwrap();
-            panic!("{cmd:?} did not end within 20 s");
-        }
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    let out = child.wait_with_output().unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
 #[test]
 fn special_files_and_bad_interface_names_are_one_clear_error() {
     let work = tempfile::tempdir().unwrap();

@@ -200,6 +200,13 @@ pub struct RuntimeOptions {
 
 /// Opens `path` with the runtime `options` name. `network` names it in errors.
 pub fn open(network: &str, path: &Path, options: &RuntimeOptions) -> Result<Box<dyn Network>> {
+    // The runtimes open the file themselves: a FIFO would block them, a directory give an odd
+    // error. Refuse anything but a regular file first (issue 15, class 3).
+    fileio::check_input(path).map_err(|source| PolicyError::Io {
+        action: "open",
+        path: path.to_path_buf(),
+        source,
+    })?;
     match options.kind {
         RuntimeKind::Ort => Ok(Box::new(ort::OrtNetwork::open(network, path, options)?)),
         #[cfg(feature = "tch")]

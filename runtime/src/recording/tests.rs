@@ -95,7 +95,7 @@ fn an_episode_cut_short_is_finished_as_aborted_and_nothing_half_written_remains(
     };
     let open = names(dir.path());
     assert_eq!(open.len(), 1);
-    assert!(open[0].ends_with(".mcap.partial"), "{open:?}");
+    assert!(open[0].ends_with(fileio::TMP_SUFFIX), "{open:?}");
     drop(sink);
     assert_eq!(names(dir.path()), ["run-000000.mcap"]);
     let rec = Recording::open(&dir.path().join("run-000000.mcap")).unwrap();

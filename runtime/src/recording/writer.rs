@@ -55,7 +55,7 @@ struct Channels {
 /// [`EpisodeStart`], fed its records, finished with its [`EpisodeEnd`].
 pub struct RecordingWriter {
     path: PathBuf,
-    tmp: Option<tempfile::NamedTempFile>,
+    tmp: Option<fileio::AtomicFile>,
     writer: Option<mcap::Writer<BufWriter<File>>>,
     channels: Channels,
     topics: BTreeMap<u16, String>,
@@ -86,16 +86,17 @@ impl RecordingWriter {
             path: shown.clone(),
             source,
         };
-        let dir = path
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        let tmp = tempfile::Builder::new()
-            .prefix(".recording-")
-            .suffix(".mcap.partial")
-            .tempfile_in(dir)
-            .map_err(io)?;
-        let file = tmp.as_file().try_clone().map_err(io)?;
+        // Recordings are never replaced: refuse an existing path before recording anything.
+        if std::fs::symlink_metadata(path).is_ok() {
+            return Err(io(std::io::Error::new(
+                std::io::ErrorKind::AlreadyExists,
+                "exists; a recording is never replaced",
+            )));
+        }
+        // A temporary file beside it (removed if the writer is dropped, on SIGINT/SIGTERM, and
+        // by the next write to the directory after a kill), with the usual mode.
+        let tmp = fileio::AtomicFile::create(path).map_err(io)?;
+        let file = tmp.file().try_clone().map_err(io)?;
         let mcap_err = |e: mcap::McapError| RecordingError::Write {
             path: shown.clone(),
             reason: format!("MCAP writer: {e}"),
@@ -425,11 +426,10 @@ impl RecordingWriter {
         file.sync_all().map_err(io)?;
         drop(file);
         let tmp = self.tmp.take().expect("open until finish");
-        tmp.persist_noclobber(&self.path)
-            .map_err(|e| RecordingError::Io {
-                path: path.clone(),
-                source: e.error,
-            })?;
+        tmp.commit_new().map_err(|source| RecordingError::Io {
+            path: path.clone(),
+            source,
+        })?;
         Ok(std::mem::take(&mut self.counts))
     }
 }
