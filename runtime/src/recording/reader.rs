@@ -119,11 +119,194 @@ pub struct EncodedFrameSet {
     pub messages: Vec<Vec<u8>>,
 }
 
+/// The messages of an MCAP file in file order, read with a bound on every record's length.
+///
+/// `mcap::MessageStream` reads the records inside chunks with no length limit: a chunk whose
+/// records claim an absurd length (a corrupted or hostile file) makes it reserve that many
+/// bytes and abort the process (found by the fuzz target `recording`). This drives the
+/// crate's sans-io reader over the mapped bytes with `record_length_limit`, so such a length is
+/// an error.
+pub(crate) struct Messages<'a> {
+    bytes: &'a [u8],
+    pos: usize,
+    reader: mcap::sans_io::MessageReader,
+}
+
+impl<'a> Messages<'a> {
+    /// The longest record accepted: the file's length (a record, or a chunk's decompressed
+    /// record, larger than the whole file only arises from a corrupted length), at least 4 MiB.
+    pub(crate) fn new(bytes: &'a [u8]) -> Messages<'a> {
+        let limit = bytes.len().max(4 << 20);
+        Messages {
+            bytes,
+            pos: 0,
+            reader: mcap::sans_io::MessageReader::new_with_options(
+                mcap::sans_io::LinearReaderOptions::default().with_record_length_limit(limit),
+            ),
+        }
+    }
+}
+
+impl Iterator for Messages<'_> {
+    type Item = mcap::McapResult<mcap::Message<'static>>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            match self.reader.next_event()? {
+                Ok(mcap::sans_io::MessageReadEvent::ReadRequest(n)) => {
+                    let n = n.min(self.bytes.len() - self.pos);
+                    self.reader
+                        .insert(n)
+                        .copy_from_slice(&self.bytes[self.pos..self.pos + n]);
+                    self.reader.notify_read(n);
+                    self.pos += n;
+                }
+                Ok(mcap::sans_io::MessageReadEvent::Message(m)) => return Some(Ok(m)),
+                Err(e) => return Some(Err(e)),
+            }
+        }
+    }
+}
+
+/// Checks, before `mcap`'s record parser sees them, that the length prefixes inside every
+/// record (strings, byte arrays, maps) fit in their record: the parser reserves a claimed
+/// length before reading it (up to 4 GiB for a string, unbounded for an attachment's data), so
+/// a corrupted prefix would cost that much memory or abort (found by the fuzz target
+/// `recording`). Reads every record once, chunks decompressed, with the same record length
+/// bound as [`Messages`].
+fn check_record_lengths(bytes: &[u8]) -> Result<(), String> {
+    let limit = bytes.len().max(4 << 20);
+    let mut reader = mcap::sans_io::LinearReader::new_with_options(
+        mcap::sans_io::LinearReaderOptions::default()
+            .with_record_length_limit(limit)
+            .with_emit_chunks(false),
+    );
+    let mut pos = 0;
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| e.to_string())? {
+            mcap::sans_io::LinearReadEvent::ReadRequest(n) => {
+                let n = n.min(bytes.len() - pos);
+                reader.insert(n).copy_from_slice(&bytes[pos..pos + n]);
+                reader.notify_read(n);
+                pos += n;
+            }
+            mcap::sans_io::LinearReadEvent::Record { data, opcode } => {
+                record_lengths_fit(opcode, data).map_err(|what| {
+                    format!("a record (opcode 0x{opcode:02x}) has {what} longer than the record")
+                })?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Whether the length-prefixed fields of one record (MCAP specification, "Records") fit in it.
+fn record_lengths_fit(opcode: u8, body: &[u8]) -> Result<(), &'static str> {
+    struct Cur<'a>(&'a [u8]);
+    impl Cur<'_> {
+        fn skip(&mut self, n: usize) -> Result<(), &'static str> {
+            if n > self.0.len() {
+                return Err("a field");
+            }
+            self.0 = &self.0[n..];
+            Ok(())
+        }
+        fn len(&mut self, width: usize) -> Result<usize, &'static str> {
+            if width > self.0.len() {
+                return Err("a length prefix");
+            }
+            let mut b = [0u8; 8];
+            b[..width].copy_from_slice(&self.0[..width]);
+            self.0 = &self.0[width..];
+            let n = u64::from_le_bytes(b);
+            if n > self.0.len() as u64 {
+                return Err("a length-prefixed field");
+            }
+            Ok(n as usize)
+        }
+        /// A string or u32-prefixed byte array.
+        fn string(&mut self) -> Result<(), &'static str> {
+            let n = self.len(4)?;
+            self.skip(n)
+        }
+        /// A map of strings to strings.
+        fn string_map(&mut self) -> Result<(), &'static str> {
+            let n = self.len(4)?;
+            let mut inner = Cur(&self.0[..n]);
+            while !inner.0.is_empty() {
+                inner.string()?;
+                inner.string()?;
+            }
+            self.skip(n)
+        }
+        /// A map or array of fixed-size entries.
+        fn fixed(&mut self) -> Result<(), &'static str> {
+            let n = self.len(4)?;
+            self.skip(n)
+        }
+    }
+    let mut c = Cur(body);
+    match opcode {
+        0x01 => {
+            c.string()?; // profile
+            c.string()?; // library
+        }
+        0x03 => {
+            c.skip(2)?;
+            c.string()?; // name
+            c.string()?; // encoding
+            c.string()?; // data (u32 length)
+        }
+        0x04 => {
+            c.skip(4)?;
+            c.string()?; // topic
+            c.string()?; // message_encoding
+            c.string_map()?; // metadata
+        }
+        0x07 => {
+            c.skip(2)?;
+            c.fixed()?; // records
+        }
+        0x08 => {
+            c.skip(32)?;
+            c.fixed()?; // message_index_offsets
+            c.skip(8)?;
+            c.string()?; // compression
+        }
+        0x09 => {
+            c.skip(16)?;
+            c.string()?; // name
+            c.string()?; // media_type
+            let n = c.len(8)?; // data (u64 length)
+            c.skip(n)?;
+        }
+        0x0A => {
+            c.skip(40)?;
+            c.string()?; // name
+            c.string()?; // media_type
+        }
+        0x0B => {
+            c.skip(8 + 2 + 4 + 4 + 4 + 4 + 8 + 8)?;
+            c.fixed()?; // channel_message_counts
+        }
+        0x0C => {
+            c.string()?; // name
+            c.string_map()?; // metadata
+        }
+        0x0D => {
+            c.skip(16)?;
+            c.string()?; // name
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
 /// Walks the messages of a recording in file order, decoding JSON channels always and camera
 /// images of the steps in `decode`.
 struct Stream<'a> {
     path: String,
-    inner: mcap::MessageStream<'a>,
+    inner: Messages<'a>,
     cameras: BTreeMap<String, usize>,
     index: Vec<FrameSetInfo>,
     images: Vec<usize>,
@@ -141,10 +324,7 @@ impl<'a> Stream<'a> {
         cameras: &[String],
         decode: Option<Range<u64>>,
     ) -> Result<Self, RecordingError> {
-        let inner = mcap::MessageStream::new(map).map_err(|e| RecordingError::Truncated {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        })?;
+        let inner = Messages::new(map);
         Ok(Stream {
             path: path.display().to_string(),
             inner,
@@ -337,7 +517,7 @@ impl Recording {
             path: shown.clone(),
             source,
         };
-        let file = std::fs::File::open(path).map_err(io)?;
+        let file = fileio::open_input(path).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
         if len < MAGIC.len() as u64 {
             return Err(RecordingError::NotMcap { path: shown });
@@ -356,6 +536,7 @@ impl Recording {
             path: shown.clone(),
             reason,
         };
+        check_record_lengths(&map).map_err(&truncated)?;
         let summary = mcap::Summary::read(&map)
             .map_err(|e| truncated(format!("{e} (no valid footer and summary)")))?
             .ok_or_else(|| foreign("it has no summary section".into()))?;
@@ -385,7 +566,7 @@ impl Recording {
         // The cameras come from the start message; find it first.
         let start: EpisodeStart = {
             let mut found = None;
-            let stream = mcap::MessageStream::new(&map).map_err(|e| truncated(e.to_string()))?;
+            let stream = Messages::new(&map);
             for m in stream {
                 let m = m.map_err(|e| truncated(e.to_string()))?;
                 if m.channel.topic == topics::EPISODE_START {
