@@ -36,6 +36,29 @@ impl std::fmt::Debug for OrtNetwork {
 
 static ORT_INIT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
 
+thread_local! {
+    static QUIET: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f`, catching a panic without the panic hook printing it (for this thread; panics of
+/// other threads meanwhile are reported as usual). The previous hook is put back afterwards.
+fn quietly<T>(f: impl FnOnce() -> T) -> std::thread::Result<T> {
+    let prev: std::sync::Arc<dyn Fn(&std::panic::PanicHookInfo<'_>) + Send + Sync> =
+        std::sync::Arc::from(std::panic::take_hook());
+    let chained = prev.clone();
+    std::panic::set_hook(Box::new(move |info| {
+        if !QUIET.with(|q| q.get()) {
+            chained(info)
+        }
+    }));
+    QUIET.with(|q| q.set(true));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    QUIET.with(|q| q.set(false));
+    let _ = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| prev(info)));
+    r
+}
+
 /// Loads the ONNX Runtime library once per process. `ort` panics when the library is missing or
 /// too old; that panic is caught here and turned into an error, because the library path is
 /// outside input.
@@ -51,7 +74,11 @@ fn ensure_initialised() -> Result<()> {
                 ));
             }
         }
-        let attempt = std::panic::catch_unwind(|| match &path {
+        // `ort` panics when the library cannot be loaded; the panic is caught and becomes the
+        // error below, so the panic hook must not print it (with RUST_BACKTRACE=1, a
+        // backtrace) before the clean error. Only this thread's panics are silenced, and only
+        // while loading.
+        let attempt = quietly(|| match &path {
             Some(p) => ort::init_from(p.to_string_lossy())
                 .with_name("autointervene")
                 .commit(),

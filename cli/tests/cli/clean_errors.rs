@@ -1,0 +1,48 @@
+//! Issue 15, class 6: a clean error is all the user sees.
+
+use crate::fixtures::*;
+
+/// When ONNX Runtime cannot be loaded, the command ends with one clear error naming what to
+/// set, and no panic message or backtrace before it (the loader's panic is caught).
+#[test]
+fn an_unloadable_onnx_runtime_is_one_clear_error_without_a_panic_message() {
+    let work = tempfile::tempdir().unwrap();
+    let pkg = work.path().join("pkg");
+    std::fs::create_dir(&pkg).unwrap();
+    // A valid package (the fuzz corpus's ACT policy.toml) whose model files are never read:
+    // the runtime is loaded first.
+    let toml = std::fs::read_to_string(root().join("fuzz/corpus/policy_toml/act.toml")).unwrap();
+    std::fs::write(pkg.join("policy.toml"), toml).unwrap();
+    for f in ["act.onnx", "act.pt"] {
+        std::fs::write(pkg.join(f), b"not a model").unwrap();
+    }
+    let not_a_library = work.path().join("libonnxruntime.so");
+    std::fs::write(&not_a_library, b"not a shared library").unwrap();
+    let out = bin()
+        .args([
+            "policy",
+            "bench",
+            "--runtime",
+            "ort",
+            "--iterations",
+            "1",
+            "--policy",
+        ])
+        .arg(&pkg)
+        .env("ORT_DYLIB_PATH", &not_a_library)
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(
+        !stderr.contains("panicked") && !stderr.contains("backtrace"),
+        "panic noise before the error: {stderr}"
+    );
+    assert!(
+        stderr.contains("ORT_DYLIB_PATH") && stderr.contains("libonnxruntime"),
+        "{stderr}"
+    );
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {stderr}");
+}
