@@ -114,12 +114,23 @@ fn propose(args: ProposeArgs) -> anyhow::Result<()> {
     let head = policy.describe();
     let runtime = policy.runtime().kind;
     let (last, history) = observations.split_last().expect("at least one observation");
+    let n = observations.len();
+    // Errors about an observation name its file (and which one of a sequence).
+    let which = |k: usize| {
+        if n == 1 {
+            args.observation.display().to_string()
+        } else {
+            format!(
+                "{}: observation {} of {n}",
+                args.observation.display(),
+                k + 1
+            )
+        }
+    };
     for (k, obs) in history.iter().enumerate() {
-        policy
-            .propose(&obs.view())
-            .with_context(|| format!("observation {k} of {}", observations.len()))?;
+        policy.propose(&obs.view()).with_context(|| which(k))?;
     }
-    let proposal = policy.propose(&last.view())?;
+    let proposal = policy.propose(&last.view()).with_context(|| which(n - 1))?;
     write_proposal(&args.out, proposal)?;
     tracing::info!(
         head = %head,
@@ -140,7 +151,12 @@ fn bench(args: BenchArgs) -> anyhow::Result<()> {
         Some(path) => read_observation(path)?,
         None => policy.synthetic_observation(),
     };
-    let stats = measure(&mut policy, &obs.view(), args.warmup, args.iterations)?;
+    let stats = measure(&mut policy, &obs.view(), args.warmup, args.iterations).with_context(
+        || match &args.observation {
+            Some(p) => p.display().to_string(),
+            None => "the package's synthetic observation".to_string(),
+        },
+    )?;
     let rt = policy.runtime();
     if args.json {
         let row = serde_json::json!({

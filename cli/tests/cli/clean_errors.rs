@@ -46,3 +46,39 @@ fn an_unloadable_onnx_runtime_is_one_clear_error_without_a_panic_message() {
     let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
     assert_eq!(lines.len(), 1, "one line: {stderr}");
 }
+
+/// An observation the package cannot take (two cameras for a three-camera policy) is refused
+/// with an error that names the observation's file, and no proposal is written.
+#[test]
+fn an_observation_error_names_its_file() {
+    let work = tempfile::tempdir().unwrap();
+    let pkg = work.path().join("pkg");
+    run_ok(
+        python()
+            .arg(root().join("sim/tests/sim_package.py"))
+            .arg(&pkg),
+    );
+    let obs = work.path().join("two-cameras.safetensors");
+    run_ok(
+        python()
+            .arg("-c")
+            .arg(
+                "import numpy as np, sys; from safetensors.numpy import save_file; \
+         save_file({'images': np.zeros((2, 3, 48, 64), np.uint8), \
+                    'state': np.zeros(28, np.float32)}, sys.argv[1])",
+            )
+            .arg(&obs),
+    );
+    let out = work.path().join("proposal.safetensors");
+    let e = run_err(
+        bin()
+            .args(["policy", "propose", "--policy"])
+            .arg(&pkg)
+            .arg("--observation")
+            .arg(&obs)
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(e.contains("two-cameras.safetensors"), "{e}");
+    assert!(!out.exists());
+}
