@@ -264,6 +264,80 @@ impl Drop for AtomicFile {
     }
 }
 
+/// A directory being written under a temporary name beside its target (`.NAME.PID.N.aitmp`),
+/// renamed into place by [`StagedDir::commit_new`] only if nothing is at the target. Removed
+/// with its contents when dropped uncommitted; a killed run's staged directory is removed by
+/// the next [`StagedDir`] or [`AtomicFile`] created in the same directory (a signal handler
+/// cannot remove a tree safely, so on SIGINT/SIGTERM it stays until then).
+#[derive(Debug)]
+pub struct StagedDir {
+    tmp: PathBuf,
+    path: PathBuf,
+    done: bool,
+}
+
+impl StagedDir {
+    /// Creates the staged directory for `path`; an existing `path` (of any kind) is an
+    /// `AlreadyExists` error.
+    pub fn create(path: &Path) -> io::Result<Self> {
+        if std::fs::symlink_metadata(path).is_ok() {
+            return Err(io::Error::new(
+                io::ErrorKind::AlreadyExists,
+                "exists; refusing to write over it",
+            ));
+        }
+        let name = path.file_name().ok_or_else(|| {
+            io::Error::new(io::ErrorKind::InvalidInput, "the path has no file name")
+        })?;
+        let dir = dir_of(path);
+        clean_leftovers_once(dir);
+        let mut tmp_name = OsString::from(".");
+        tmp_name.push(name);
+        tmp_name.push(format!(
+            ".{}.{}{TMP_SUFFIX}",
+            std::process::id(),
+            COUNTER.fetch_add(1, Ordering::Relaxed)
+        ));
+        let tmp = dir.join(tmp_name);
+        std::fs::create_dir(&tmp)?;
+        Ok(StagedDir {
+            tmp,
+            path: path.to_path_buf(),
+            done: false,
+        })
+    }
+
+    /// The staged directory, to write into.
+    pub fn staged(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Renames the staged directory to the target if nothing is there yet (otherwise an
+    /// `AlreadyExists` error, and the staged directory is removed).
+    pub fn commit_new(mut self) -> io::Result<()> {
+        if std::fs::symlink_metadata(&self.path).is_ok() {
+            return Err(io::Error::new(
+                io::ErrorKind::AlreadyExists,
+                "appeared while writing; refusing to write over it",
+            ));
+        }
+        std::fs::rename(&self.tmp, &self.path)?;
+        self.done = true;
+        if let Ok(d) = File::open(dir_of(&self.path)) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    }
+}
+
+impl Drop for StagedDir {
+    fn drop(&mut self) {
+        if !self.done {
+            let _ = std::fs::remove_dir_all(&self.tmp);
+        }
+    }
+}
+
 /// Write `bytes` to `path` whole or not at all (an [`AtomicFile`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     let mut f = AtomicFile::create(path)?;
@@ -311,13 +385,16 @@ pub fn clean_leftovers(dir: &Path) -> usize {
         let Some(pid) = name.to_str().and_then(leftover_pid) else {
             continue;
         };
-        if pid != own
-            && process_gone(pid)
-            && e.file_type().is_ok_and(|t| t.is_file())
-            && std::fs::remove_file(e.path()).is_ok()
-        {
-            removed += 1;
+        if pid == own || !process_gone(pid) {
+            continue;
         }
+        let gone = match e.file_type() {
+            Ok(t) if t.is_file() => std::fs::remove_file(e.path()).is_ok(),
+            // A staged directory ([`StagedDir`]) of a killed run.
+            Ok(t) if t.is_dir() => std::fs::remove_dir_all(e.path()).is_ok(),
+            _ => false,
+        };
+        removed += usize::from(gone);
     }
     removed
 }
@@ -587,6 +664,35 @@ mod tests {
     /// A child process (this test binary, re-run on the helper below) holds a temporary file
     /// and is sent SIGTERM / SIGINT: the temporary is gone when it has died of the signal.
     #[cfg(unix)]
+    #[test]
+    fn staged_directories_appear_whole_or_not_at_all() {
+        let d = tmpdir("staged");
+        let out = d.join("dataset");
+        let s = StagedDir::create(&out).unwrap();
+        std::fs::write(s.staged().join("a"), b"1").unwrap();
+        assert!(!out.exists());
+        s.commit_new().unwrap();
+        assert_eq!(std::fs::read(out.join("a")).unwrap(), b"1");
+        // An existing target is refused; a dropped staging directory leaves nothing.
+        assert_eq!(
+            StagedDir::create(&out).unwrap_err().kind(),
+            io::ErrorKind::AlreadyExists
+        );
+        let other = d.join("other");
+        let s = StagedDir::create(&other).unwrap();
+        std::fs::write(s.staged().join("b"), b"2").unwrap();
+        drop(s);
+        assert_eq!(entries(&d), ["dataset"]);
+        // A killed run's staged directory (a PID that no longer exists) is removed by the next
+        // staging in the same directory.
+        let dead = d.join(".x.999999999.0.aitmp");
+        std::fs::create_dir(&dead).unwrap();
+        std::fs::write(dead.join("f"), b"3").unwrap();
+        assert_eq!(clean_leftovers(&d), 1);
+        assert_eq!(entries(&d), ["dataset"]);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
     #[test]
     fn signals_remove_live_temporaries() {
         if let Ok(dir) = std::env::var("FILEIO_SIGNAL_CHILD_DIR") {

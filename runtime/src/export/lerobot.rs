@@ -290,21 +290,16 @@ pub fn export(
         path: parent.display().to_string(),
         source,
     })?;
-    let tmp = tempfile::Builder::new()
-        .prefix(".lerobot-export-")
-        .tempdir_in(parent)
-        .map_err(|source| RecordingError::Io {
-            path: parent.display().to_string(),
-            source,
-        })?;
-    let summary = write_dataset(inputs, tmp.path(), options, weighted)?;
-    let staged = tmp.keep();
-    std::fs::rename(&staged, out).map_err(|e| {
-        let _ = std::fs::remove_dir_all(&staged);
-        ExportError::Write {
-            path: out.display().to_string(),
-            reason: e.to_string(),
-        }
+    // Staged beside `out` (removed on failure; a killed export's leftover is removed by the next
+    // write to the directory) and renamed into place only if nothing appeared meanwhile.
+    let staged = fileio::StagedDir::create(out).map_err(|source| RecordingError::Io {
+        path: out.display().to_string(),
+        source,
+    })?;
+    let summary = write_dataset(inputs, staged.staged(), options, weighted)?;
+    staged.commit_new().map_err(|e| ExportError::Write {
+        path: out.display().to_string(),
+        reason: e.to_string(),
     })?;
     Ok(summary)
 }
