@@ -18,7 +18,7 @@ use crate::config::MonitorConfig;
 use crate::memory::Memory;
 use crate::query::{Query, QueryError};
 use crate::retrieval::{
-    candidates_for, rescore, Hit, Neighbour, RetrievalBackend, RetrievalError, Scope,
+    candidates_for, exact_top_k, rescore, Hit, Neighbour, RetrievalBackend, RetrievalError, Scope,
 };
 use crate::scoring::{Scorer, Scores};
 use crate::windows::{TrajectoryMatch, Windows};
@@ -138,7 +138,7 @@ impl Thresholds {
     pub fn parse(text: &str, origin: &str) -> Result<Self, MonitorError> {
         let t: Thresholds = serde_json::from_str(text).map_err(|e| MonitorError::Thresholds {
             path: origin.to_string(),
-            message: e.to_string(),
+            message: fileio::shorten(&e.to_string()),
         })?;
         for (mode, m) in [("policy", t.policy), ("operator", t.operator)] {
             if !m.visual_support.is_finite() || !m.action_risk.is_finite() {
@@ -627,14 +627,26 @@ impl Monitor {
             return Err(MonitorError::NotGlobal);
         }
         self.neighbours.clear();
-        rescore(
-            &self.memory,
+        // The caller's pool, widened by a search of its own when it cannot be shown exact.
+        self.hits.resize_with(1, Vec::new);
+        self.hits[0].clear();
+        self.hits[0].extend_from_slice(hits);
+        let scope = match &self.restrict {
+            None => Scope::All,
+            Some(r) => Scope::Ranges(r),
+        };
+        exact_top_k(
+            self.backend.as_mut(),
+            query.embeddings_f32(),
             query.embeddings_f64(),
-            hits,
+            scope,
             self.config.k,
+            hits.len().max(candidates_for(self.config.k)),
+            usize::MAX,
+            &mut self.hits,
             &mut self.row,
             &mut self.neighbours,
-        );
+        )?;
         self.decide(query, step, false, false)
     }
 
@@ -688,16 +700,27 @@ impl Monitor {
         }
         self.neighbours.clear();
         if !scope_empty {
-            let hits = std::mem::take(&mut self.hits);
-            rescore(
-                &self.memory,
+            // Exact neighbours: the f32 pool is rescored in f64 and widened until it provably
+            // holds the true top k (near-duplicate entries within the scan's rounding).
+            let scope = match self.authority {
+                Mode::Operator => match &self.restrict {
+                    None => Scope::All,
+                    Some(r) => Scope::Ranges(r),
+                },
+                Mode::Policy => Scope::Ranges(&self.ranges),
+            };
+            exact_top_k(
+                self.backend.as_mut(),
+                query.embeddings_f32(),
                 query.embeddings_f64(),
-                &hits[0],
+                scope,
                 k,
+                candidates_for(k),
+                usize::MAX,
+                &mut self.hits,
                 &mut self.row,
                 &mut self.neighbours,
-            );
-            self.hits = hits;
+            )?;
         }
         Ok((initialised, exhausted))
     }

@@ -12,7 +12,9 @@
 use std::ops::Range;
 use std::sync::Arc;
 
-use super::{candidates_for, naive_top_k, rescore, Hit, Neighbour, RetrievalBackend, Scope};
+use super::{
+    candidates_for, exact_top_k, naive_top_k, rescore, Hit, Neighbour, RetrievalBackend, Scope,
+};
 use crate::memory::{BuildOptions, Dtype, Memory};
 use crate::synthetic::{self, Spec};
 
@@ -252,6 +254,7 @@ pub fn run_all(factory: &mut Factory<'_>) {
     for case in standard_cases() {
         run_case(&case, factory);
     }
+    run_near_ties(factory);
 }
 
 /// Runs the standard cases below `max_dim` (the fast ones) against backends made by `factory`.
@@ -262,6 +265,7 @@ pub fn run_small(factory: &mut Factory<'_>, max_dim: usize) {
     {
         run_case(&case, factory);
     }
+    run_near_ties(factory);
 }
 
 /// Runs one case: single queries over all entries and over subsets, a batch (small and large
@@ -438,4 +442,139 @@ pub fn run_case(case: &Case, factory: &mut Factory<'_>) {
     assert!(backend
         .top_k(&q32[..c * d], Scope::Ranges(&past), 4, &mut out)
         .is_err());
+}
+
+/// Adversarial near-ties (issue 13): 300 near-duplicate entries (a robot standing still: unit
+/// rows a few f32 ulps apart) among 200 others, so far more than `candidates_for(k) - k` entries
+/// score within the f32 scan's rounding of the k-th. The backend's f32 pool of
+/// `candidates_for(k)` then provably misses true neighbours (checked with a plain f32 scan
+/// here), and [`exact_top_k`] must still return exactly the f64 definition's top k, over the
+/// whole memory and over a range, in f32 and f16 storage (where they round to exact ties).
+pub fn run_near_ties(factory: &mut Factory<'_>) {
+    use crate::trajectory::{Trajectory, TrajectoryMeta};
+    let (c, d, n_dup, n_far) = (2usize, 64usize, 300usize, 200usize);
+    let mut rng = synthetic::Rng::new(0xA11CE);
+    let unit = |v: &mut [f32]| {
+        let n = v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+        v.iter_mut().for_each(|x| *x = (*x as f64 / n) as f32);
+    };
+    let mut base = vec![0f32; c * d];
+    base.iter_mut().for_each(|x| *x = rng.symmetric());
+    for v in base.chunks_mut(d) {
+        unit(v);
+    }
+    let steps = n_dup + n_far;
+    let mut emb = Vec::with_capacity(steps * c * d);
+    for t in 0..steps {
+        let mut e: Vec<f32> = if t < n_dup {
+            // A few ulps (about 1e-8 at these magnitudes) around the base.
+            base.iter().map(|x| x + 3e-8 * rng.symmetric()).collect()
+        } else {
+            (0..c * d).map(|_| rng.symmetric()).collect()
+        };
+        for v in e.chunks_mut(d) {
+            unit(v);
+        }
+        emb.extend_from_slice(&e);
+    }
+    let actions: Vec<f32> = (0..steps).map(|t| t as f32).collect();
+    let traj = Trajectory::from_parts(
+        "near_ties",
+        TrajectoryMeta::default(),
+        steps,
+        c,
+        d,
+        1,
+        emb,
+        Some(actions),
+        None,
+    )
+    .expect("near-tie trajectory");
+    let mut q64: Vec<f64> = base
+        .iter()
+        .map(|x| *x as f64 + 1e-9 * rng.symmetric() as f64)
+        .collect();
+    for v in q64.chunks_mut(d) {
+        let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        v.iter_mut().for_each(|x| *x /= n);
+    }
+    let q32: Vec<f32> = q64.iter().map(|x| *x as f32).collect();
+    let k = 16;
+    let near: Vec<Range<u32>> = std::iter::once(0..n_dup as u32 + 50).collect();
+    for dtype in [Dtype::F32, Dtype::F16] {
+        let memory = Arc::new(
+            Memory::build(
+                std::slice::from_ref(&traj),
+                BuildOptions {
+                    chunk_steps: 1,
+                    dtype,
+                    shard_entries: Some(128),
+                },
+            )
+            .expect("near-tie memory"),
+        );
+        // The case is adversarial: a plain f32 scan's best candidates_for(k) miss some of the
+        // true top k.
+        let want = naive_top_k(&memory, &q64, Scope::All, k);
+        let mut row = vec![0f64; d];
+        let mut f32_scores: Vec<(f32, u32)> = (0..memory.len() as u32)
+            .map(|e| {
+                let mut s = f32::INFINITY;
+                for v in 0..c {
+                    memory.embedding_f64(e, v, &mut row);
+                    let dot: f32 = row
+                        .iter()
+                        .zip(&q32[v * d..(v + 1) * d])
+                        .map(|(a, b)| *a as f32 * b)
+                        .sum();
+                    s = s.min(dot);
+                }
+                (s, e)
+            })
+            .collect();
+        f32_scores.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let pool: std::collections::HashSet<u32> = f32_scores[..candidates_for(k)]
+            .iter()
+            .map(|p| p.1)
+            .collect();
+        // (In f16 the near-duplicates round to one row: exact ties, which the pool must be
+        // widened for too, since the entry index breaks them.)
+        assert!(
+            dtype == Dtype::F16 || want.iter().any(|w| !pool.contains(&w.entry)),
+            "{dtype}: the near-tie case is not adversarial for an f32 pool"
+        );
+        let mut backend = factory(memory.clone());
+        for (label, scope) in [("all", Scope::All), ("range", Scope::Ranges(&near))] {
+            let want = naive_top_k(&memory, &q64, scope, k);
+            let mut hits = Vec::new();
+            backend
+                .top_k(&q32, scope, candidates_for(k), &mut hits)
+                .expect("top_k");
+            let mut out = Vec::new();
+            let mut row = Vec::new();
+            let pool = exact_top_k(
+                backend.as_mut(),
+                &q32,
+                &q64,
+                scope,
+                k,
+                candidates_for(k),
+                usize::MAX,
+                &mut hits,
+                &mut row,
+                &mut out,
+            )
+            .expect("exact_top_k");
+            assert_eq!(
+                out,
+                want,
+                "{} {dtype} near ties, {label}: exact_top_k (pool {pool}) differs from the definition",
+                backend.name()
+            );
+            assert!(
+                pool > candidates_for(k),
+                "{label}: the pool was not widened"
+            );
+        }
+    }
 }

@@ -176,6 +176,11 @@ pub trait RetrievalBackend: Send {
     /// The memory this backend searches.
     fn memory(&self) -> &Arc<Memory>;
 
+    /// The largest `k` a search may ask for (unbounded unless the backend says otherwise).
+    fn max_k(&self) -> usize {
+        usize::MAX
+    }
+
     /// For each of the `n` queries, the `k` best entries of `scope` into `out[i]` (best first;
     /// fewer when the scope is smaller). `out` is resized to `n`; its vectors are reused.
     fn top_k(
@@ -234,6 +239,80 @@ pub fn check_request(
 /// least `k + 16`.
 pub fn candidates_for(k: usize) -> usize {
     (2 * k).max(k + 16)
+}
+
+/// A rigorous bound on `|s_f32 - s_f64|` for any entry of a memory of dimension `d`: how far
+/// the score a backend's f32 scan reports can lie from the exact score of the same stored row.
+///
+/// Both scores read the same stored values (f16 storage is widened exactly), so the difference
+/// comes from (a) the query rounded to f32 (each component within a relative `u = 2^-24` of
+/// the f64 query: at most `u * sum |q_i r_i|`) and (b) the f32 dot product, in any summation
+/// order, fused or not (at most `gamma_d * sum |q_i r_i|`, `gamma_d = d u / (1 - d u)`;
+/// Higham, *Accuracy and Stability of Numerical Algorithms*, 3.1). With unit `q` and stored
+/// rows of norm at most `1 + 2^-10` (a unit row rounded to f16), `sum |q_i r_i| <= 1 + 2^-10`
+/// by Cauchy-Schwarz. A minimum over views moves no score by more than its views' bounds.
+pub fn scan_error_bound(d: usize) -> f64 {
+    let u = f64::powi(2.0, -24);
+    let n = d as f64 + 1.0;
+    let gamma = n * u / (1.0 - n * u);
+    (u + gamma) * (1.0 + 1.0 / 1024.0)
+}
+
+/// After [`rescore`] of a backend's `n` best candidates (`pool`, best first by f32 score) into
+/// `best` (the exact top `k`): whether they are provably the exact top `k` of a scope of
+/// `scope_len` entries. True when the pool is the whole scope, or when no entry left out can
+/// reach the `k`-th exact score: every one scored at most the pool's last f32 score, so its
+/// exact score is below that plus [`scan_error_bound`]. (An exact tie with the `k`-th is not
+/// proof: the entry index breaks it, so the pool must grow.)
+pub fn pool_is_exact(
+    pool: &[Hit],
+    best: &[Neighbour],
+    k: usize,
+    scope_len: usize,
+    d: usize,
+) -> bool {
+    if pool.len() >= scope_len || best.len() < k || k == 0 {
+        return true;
+    }
+    let floor = pool.last().map_or(f64::NEG_INFINITY, |h| h.score as f64);
+    floor + scan_error_bound(d) < best[k - 1].score
+}
+
+/// The exact top `k` of `scope` into `out`: [`rescore`] of the backend's `n` best candidates
+/// of `query` (already in `hits[0]`), then, while [`pool_is_exact`] cannot show them exact
+/// (more than `n - k` entries within the scan's rounding of the `k`-th: near-duplicate frames),
+/// a search for twice as many, up to the whole scope (or the backend's limit, `max_pool`).
+/// Returns the pool size it took.
+#[allow(clippy::too_many_arguments)]
+pub fn exact_top_k(
+    backend: &mut dyn RetrievalBackend,
+    query_f32: &[f32],
+    query_f64: &[f64],
+    scope: Scope<'_>,
+    k: usize,
+    mut n: usize,
+    max_pool: usize,
+    hits: &mut Vec<Vec<Hit>>,
+    row: &mut Vec<f64>,
+    out: &mut Vec<Neighbour>,
+) -> Result<usize, RetrievalError> {
+    let memory = backend.memory().clone();
+    let scope_len = scope.count(memory.len());
+    let max_pool = max_pool.min(backend.max_k());
+    loop {
+        rescore(&memory, query_f64, &hits[0], k, row, out);
+        if pool_is_exact(&hits[0], out, k, scope_len, memory.dim()) {
+            return Ok(n);
+        }
+        if n >= max_pool {
+            // The backend cannot return a larger pool: score the scope exactly (rare: more
+            // than max_pool - k entries within the scan's rounding of the k-th).
+            *out = naive_top_k(&memory, query_f64, scope, k);
+            return Ok(scope_len);
+        }
+        n = (n * 2).min(scope_len).min(max_pool);
+        backend.top_k(query_f32, scope, n, hits)?;
+    }
 }
 
 /// Recomputes `s_t` of each candidate in f64 from the stored vectors and keeps the `k` best by

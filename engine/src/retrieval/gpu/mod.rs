@@ -977,6 +977,10 @@ impl GpuBackend {
 }
 
 impl RetrievalBackend for GpuBackend {
+    fn max_k(&self) -> usize {
+        MAX_K
+    }
+
     fn name(&self) -> String {
         format!(
             "gpu-{}{}-{}",
