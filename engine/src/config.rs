@@ -251,7 +251,7 @@ impl Config {
     pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
         let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: origin.to_string(),
-            message: e.to_string().trim_end().to_string(),
+            message: fileio::shorten(e.to_string().trim_end()),
         })?;
         config.validate(origin)?;
         Ok(config)

@@ -374,9 +374,9 @@ impl Trajectory {
     pub fn from_bytes(map: &[u8], path: &Path, role: Role) -> Result<Self, TrajectoryError> {
         let err = |kind| TrajectoryError::new(path, kind);
         let st = SafeTensors::deserialize(map)
-            .map_err(|e| err(TrajectoryErrorKind::Format(e.to_string())))?;
+            .map_err(|e| err(TrajectoryErrorKind::Format(fileio::shorten(&e.to_string()))))?;
         let (_, header) = SafeTensors::read_metadata(map)
-            .map_err(|e| err(TrajectoryErrorKind::Format(e.to_string())))?;
+            .map_err(|e| err(TrajectoryErrorKind::Format(fileio::shorten(&e.to_string()))))?;
         let meta = parse_meta(header.metadata().as_ref()).map_err(err)?;
         let shape = shape_of(&st, role).map_err(err)?;
 
@@ -431,9 +431,9 @@ impl Trajectory {
         // SAFETY: read-only map, read while mapped (see `load`).
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| err(e.into()))?;
         let st = SafeTensors::deserialize(&map)
-            .map_err(|e| err(TrajectoryErrorKind::Format(e.to_string())))?;
+            .map_err(|e| err(TrajectoryErrorKind::Format(fileio::shorten(&e.to_string()))))?;
         let (_, header) = SafeTensors::read_metadata(&map)
-            .map_err(|e| err(TrajectoryErrorKind::Format(e.to_string())))?;
+            .map_err(|e| err(TrajectoryErrorKind::Format(fileio::shorten(&e.to_string()))))?;
         let meta = parse_meta(header.metadata().as_ref()).map_err(err)?;
         Ok((shape_of(&st, role).map_err(err)?, meta))
     }

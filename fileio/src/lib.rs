@@ -112,6 +112,22 @@ pub fn read_input_to_string(path: &Path) -> io::Result<String> {
     })
 }
 
+/// The longest parser message kept in an error, in characters ([`shorten`]).
+pub const MAX_MESSAGE_CHARS: usize = 600;
+
+/// A parser's message about an input, cut to [`MAX_MESSAGE_CHARS`] characters: parsers echo
+/// what they refused (a JSON string, a TOML line), which in a hostile input can be megabytes.
+pub fn shorten(message: &str) -> String {
+    match message.char_indices().nth(MAX_MESSAGE_CHARS) {
+        None => message.to_string(),
+        Some((i, _)) => format!(
+            "{}... ({} characters in all)",
+            &message[..i],
+            message.chars().count()
+        ),
+    }
+}
+
 /// Check that `path` may be replaced: absent, or a regular file (not followed if a symlink).
 /// Returns the existing file's metadata.
 pub fn check_output(path: &Path) -> io::Result<Option<Metadata>> {
@@ -664,6 +680,18 @@ mod tests {
     /// A child process (this test binary, re-run on the helper below) holds a temporary file
     /// and is sent SIGTERM / SIGINT: the temporary is gone when it has died of the signal.
     #[cfg(unix)]
+    #[test]
+    fn long_messages_are_cut() {
+        assert_eq!(shorten("short"), "short");
+        let long = "é".repeat(MAX_MESSAGE_CHARS + 5);
+        let cut = shorten(&long);
+        assert!(cut.starts_with(&"é".repeat(MAX_MESSAGE_CHARS)));
+        assert!(cut.ends_with(&format!(
+            "... ({} characters in all)",
+            MAX_MESSAGE_CHARS + 5
+        )));
+    }
+
     #[test]
     fn staged_directories_appear_whole_or_not_at_all() {
         let d = tmpdir("staged");

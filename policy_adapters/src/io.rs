@@ -110,8 +110,12 @@ pub fn read_observations(path: &Path) -> Result<Vec<ObservationBuf>> {
         path: path.to_path_buf(),
         reason,
     };
-    let st = SafeTensors::deserialize(&bytes)
-        .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| {
+        bad(format!(
+            "not a safetensors file: {}",
+            fileio::shorten(&e.to_string())
+        ))
+    })?;
     let names = || st.names().join(", ");
     let images = st
         .tensor("images")

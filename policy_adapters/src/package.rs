@@ -272,7 +272,7 @@ impl PackageConfig {
     pub fn parse(text: &str, dir: &Path, file: &Path) -> Result<PackageConfig> {
         let raw: RawPackage = toml::from_str(text).map_err(|e| PolicyError::PackageSyntax {
             path: file.to_path_buf(),
-            message: e.to_string(),
+            message: fileio::shorten(&e.to_string()),
         })?;
         let bad = |field: &str, reason: String| PolicyError::InvalidField {
             path: file.to_path_buf(),

@@ -175,7 +175,8 @@ impl Manifest {
             path: origin.to_string(),
             reason,
         };
-        let m: Manifest = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
+        let m: Manifest =
+            serde_json::from_slice(bytes).map_err(|e| bad(fileio::shorten(&e.to_string())))?;
         if !(0.0..=1.0).contains(&m.lambda_mix) {
             return Err(bad(format!(
                 "lambda_mix = {} is outside [0, 1]",

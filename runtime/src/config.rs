@@ -203,7 +203,7 @@ impl DeployConfig {
     pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
         let parse_err = |e: &dyn std::fmt::Display| ConfigError::Parse {
             path: origin.to_string(),
-            message: e.to_string().trim_end().to_string(),
+            message: fileio::shorten(e.to_string().trim_end()),
         };
         let mut table: toml::Table = toml::from_str(text).map_err(|e| parse_err(&e))?;
         let runtime: RuntimeConfig = match table.remove("runtime") {

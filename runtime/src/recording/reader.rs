@@ -493,7 +493,7 @@ impl Iterator for Stream<'_> {
                 Err(e) => {
                     return Some(Err(RecordingError::Truncated {
                         path: self.path.clone(),
-                        reason: e.to_string(),
+                        reason: fileio::shorten(&e.to_string()),
                     }))
                 }
             };
@@ -575,7 +575,7 @@ impl Recording {
                             path: shown.clone(),
                             topic: topics::EPISODE_START.into(),
                             index: 0,
-                            reason: e.to_string(),
+                            reason: fileio::shorten(&e.to_string()),
                         }
                     })?);
                     break;
