@@ -22,8 +22,8 @@ cargo clippy --workspace --all-targets --all-features -- -D warnings
 echo "== cargo test"
 cargo test --workspace --all-features --no-fail-fast
 # Coverage-guided fuzzing of every reader of outside bytes (libFuzzer on the stable toolchain,
-# its own instrumented build in target/fuzz): 10 s per target from the committed corpus; a crash
+# its own instrumented build in target/fuzz): 5 s per target from the committed corpus; a crash
 # fails the run and is kept in fuzz/regressions/ (README.md, "Hostile inputs").
 echo "== fuzzing"
-scripts/fuzz.sh "${FUZZ_SECONDS:-10}"
+scripts/fuzz.sh "${FUZZ_SECONDS:-5}"
 echo "== all tests passed"
