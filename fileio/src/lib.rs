@@ -161,24 +161,30 @@ fn dir_of(path: &Path) -> &Path {
     }
 }
 
+/// A fresh temporary name beside `path` (`.NAME.PID.N.aitmp`), after the leftovers of killed
+/// runs in its directory were removed (once per directory and process).
+fn temporary_beside(path: &Path) -> io::Result<PathBuf> {
+    let name = path
+        .file_name()
+        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "the path has no file name"))?;
+    let dir = dir_of(path);
+    clean_leftovers_once(dir);
+    let mut tmp_name = OsString::from(".");
+    tmp_name.push(name);
+    tmp_name.push(format!(
+        ".{}.{}{TMP_SUFFIX}",
+        std::process::id(),
+        COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
+    Ok(dir.join(tmp_name))
+}
+
 impl AtomicFile {
     /// Start writing the file that will appear at `path`. Fails if `path` exists and is not a
     /// regular file, or the temporary file cannot be created (the error names it).
     pub fn create(path: &Path) -> io::Result<Self> {
         check_output(path)?;
-        let name = path.file_name().ok_or_else(|| {
-            io::Error::new(io::ErrorKind::InvalidInput, "the path has no file name")
-        })?;
-        let dir = dir_of(path);
-        clean_leftovers_once(dir);
-        let mut tmp_name = OsString::from(".");
-        tmp_name.push(name);
-        tmp_name.push(format!(
-            ".{}.{}{TMP_SUFFIX}",
-            std::process::id(),
-            COUNTER.fetch_add(1, Ordering::Relaxed)
-        ));
-        let tmp = dir.join(tmp_name);
+        let tmp = temporary_beside(path)?;
         let mut opts = OpenOptions::new();
         opts.read(true).write(true).create_new(true);
         #[cfg(unix)]
@@ -302,19 +308,7 @@ impl StagedDir {
                 "exists; refusing to write over it",
             ));
         }
-        let name = path.file_name().ok_or_else(|| {
-            io::Error::new(io::ErrorKind::InvalidInput, "the path has no file name")
-        })?;
-        let dir = dir_of(path);
-        clean_leftovers_once(dir);
-        let mut tmp_name = OsString::from(".");
-        tmp_name.push(name);
-        tmp_name.push(format!(
-            ".{}.{}{TMP_SUFFIX}",
-            std::process::id(),
-            COUNTER.fetch_add(1, Ordering::Relaxed)
-        ));
-        let tmp = dir.join(tmp_name);
+        let tmp = temporary_beside(path)?;
         std::fs::create_dir(&tmp)?;
         Ok(StagedDir {
             tmp,

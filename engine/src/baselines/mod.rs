@@ -417,7 +417,7 @@ impl NetworkFile {
         fileio::open_input(path)
             .and_then(|mut f| f.read_to_end(&mut bytes))
             .map_err(|e| file_error(path, e.to_string()))?;
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| {
+        let not_safetensors = |e: safetensors::SafeTensorError| {
             file_error(
                 path,
                 format!(
@@ -425,16 +425,9 @@ impl NetworkFile {
                     fileio::shorten(&e.to_string())
                 ),
             )
-        })?;
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| {
-            file_error(
-                path,
-                format!(
-                    "not a safetensors file: {}",
-                    fileio::shorten(&e.to_string())
-                ),
-            )
-        })?;
+        };
+        let st = SafeTensors::deserialize(&bytes).map_err(not_safetensors)?;
+        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(not_safetensors)?;
         let meta = header.metadata().clone().unwrap_or_default();
         let text = meta.get(META_KEY).ok_or_else(|| {
             file_error(
