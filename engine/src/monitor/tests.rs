@@ -455,3 +455,32 @@ fn without_window_updates_the_windows_stay_where_they_were_initialised() {
         assert_eq!(w.windows()[0].u, expect_last, "updates = {updates}");
     }
 }
+
+#[test]
+fn thresholds_read_back_exactly_what_was_written() {
+    // A value whose shortest representation serde_json's default (fast, approximate) float
+    // parser reads 1 ulp off: found by the Python package's test comparing calibrate's result
+    // with the file the command line wrote. Decisions compare against these numbers, so a
+    // file must give back the calibrated thresholds bit for bit (serde_json's
+    // `float_roundtrip`).
+    let m = |s: f64, r: f64| ModeThresholds {
+        visual_support: s,
+        action_risk: r,
+        samples: 1,
+    };
+    for s in [
+        0.9825259261509993_f64,
+        0.1 + 0.2,
+        1.0 / 3.0,
+        0.9712018536474268,
+    ] {
+        let t = Thresholds {
+            policy: m(s, 4.722078886412559),
+            operator: m(f64::from_bits(s.to_bits() + 1), 4.306454575384307),
+        };
+        let text = serde_json::to_string_pretty(&t).unwrap();
+        let back = Thresholds::parse(&text, "t.json").unwrap();
+        assert_eq!(back.policy.visual_support.to_bits(), s.to_bits(), "{text}");
+        assert_eq!(back, t, "{text}");
+    }
+}
