@@ -15,15 +15,17 @@ fi
 # shellcheck source=/dev/null
 source scripts/test-env.sh
 
-echo "== cargo fmt --check"
+echo "== cargo fmt --check ($(date +%T))"
 cargo fmt --all -- --check
-echo "== cargo clippy"
+echo "== cargo clippy ($(date +%T))"
 cargo clippy --workspace --all-targets --all-features -- -D warnings
-echo "== cargo test"
+echo "== cargo test ($(date +%T))"
 cargo test --workspace --all-features --no-fail-fast
+# The Python package (python/): wheel built and installed, pytest against the command line.
+scripts/test-python.sh
 # Coverage-guided fuzzing of every reader of outside bytes (libFuzzer on the stable toolchain,
 # its own instrumented build in target/fuzz): 5 s per target from the committed corpus; a crash
 # fails the run and is kept in fuzz/regressions/ (README.md, "Hostile inputs").
-echo "== fuzzing"
+echo "== fuzzing ($(date +%T))"
 scripts/fuzz.sh "${FUZZ_SECONDS:-5}"
-echo "== all tests passed"
+echo "== all tests passed ($(date +%T))"

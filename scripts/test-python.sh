@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The Python package's tests (called by scripts/test.sh after cargo test, in its environment):
+# builds the wheel with maturin, installs it into .venv, runs pytest on python/tests (which
+# compares the package with the command line binary target/debug/autointervene, built by
+# cargo test) and the LeRobot example.
+#
+# The wheel is built with the `test` profile so that it reuses what `cargo test` compiled;
+# timings for BENCHMARKS.md come from a release wheel (`pip install ./python`).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+echo "== python: maturin build ($(date +%T))"
+rm -rf target/wheels
+.venv/bin/maturin build --quiet --profile test --strip -m python/Cargo.toml -o target/wheels
+.venv/bin/python -m pip install -q --force-reinstall --no-deps target/wheels/autointervene-*.whl
+echo "== python: pytest ($(date +%T))"
+[ -x target/debug/autointervene ] || cargo build -q --bin autointervene
+AUTOINTERVENE_BIN="${AUTOINTERVENE_BIN:-$PWD/target/debug/autointervene}" \
+  .venv/bin/python -m pytest -q -p no:cacheprovider python/tests
