@@ -10,16 +10,19 @@
 
 The package holds:
 - policy.toml: head "act", the camera order, image size and LeRobot's image mean/std, state and
-  action normalisation statistics (from the policy's Normalize/Unnormalize buffers), the chunk
-  horizon, and the tensor names;
+  action normalisation statistics, the chunk horizon, and the tensor names. The statistics come
+  from where the checkpoint's LeRobot version keeps them (lerobot_stats.py): LeRobot 0.3.x's
+  Normalize/Unnormalize buffers in the policy, or LeRobot 0.4.x's processor pipeline files
+  beside the checkpoint (policy_preprocessor.json and its normaliser state);
 - act.onnx (ONNX Runtime) and/or act.pt (TorchScript, for the libtorch runtime): a wrapper around
   ``policy.model`` taking normalised ``images`` [1, C, 3, h, w] and ``state`` [1, S] and returning
   normalised ``actions`` [1, H, A] and ``embeddings`` [1, C, D] (each camera's backbone feature
   map, average-pooled: the policy's own visual encoding, which the monitor compares).
 
 With --check FILE it also writes a random observation and the chunk LeRobot itself predicts for
-it (``ACTPolicy.predict_action_chunk``, its own normalisation included), so that the exported
-package can be checked end to end.
+it (``ACTPolicy.predict_action_chunk`` with its own normalisation: the policy's on 0.3, the
+checkpoint's pre- and post-processor pipelines on 0.4), so that the exported package can be
+checked end to end.
 """
 
 import argparse
@@ -34,6 +37,9 @@ import torch
 from torch import nn
 
 STATE_DIM = 28
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from lerobot_stats import Stats, lerobot_processors  # noqa: E402
 
 
 class ActExport(nn.Module):
@@ -93,18 +99,15 @@ def build_random(cameras, height, width, state_dim, action_dim, chunk):
     return ACTPolicy(config, dataset_stats=stats)
 
 
-def buffer(module, key):
-    """LeRobot's Normalize keeps each feature's statistics in a ParameterDict `buffer_<key>`."""
-    return getattr(module, "buffer_" + key.replace(".", "_"))
-
-
-def norm_section(module, key, mode, stat_keys):
+def norm_section(stats, key, mode, stat_keys):
     mode = mode.value if hasattr(mode, "value") else str(mode)
     if mode == "IDENTITY":
         return {"mode": "identity"}
-    buf = buffer(module, key)
+    buf = stats.get(key)
     out = {}
     for k in stat_keys[mode]:
+        if k not in buf:
+            sys.exit(f"normalisation statistic {key}.{k} is missing ({stats.source})")
         v = buf[k].detach().reshape(-1).to(torch.float64).numpy()
         if not np.all(np.isfinite(v)):
             sys.exit(f"normalisation statistic {key}.{k} is not set (inf); load a trained policy "
@@ -162,16 +165,16 @@ def policy_io(policy, state_indices):
     return cams, hh, ww, state_dim, action_dim, indices
 
 
-def image_stats(policy, cams):
+def image_stats(policy, cams, stats):
     """The per-channel image mean and std the policy normalises with (one set for all cameras)."""
     vis_mode = policy.config.normalization_mapping["VISUAL"].value
     if vis_mode == "IDENTITY":
         return [0.0] * 3, [1.0] * 3
     if vis_mode != "MEAN_STD":
         sys.exit(f"image normalisation {vis_mode} is not supported (mean_std or identity)")
-    vis = buffer(policy.normalize_inputs, cams[0])
+    vis = stats.get(cams[0])
     for k in cams[1:]:
-        other = buffer(policy.normalize_inputs, k)
+        other = stats.get(k)
         if not (torch.equal(other["mean"], vis["mean"]) and torch.equal(other["std"], vis["std"])):
             sys.exit("cameras with different image statistics are not supported yet")
     return [float(x) for x in vis["mean"].reshape(-1)], [float(x) for x in vis["std"].reshape(-1)]
@@ -207,7 +210,8 @@ def main():
     cfg = policy.config
     cams, hh, ww, state_dim, action_dim, indices = policy_io(policy, a.state_indices)
     mapping = cfg.normalization_mapping
-    img_mean, img_std = image_stats(policy, cams)
+    stats = Stats.of(policy, a.pretrained)
+    img_mean, img_std = image_stats(policy, cams, stats)
 
     os.makedirs(a.out, exist_ok=True)
     wrapper = ActExport(policy.model, len(cams)).eval()
@@ -239,11 +243,11 @@ def main():
         "height": hh, "width": ww, "resize": "bilinear", "channel_order": "rgb",
         "mean": img_mean, "std": img_std})
     text += "\n" + toml_table("observation.state_normalization", norm_section(
-        policy.normalize_inputs, "observation.state", mapping["STATE"], STAT_KEYS))
+        stats, "observation.state", mapping["STATE"], STAT_KEYS))
     text += "\n" + toml_table("action", {"horizon": cfg.chunk_size, "dim": action_dim,
                                           "steps": cfg.n_action_steps})
     text += "\n" + toml_table("action.normalization", norm_section(
-        policy.unnormalize_outputs, "action", mapping["ACTION"], STAT_KEYS))
+        stats, "action", mapping["ACTION"], STAT_KEYS))
     text += "\n" + toml_table("embedding", {"dim": int(emb_dim)})
     text += "\n" + toml_table("networks.policy", files)
     write_atomic(os.path.join(a.out, "policy.toml"), text)
@@ -257,9 +261,15 @@ def main():
         batch = {"observation.state": full_state[indices].unsqueeze(0)}
         for i, k in enumerate(cams):
             batch[k] = obs_images[i].unsqueeze(0).to(torch.float32) / 255.0
+        processors = lerobot_processors(policy, a.pretrained)
         with torch.no_grad():
-            chunk = policy.predict_action_chunk(batch)[0][: cfg.n_action_steps]
-            normalized = policy.normalize_inputs(dict(batch))
+            if processors is None:  # LeRobot 0.3: the policy normalises
+                chunk = policy.predict_action_chunk(batch)[0][: cfg.n_action_steps]
+                normalized = policy.normalize_inputs(dict(batch))
+            else:  # LeRobot 0.4: the checkpoint's own processor pipelines
+                pre, post = processors
+                normalized = pre(dict(batch))
+                chunk = post(policy.predict_action_chunk(normalized))[0][: cfg.n_action_steps]
             feats = [policy.model.backbone(normalized[k])["feature_map"].mean(dim=(2, 3))[0] for k in cams]
         save_file({
             "images": obs_images.numpy(),
@@ -267,6 +277,7 @@ def main():
             "expected_actions": chunk.numpy().astype(np.float32),
             "expected_embeddings": torch.stack(feats).numpy().astype(np.float32),
         }, a.check)
+    print(f"statistics from {stats.source}")
     print(f"wrote {a.out} ({', '.join(files.values())}; {len(cams)} cameras {hh}x{ww}, "
           f"state {state_dim}, chunk {cfg.chunk_size}x{action_dim}, embeddings {emb_dim})")
 

@@ -40,6 +40,7 @@ from torch import nn
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from export_lerobot_act import (  # noqa: E402
     STAT_KEYS, STATE_DIM, image_stats, norm_section, policy_io, toml_table, toml_value, write_atomic)
+from lerobot_stats import Stats, lerobot_processors  # noqa: E402
 
 
 class DpEncoder(nn.Module):
@@ -184,8 +185,10 @@ def export(module, args, out_dir, stem, ins, outs, formats):
     return files
 
 
-def check(policy, cams, indices, hh, ww, noise_path, out_path):
-    """A sequence of n + 1 observations and LeRobot's chunk after the last, with NOISE's draws."""
+def check(policy, cams, indices, hh, ww, noise_path, out_path, processors=None):
+    """A sequence of n + 1 observations and LeRobot's chunk after the last, with NOISE's draws.
+    `processors`: LeRobot 0.4's (pre, post) pipelines of the checkpoint; None on 0.3 (the
+    policy normalises)."""
     import diffusers.schedulers.scheduling_ddim as ddim_mod
     import diffusers.schedulers.scheduling_ddpm as ddpm_mod
     from safetensors.numpy import load_file, save_file
@@ -201,7 +204,7 @@ def check(policy, cams, indices, hh, ww, noise_path, out_path):
         batch = {"observation.state": states[k, indices].unsqueeze(0)}
         for i, cam in enumerate(cams):
             batch[cam] = images[k, i].unsqueeze(0).to(torch.float32) / 255.0
-        nb = policy.normalize_inputs(batch)
+        nb = policy.normalize_inputs(batch) if processors is None else processors[0](dict(batch))
         normalized.append((nb["observation.state"], torch.stack([nb[c] for c in cams], dim=-4)))
     history = normalized[-n:]
     batch = {
@@ -221,7 +224,10 @@ def check(policy, cams, indices, hh, ww, noise_path, out_path):
     try:
         with torch.no_grad():
             actions = policy.diffusion.generate_actions(batch)
-            actions = policy.unnormalize_outputs({"action": actions})["action"][0]
+            if processors is None:
+                actions = policy.unnormalize_outputs({"action": actions})["action"][0]
+            else:
+                actions = processors[1](actions)[0]
             feats = []
             policy.diffusion.rgb_encoder.register_forward_hook(lambda _m, _i, out: feats.append(out))
             policy.diffusion._prepare_global_conditioning(batch)
@@ -276,7 +282,8 @@ def main():
     cams, hh, ww, state_dim, action_dim, indices = policy_io(policy, a.state_indices)
     n = cfg.n_obs_steps
     mapping = cfg.normalization_mapping
-    img_mean, img_std = image_stats(policy, cams)
+    stats = Stats.of(policy, a.pretrained)
+    img_mean, img_std = image_stats(policy, cams, stats)
 
     os.makedirs(a.out, exist_ok=True)
     formats = set(a.format.split(","))
@@ -307,11 +314,11 @@ def main():
         "height": hh, "width": ww, "resize": "bilinear", "channel_order": "rgb",
         "mean": img_mean, "std": img_std})
     text += "\n" + toml_table("observation.state_normalization", norm_section(
-        policy.normalize_inputs, "observation.state", mapping["STATE"], STAT_KEYS))
+        stats, "observation.state", mapping["STATE"], STAT_KEYS))
     text += "\n" + toml_table("action", {"horizon": cfg.horizon, "dim": action_dim,
                                           "offset": n - 1, "steps": cfg.n_action_steps})
     text += "\n" + toml_table("action.normalization", norm_section(
-        policy.unnormalize_outputs, "action", mapping["ACTION"], STAT_KEYS))
+        stats, "action", mapping["ACTION"], STAT_KEYS))
     text += "\n" + toml_table("embedding", {"dim": int(emb.shape[-1])})
     text += "\n" + toml_table("networks.encoder", enc_files)
     text += "\n" + toml_table("networks.denoiser", den_files)
@@ -319,7 +326,8 @@ def main():
     write_atomic(os.path.join(a.out, "policy.toml"), text)
 
     if a.check:
-        check(policy, cams, indices, hh, ww, a.noise, a.check)
+        check(policy, cams, indices, hh, ww, a.noise, a.check, lerobot_processors(policy, a.pretrained))
+    print(f"statistics from {stats.source}")
     print(f"wrote {a.out} ({', '.join(list(enc_files.values()) + list(den_files.values()))}; "
           f"{len(cams)} cameras {hh}x{ww}, n_obs_steps {n}, state {state_dim}, "
           f"chunk {cfg.horizon}x{action_dim} from step {n - 1}, embeddings {emb.shape[-1]})")

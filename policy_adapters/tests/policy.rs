@@ -800,3 +800,135 @@ fn exported_lerobot_diffusion_package_proposes_what_lerobot_generates() {
         assert!(worst(alone.actions(), &expected_actions, 1e-3, 1e-3) > 1.0);
     }
 }
+
+/// LeRobot 0.4.x checkpoints keep their normalisation statistics in the processor pipeline
+/// files beside the checkpoint (`policy_preprocessor.json` and its normaliser state), not in
+/// the policy: a randomly initialised LeRobot 0.4.4 ACT saved as `lerobot-train` saves it
+/// (random dataset statistics, so normalisation matters), exported by the same script, must
+/// propose what LeRobot 0.4.4's own inference (preprocessor, `predict_action_chunk`,
+/// postprocessor) predicts, on every runtime.
+#[test]
+fn exported_lerobot04_act_checkpoint_proposes_what_lerobot_predicts() {
+    require_modules(&["torch", "onnx", "safetensors"]);
+    let overlay = lerobot04();
+    let work = tempfile::tempdir().unwrap();
+    let (ckpt, pkg, check) = (
+        work.path().join("ckpt"),
+        work.path().join("act"),
+        work.path().join("check.safetensors"),
+    );
+    run_script_with(
+        "make_lerobot04_checkpoint.py",
+        &["--policy", "act", "--out", ckpt.to_str().unwrap()],
+        Some(&overlay),
+    );
+    assert!(ckpt.join("policy_preprocessor.json").is_file());
+    run_script_with(
+        "export_lerobot_act.py",
+        &[
+            "--pretrained",
+            ckpt.to_str().unwrap(),
+            "--out",
+            pkg.to_str().unwrap(),
+            "--check",
+            check.to_str().unwrap(),
+        ],
+        Some(&overlay),
+    );
+    let obs = read_observation(&check).unwrap();
+    let (ashape, expected_actions) = read_f32(&check, "expected_actions");
+    let (_, expected_emb) = read_f32(&check, "expected_embeddings");
+    assert_eq!(ashape, vec![20, 14]);
+    for rt in runtimes() {
+        let mut policy = Policy::load(&pkg, &opts(rt)).unwrap_or_else(|e| panic!("{rt}: {e}"));
+        let p = policy.propose(&obs.view()).unwrap();
+        let wa = worst(p.actions(), &expected_actions, 1e-3, 1e-3);
+        let we = worst(p.embeddings(), &expected_emb, 1e-4, 1e-3);
+        eprintln!("lerobot 0.4 act [{rt}]: actions {wa:.3}, embeddings {we:.3} of tolerance");
+        assert!(
+            wa <= 1.0 && we <= 1.0,
+            "{rt}: actions {wa}, embeddings {we} x tolerance"
+        );
+    }
+    // The statistics came from the processor files: without them the export refuses, naming
+    // where LeRobot 0.4 keeps them.
+    std::fs::remove_file(ckpt.join("policy_preprocessor.json")).unwrap();
+    let out = std::process::Command::new(python())
+        .env("PYTHONPATH", &overlay)
+        .arg(crate_dir().join("scripts").join("export_lerobot_act.py"))
+        .args(["--pretrained", ckpt.to_str().unwrap(), "--out"])
+        .arg(work.path().join("act2"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("policy_preprocessor.json"),
+        "{err}"
+    );
+}
+
+/// The same for a LeRobot 0.4.4 Diffusion Policy (observation history 2, DDIM 10 steps, a
+/// narrow UNet): fed the same observation sequence and Gaussian draws, the package proposes
+/// what LeRobot 0.4.4 generates with its own processors.
+#[test]
+fn exported_lerobot04_diffusion_checkpoint_proposes_what_lerobot_generates() {
+    require_modules(&["torch", "onnx", "safetensors", "diffusers"]);
+    let overlay = lerobot04();
+    let work = tempfile::tempdir().unwrap();
+    let (ckpt, pkg, check, noise) = (
+        work.path().join("ckpt"),
+        work.path().join("dp"),
+        work.path().join("check.safetensors"),
+        work.path().join("noise.safetensors"),
+    );
+    run_script_with(
+        "make_lerobot04_checkpoint.py",
+        &[
+            "--policy",
+            "diffusion",
+            "--cameras",
+            "top,wrist",
+            "--image-size",
+            "96x96",
+            "--out",
+            ckpt.to_str().unwrap(),
+        ],
+        Some(&overlay),
+    );
+    let (horizon, action_dim, seed) = (16, 14, 0);
+    write_noise_shaped(&noise, seed, 1, horizon, action_dim);
+    run_script_with(
+        "export_lerobot_diffusion.py",
+        &[
+            "--pretrained",
+            ckpt.to_str().unwrap(),
+            "--out",
+            pkg.to_str().unwrap(),
+            "--check",
+            check.to_str().unwrap(),
+            "--noise",
+            noise.to_str().unwrap(),
+        ],
+        Some(&overlay),
+    );
+    let sequence = read_observations(&check).unwrap();
+    let (ashape, expected_actions) = read_f32(&check, "expected_actions");
+    let (_, expected_emb) = read_f32(&check, "expected_embeddings");
+    assert_eq!(ashape, vec![8, action_dim]);
+    for rt in runtimes() {
+        let mut policy = Policy::load(&pkg, &opts(rt)).unwrap_or_else(|e| panic!("{rt}: {e}"));
+        let (last, before) = sequence.split_last().unwrap();
+        for obs in before {
+            policy.propose(&obs.view()).unwrap();
+        }
+        policy.reseed(None);
+        let p = policy.propose(&last.view()).unwrap();
+        let wa = worst(p.actions(), &expected_actions, 1e-3, 1e-3);
+        let we = worst(p.embeddings(), &expected_emb, 1e-4, 1e-3);
+        eprintln!("lerobot 0.4 diffusion [{rt}]: actions {wa:.3}, embeddings {we:.3} of tolerance");
+        assert!(
+            wa <= 1.0 && we <= 1.0,
+            "{rt}: actions {wa}, embeddings {we} x tolerance"
+        );
+    }
+}
