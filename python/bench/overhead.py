@@ -5,7 +5,8 @@
 
 Builds a memory of `demos` synthetic demonstrations of `steps` steps (C = 3 views of `dim`,
 A = 14, H_r = 40; the paper's config otherwise), then times one proposal's evaluation
-`repeats` times in a row, in each mode with switching off (a steady state: the policy mode's
+`repeats` times (in ten interleaved blocks of Rust and Python calls), in each mode with
+switching off (a steady state: the policy mode's
 windows are initialised once, then reused):
   rust   - Monitor._time_rust_evaluate: the engine's evaluate in a Rust loop (no Python);
   python - monitor.evaluate(embeddings, chunk, step) from a Python loop (argument checks,
@@ -53,12 +54,16 @@ def main():
         monitor = ai.Monitor(mem, cfg, ai.Thresholds(0.0, 1e9, 0.0, 1e9), backend=args.backend,
                              start=mode, switching=False, threads=args.threads)
         monitor.evaluate(q, chunk, step)  # windows initialised, caches warm
-        rust = monitor._time_rust_evaluate(q, chunk, step, args.repeats)
-        py = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            monitor.evaluate(q, chunk, step)
-            py.append(time.perf_counter() - t0)
+        # Interleaved blocks (Rust, then Python, ten times), so that drift of the machine over
+        # the run (a shared VM, frequency) falls on both alike.
+        rust, py = [], []
+        block = max(args.repeats // 10, 1)
+        for _ in range(10):
+            rust += monitor._time_rust_evaluate(q, chunk, step, block)
+            for _ in range(block):
+                t0 = time.perf_counter()
+                monitor.evaluate(q, chunk, step)
+                py.append(time.perf_counter() - t0)
         r, p = statistics.median(rust) * 1e6, statistics.median(py) * 1e6
         out[mode] = {"rust_us": round(r, 2), "python_us": round(p, 2),
                      "overhead_us": round(p - r, 2), "backend": monitor.backend}
