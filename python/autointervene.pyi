@@ -211,8 +211,9 @@ class Monitor:
     """The AutoIntervene monitor over a memory (SPEC sections 3 to 5).
 
     ``backend``: ``"auto"`` (a hardware GPU if present, else the CPU), ``"gpu"`` or ``"cpu"``.
-    ``task`` restricts retrieval to one task's trajectories. ``thresholds=None`` accepts
-    nothing (as in calibration).
+    ``task`` restricts retrieval to one task's trajectories (sigma, the action normalisation,
+    stays the whole memory's, as with the command line's ``--task``). ``thresholds=None``
+    accepts nothing (as in calibration).
     """
 
     def __init__(
