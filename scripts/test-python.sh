@@ -4,13 +4,16 @@
 # compares the package with the command line binary target/debug/autointervene, built by
 # cargo test) and the LeRobot example.
 #
-# The wheel is built with the `test` profile so that it reuses what `cargo test` compiled;
-# timings for BENCHMARKS.md come from a release wheel (`pip install ./python`).
+# The wheel is built with the dev profile (maturin's default; `target/debug`, where `cargo
+# test` left every dependency compiled with the same settings, so only the workspace's own
+# crates are compiled again). Not `--profile test`: cargo builds a library as a test harness
+# under that profile, and the result does not load as an extension module. Timings for
+# BENCHMARKS.md come from a release wheel (`pip install ./python`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 echo "== python: maturin build ($(date +%T))"
 rm -rf target/wheels
-.venv/bin/maturin build --quiet --profile test --strip -m python/Cargo.toml -o target/wheels
+.venv/bin/maturin build --quiet --strip -m python/Cargo.toml -o target/wheels
 .venv/bin/python -m pip install -q --force-reinstall --no-deps target/wheels/autointervene-*.whl
 echo "== python: pytest ($(date +%T))"
 [ -x target/debug/autointervene ] || cargo build -q --bin autointervene

@@ -124,7 +124,9 @@ pub struct SegmentInfo {
     pub cut_out: String,
 }
 
-/// Why a recording could not be written or read. Every variant names the file.
+/// Why a recording could not be written or read. Every variant names the file. Reasons and
+/// topics may quote the file's own bytes (an MCAP parser's or a JSON parser's message), so the
+/// messages cut them short (`fileio::shorten`) whoever built the error.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
     /// Filesystem trouble.
@@ -142,7 +144,7 @@ pub enum RecordingError {
         path: String,
     },
     /// An MCAP file that ends early (a crashed writer, a partial copy).
-    #[error("{path}: truncated or damaged MCAP file: {reason}")]
+    #[error("{path}: truncated or damaged MCAP file: {}", fileio::shorten(reason))]
     Truncated {
         /// The file.
         path: String,
@@ -150,7 +152,7 @@ pub enum RecordingError {
         reason: String,
     },
     /// A whole MCAP file that is not an AutoIntervene recording.
-    #[error("{path}: not an AutoIntervene recording: {reason}")]
+    #[error("{path}: not an AutoIntervene recording: {}", fileio::shorten(reason))]
     Foreign {
         /// The file.
         path: String,
@@ -158,7 +160,11 @@ pub enum RecordingError {
         reason: String,
     },
     /// A message that does not decode.
-    #[error("{path}: message {index} on {topic}: {reason}")]
+    #[error(
+        "{path}: message {index} on {}: {}",
+        fileio::shorten(topic),
+        fileio::shorten(reason)
+    )]
     BadMessage {
         /// The file.
         path: String,
