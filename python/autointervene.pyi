@@ -7,7 +7,8 @@ Float32 C-contiguous arrays are read in place; float64 and float16 are converted
 dtype, rank or shape, or any NaN or infinity, raises ``ValueError`` naming the argument.
 Errors of the engine (files, configs, memories, packages) raise :class:`AutoInterveneError`
 with the command line's message. Retrieval, builds, calibration and policy inference release
-the GIL; every object may be shared between threads.
+the GIL (an array must not be modified by another thread while a call reads it); every object
+may be shared between threads.
 """
 
 from __future__ import annotations

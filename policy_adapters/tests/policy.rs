@@ -801,6 +801,33 @@ fn exported_lerobot_diffusion_package_proposes_what_lerobot_generates() {
     }
 }
 
+/// Feeds `sequence` to the package on every runtime (the noise stream restarted before the
+/// last observation) and checks the last proposal against LeRobot's chunk and embeddings.
+fn assert_proposes_like_lerobot(
+    what: &str,
+    pkg: &Path,
+    sequence: &[policy_adapters::io::ObservationBuf],
+    expected_actions: &[f32],
+    expected_emb: &[f32],
+) {
+    for rt in runtimes() {
+        let mut policy = Policy::load(pkg, &opts(rt)).unwrap_or_else(|e| panic!("{rt}: {e}"));
+        let (last, before) = sequence.split_last().unwrap();
+        for obs in before {
+            policy.propose(&obs.view()).unwrap();
+        }
+        policy.reseed(None);
+        let p = policy.propose(&last.view()).unwrap();
+        let wa = worst(p.actions(), expected_actions, 1e-3, 1e-3);
+        let we = worst(p.embeddings(), expected_emb, 1e-4, 1e-3);
+        eprintln!("{what} [{rt}]: actions {wa:.3}, embeddings {we:.3} of tolerance");
+        assert!(
+            wa <= 1.0 && we <= 1.0,
+            "{what} [{rt}]: actions {wa}, embeddings {we} x tolerance"
+        );
+    }
+}
+
 /// LeRobot 0.4.x checkpoints keep their normalisation statistics in the processor pipeline
 /// files beside the checkpoint (`policy_preprocessor.json` and its normaliser state), not in
 /// the policy: a randomly initialised LeRobot 0.4.4 ACT saved as `lerobot-train` saves it
@@ -839,17 +866,13 @@ fn exported_lerobot04_act_checkpoint_proposes_what_lerobot_predicts() {
     let (ashape, expected_actions) = read_f32(&check, "expected_actions");
     let (_, expected_emb) = read_f32(&check, "expected_embeddings");
     assert_eq!(ashape, vec![20, 14]);
-    for rt in runtimes() {
-        let mut policy = Policy::load(&pkg, &opts(rt)).unwrap_or_else(|e| panic!("{rt}: {e}"));
-        let p = policy.propose(&obs.view()).unwrap();
-        let wa = worst(p.actions(), &expected_actions, 1e-3, 1e-3);
-        let we = worst(p.embeddings(), &expected_emb, 1e-4, 1e-3);
-        eprintln!("lerobot 0.4 act [{rt}]: actions {wa:.3}, embeddings {we:.3} of tolerance");
-        assert!(
-            wa <= 1.0 && we <= 1.0,
-            "{rt}: actions {wa}, embeddings {we} x tolerance"
-        );
-    }
+    assert_proposes_like_lerobot(
+        "lerobot 0.4 act",
+        &pkg,
+        &[obs],
+        &expected_actions,
+        &expected_emb,
+    );
     // The statistics came from the processor files: without them the export refuses, naming
     // where LeRobot 0.4 keeps them.
     std::fs::remove_file(ckpt.join("policy_preprocessor.json")).unwrap();
@@ -915,20 +938,11 @@ fn exported_lerobot04_diffusion_checkpoint_proposes_what_lerobot_generates() {
     let (ashape, expected_actions) = read_f32(&check, "expected_actions");
     let (_, expected_emb) = read_f32(&check, "expected_embeddings");
     assert_eq!(ashape, vec![8, action_dim]);
-    for rt in runtimes() {
-        let mut policy = Policy::load(&pkg, &opts(rt)).unwrap_or_else(|e| panic!("{rt}: {e}"));
-        let (last, before) = sequence.split_last().unwrap();
-        for obs in before {
-            policy.propose(&obs.view()).unwrap();
-        }
-        policy.reseed(None);
-        let p = policy.propose(&last.view()).unwrap();
-        let wa = worst(p.actions(), &expected_actions, 1e-3, 1e-3);
-        let we = worst(p.embeddings(), &expected_emb, 1e-4, 1e-3);
-        eprintln!("lerobot 0.4 diffusion [{rt}]: actions {wa:.3}, embeddings {we:.3} of tolerance");
-        assert!(
-            wa <= 1.0 && we <= 1.0,
-            "{rt}: actions {wa}, embeddings {we} x tolerance"
-        );
-    }
+    assert_proposes_like_lerobot(
+        "lerobot 0.4 diffusion",
+        &pkg,
+        &sequence,
+        &expected_actions,
+        &expected_emb,
+    );
 }

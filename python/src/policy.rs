@@ -108,24 +108,11 @@ impl Policy {
         images: &Bound<'py, PyAny>,
         state: &Bound<'py, PyAny>,
     ) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<f32>>)> {
-        let (images, dims) = self.images(images)?;
-        let state = self.state_arg(state)?;
-        let (pixels, values) = (images.pixels(), state.values());
         let (c, d, h, a) = self.shape;
-        let (emb, actions) = py
-            .detach(|| {
-                let obs = Observation {
-                    cameras: dims.0,
-                    height: dims.1,
-                    width: dims.2,
-                    pixels,
-                    state: values,
-                };
-                let mut p = lock(&self.state);
-                p.propose(&obs)
-                    .map(|prop| (prop.embeddings().to_vec(), prop.actions().to_vec()))
-            })
-            .map_err(|e| engine_err(&e))?;
+        let (emb, actions) = self.with_observation(py, images, state, |p, obs| {
+            p.propose(obs)
+                .map(|prop| (prop.embeddings().to_vec(), prop.actions().to_vec()))
+        })?;
         Ok((
             PyArray1::from_vec(py, emb).reshape([c, d])?,
             PyArray1::from_vec(py, actions).reshape([h, a])?,
@@ -139,22 +126,9 @@ impl Policy {
         images: &Bound<'py, PyAny>,
         state: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let (images, dims) = self.images(images)?;
-        let state = self.state_arg(state)?;
-        let (pixels, values) = (images.pixels(), state.values());
         let (c, d, _, _) = self.shape;
-        let emb = py
-            .detach(|| {
-                let obs = Observation {
-                    cameras: dims.0,
-                    height: dims.1,
-                    width: dims.2,
-                    pixels,
-                    state: values,
-                };
-                lock(&self.state).embed(&obs).map(|e| e.to_vec())
-            })
-            .map_err(|e| engine_err(&e))?;
+        let emb =
+            self.with_observation(py, images, state, |p, obs| p.embed(obs).map(|e| e.to_vec()))?;
         PyArray1::from_vec(py, emb).reshape([c, d])
     }
 
@@ -208,6 +182,31 @@ impl Policy {
 }
 
 impl Policy {
+    /// Checks `images` and `state`, then runs `f` on that observation with the GIL released.
+    fn with_observation<T: Send>(
+        &self,
+        py: Python<'_>,
+        images: &Bound<'_, PyAny>,
+        state: &Bound<'_, PyAny>,
+        f: impl FnOnce(&mut policy_adapters::Policy, &Observation<'_>) -> policy_adapters::Result<T>
+            + Send,
+    ) -> PyResult<T> {
+        let (images, dims) = self.images(images)?;
+        let state = self.state_arg(state)?;
+        let (pixels, values) = (images.pixels(), state.values());
+        py.detach(|| {
+            let obs = Observation {
+                cameras: dims.0,
+                height: dims.1,
+                width: dims.2,
+                pixels,
+                state: values,
+            };
+            f(&mut lock(&self.state), &obs)
+        })
+        .map_err(|e| engine_err(&e))
+    }
+
     /// Checks and borrows the `images` argument; returns its `(C, H, W)`.
     fn images<'py>(
         &self,
