@@ -1,7 +1,8 @@
 //! Criterion benchmarks of the engine (issue 2): one global query (retrieval + scoring) at
 //! N = 50,000 and 1,000,000 entries, C = 3, D = 1024, f16 and f32; a policy-mode query
 //! (J = 16 windows of B = 40); batched calibration retrieval of 1,000 queries against 50,000
-//! entries. Throughput is reported in bytes (scans) or elements (batch) so criterion prints
+//! entries; certified pruning with warm starts against the full scan on random and
+//! pooled-feature memories (issue 13). Throughput is reported in bytes (scans) or elements (batch) so criterion prints
 //! GB/s; `autointervene bench` prints the same cases against the measured limits.
 //!
 //! `AUTOINTERVENE_BENCH_LARGE=0` skips the 1M-entry cases (they need ~20 GB of RAM for f32).
@@ -16,7 +17,15 @@ use engine::monitor::{HandoffMonitor as _, Mode, Monitor};
 use engine::retrieval::{candidates_for, CpuBackend, CpuOptions, RetrievalBackend as _, Scope};
 
 fn monitor(memory: &Arc<engine::Memory>, start: Mode) -> Monitor {
-    let backend = CpuBackend::new(memory.clone(), CpuOptions::default()).expect("backend");
+    monitor_with(memory, start, true)
+}
+
+fn monitor_with(memory: &Arc<engine::Memory>, start: Mode, prune: bool) -> Monitor {
+    let options = CpuOptions {
+        prune,
+        ..CpuOptions::default()
+    };
+    let backend = CpuBackend::new(memory.clone(), options).expect("backend");
     let cfg = MonitorConfig {
         views: memory.views(),
         chunk_steps: memory.chunk_steps(),
@@ -44,7 +53,8 @@ fn global_query(c: &mut Criterion) {
             group.throughput(Throughput::Bytes(
                 (memory.len() * 3 * 1024 * dtype.size()) as u64,
             ));
-            let mut mon = monitor(&memory, Mode::Operator);
+            // The full scan (every view of every entry): the bandwidth-bound reference.
+            let mut mon = monitor_with(&memory, Mode::Operator, false);
             let q = synthetic_query(&memory, 9);
             let mut step = 0u64;
             group.bench_function(format!("{dtype}/N={n}"), |b| {
@@ -53,6 +63,53 @@ fn global_query(c: &mut Criterion) {
                     mon.evaluate(&q, step).expect("evaluate").accepted
                 })
             });
+        }
+    }
+    group.finish();
+}
+
+/// Certified pruning with warm starts (issue 13) against the full scan, f16, on random views
+/// and on pooled features along a 30 Hz stream (`bench::pooled_stream`): each iteration
+/// evaluates the next query of the stream, so the warm start sees real temporal coherence.
+fn pruned_global_query(c: &mut Criterion) {
+    let large = std::env::var("AUTOINTERVENE_BENCH_LARGE")
+        .map(|v| v != "0")
+        .unwrap_or(true);
+    let sizes: &[usize] = if large {
+        &[50_000, 1_000_000]
+    } else {
+        &[50_000]
+    };
+    let mut group = c.benchmark_group("pruned_global_query");
+    group.sample_size(10);
+    for &n in sizes {
+        for pooled in [true, false] {
+            let memory = Arc::new(if pooled {
+                bench::pooled_memory(n, 3, 1024, Dtype::F16, 42).expect("memory")
+            } else {
+                synthetic_memory(n, 3, 1024, Dtype::F16, 42).expect("memory")
+            });
+            let stream = bench::pooled_stream(&memory, 42);
+            let data = if pooled { "pooled" } else { "random" };
+            for prune in [true, false] {
+                let mut mon = monitor_with(&memory, Mode::Operator, prune);
+                let i = std::cell::Cell::new(0usize);
+                let name = if prune { "pruned" } else { "full" };
+                group.bench_function(format!("{data}/{name}/N={n}"), |b| {
+                    b.iter_batched(
+                        || {
+                            i.set(i.get() + 1);
+                            if pooled {
+                                bench::pooled_stream_query(&memory, &stream, i.get())
+                            } else {
+                                synthetic_query(&memory, 1000 + i.get() as u64)
+                            }
+                        },
+                        |q| mon.evaluate(&q, i.get() as u64).expect("evaluate").accepted,
+                        BatchSize::LargeInput,
+                    )
+                });
+            }
         }
     }
     group.finish();
@@ -119,5 +176,11 @@ fn batched_calibration(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, global_query, policy_query, batched_calibration);
+criterion_group!(
+    benches,
+    global_query,
+    pruned_global_query,
+    policy_query,
+    batched_calibration
+);
 criterion_main!(benches);

@@ -56,6 +56,10 @@ pub struct BenchOptions {
     /// Skip the load benchmark (it writes the largest f16 memory to disk).
     #[arg(long)]
     pub no_load: bool,
+    /// Skip the certified-pruning comparison (f16 only: random and pooled-feature memories of
+    /// every size, pruned with warm starts against a full scan, interleaved).
+    #[arg(long = "no-pruning", action = clap::ArgAction::SetFalse)]
+    pub pruning: bool,
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -301,9 +305,50 @@ pub fn synthetic_memory(
     dtype: Dtype,
     seed: u64,
 ) -> Result<Memory> {
+    lazy_memory(entries, views, dim, dtype, |i, steps| {
+        let mut rng = Rng::new(seed.wrapping_add(i as u64 * 7_919));
+        let mut emb = Vec::with_capacity(steps * views * dim);
+        for _ in 0..steps * views * dim / 2 {
+            let r = rng.next_u64();
+            emb.push(((r & 0xFFFF_FFFF) as u32 as f32 / u32::MAX as f32) - 0.5);
+            emb.push(((r >> 32) as u32 as f32 / u32::MAX as f32) - 0.5);
+        }
+        if emb.len() < steps * views * dim {
+            emb.push(0.25);
+        }
+        emb
+    })
+}
+
+/// Like [`synthetic_memory`] with embeddings shaped like a CNN's pooled features along
+/// demonstrations ([`engine::synthetic::pooled_features`]: all non-negative, same-phase frames
+/// of other demonstrations at cosine ~0.96, consecutive frames ~0.99, any two ~0.8): the
+/// realistic data of the pruning benchmark.
+pub fn pooled_memory(
+    entries: usize,
+    views: usize,
+    dim: usize,
+    dtype: Dtype,
+    seed: u64,
+) -> Result<Memory> {
+    lazy_memory(entries, views, dim, dtype, |i, steps| {
+        engine::synthetic::pooled_features(seed, views, dim, i as u64, steps)
+    })
+}
+
+/// Steps of every synthetic trajectory.
+pub const TRAJECTORY_STEPS: usize = 1000;
+
+fn lazy_memory(
+    entries: usize,
+    views: usize,
+    dim: usize,
+    dtype: Dtype,
+    embeddings: impl Fn(usize, usize) -> Vec<f32> + Sync,
+) -> Result<Memory> {
     let h = 40usize;
     let a = 14usize;
-    let per = 1000usize;
+    let per = TRAJECTORY_STEPS;
     let per_entries = per - h + 1;
     let n_traj = entries.div_ceil(per_entries).max(1);
     let last_steps = entries - (n_traj - 1) * per_entries + h - 1;
@@ -319,16 +364,7 @@ pub fn synthetic_memory(
         .collect();
     let make = |i: usize| {
         let steps = shapes[i].steps;
-        let mut rng = Rng::new(seed.wrapping_add(i as u64 * 7_919));
-        let mut emb = Vec::with_capacity(steps * views * dim);
-        for _ in 0..steps * views * dim / 2 {
-            let r = rng.next_u64();
-            emb.push(((r & 0xFFFF_FFFF) as u32 as f32 / u32::MAX as f32) - 0.5);
-            emb.push(((r >> 32) as u32 as f32 / u32::MAX as f32) - 0.5);
-        }
-        if emb.len() < steps * views * dim {
-            emb.push(0.25);
-        }
+        let emb = embeddings(i, steps);
         let actions: Vec<f32> = (0..steps * a)
             .map(|k| ((k / a) as f32 * 0.01 + (k % a) as f32).sin())
             .collect();
@@ -354,6 +390,115 @@ pub fn synthetic_memory(
             shard_entries: None,
         },
     )?)
+}
+
+/// Timings of the same queries through a pruning and a full-scan CPU backend.
+#[derive(Debug, Clone)]
+pub struct PruningTiming {
+    /// Per query, pruned (certified pruning, warm start).
+    pub pruned: Vec<Duration>,
+    /// Per query, every view of every entry scored.
+    pub full: Vec<Duration>,
+    /// Mean bytes of embeddings read per query, pruned.
+    pub pruned_bytes: f64,
+    /// Mean bytes read per query, full scan.
+    pub full_bytes: f64,
+    /// Evaluations with a warm-start floor, and how many of those dropped it.
+    pub floored: u64,
+    /// See `floored`.
+    pub dropped: u64,
+}
+
+/// Times `repeats` operator-mode evaluations of `queries(i)` through a pruning and a
+/// full-scan CPU backend (interleaved query by query, so both see the same machine state),
+/// after one untimed warm-up query each; checks that both decide the same.
+pub fn time_pruning(
+    memory: &Arc<Memory>,
+    threads: usize,
+    repeats: usize,
+    queries: impl Fn(usize) -> Query,
+) -> Result<PruningTiming> {
+    let make = |prune: bool| -> Result<Monitor> {
+        let backend = engine::retrieval::CpuBackend::new(
+            memory.clone(),
+            CpuOptions {
+                threads,
+                prune,
+                ..CpuOptions::default()
+            },
+        )?;
+        let mut m = Monitor::new(
+            Box::new(backend),
+            &monitor_config(memory),
+            Some(permissive()),
+            Mode::Operator,
+        )?;
+        m.set_switching(false);
+        Ok(m)
+    };
+    let (mut pruned, mut full) = (make(true)?, make(false)?);
+    let mut out = PruningTiming {
+        pruned: Vec::with_capacity(repeats),
+        full: Vec::with_capacity(repeats),
+        pruned_bytes: 0.0,
+        full_bytes: 0.0,
+        floored: 0,
+        dropped: 0,
+    };
+    let bytes = |m: &Monitor| m.backend().bytes_scored().unwrap_or(0);
+    let (mut bp, mut bf) = (0, 0);
+    for i in 0..repeats + 1 {
+        let q = queries(i);
+        if i == 1 {
+            (bp, bf) = (bytes(&pruned), bytes(&full));
+        }
+        let t = Instant::now();
+        let a = pruned.evaluate(&q, i as u64)?.clone();
+        let tp = t.elapsed();
+        let t = Instant::now();
+        let b = full.evaluate(&q, i as u64)?.clone();
+        let tf = t.elapsed();
+        anyhow::ensure!(
+            a == b,
+            "query {i}: the pruned and the full scan decided differently"
+        );
+        if i > 0 {
+            out.pruned.push(tp);
+            out.full.push(tf);
+        }
+    }
+    out.pruned_bytes = (bytes(&pruned) - bp) as f64 / repeats as f64;
+    out.full_bytes = (bytes(&full) - bf) as f64 / repeats as f64;
+    let w = pruned.warm_start();
+    (out.floored, out.dropped) = (w.floored, w.dropped);
+    Ok(out)
+}
+
+/// A demonstration the memory does not hold (pooled features of trajectory `1_000_000` of
+/// [`TRAJECTORY_STEPS`] steps), `[T][C][D]`, for [`pooled_stream_query`].
+pub fn pooled_stream(memory: &Memory, seed: u64) -> Vec<f32> {
+    engine::synthetic::pooled_features(
+        seed,
+        memory.views(),
+        memory.dim(),
+        1_000_000,
+        TRAJECTORY_STEPS,
+    )
+}
+
+/// Query `i` of a 30 Hz stream along `stream` ([`pooled_stream`]), from its step 300 on.
+pub fn pooled_stream_query(memory: &Memory, stream: &[f32], i: usize) -> Query {
+    let (c, d, h, a) = (
+        memory.views(),
+        memory.dim(),
+        memory.chunk_steps(),
+        memory.action_dim(),
+    );
+    let t = (300 + i) % (stream.len() / (c * d));
+    let emb = &stream[t * c * d..(t + 1) * c * d];
+    let chunk: Vec<f32> = memory.entry_actions(t as u32).to_vec();
+    debug_assert_eq!(chunk.len(), h * a);
+    Query::new(emb, &chunk, c, d, h, a).expect("valid query")
 }
 
 /// A query like the memory's data (random unit views, a chunk near the actions).
@@ -388,11 +533,21 @@ fn open(
     memory: Arc<Memory>,
     threads: usize,
 ) -> Result<Box<dyn RetrievalBackend>> {
+    open_with(choice, memory, threads, true)
+}
+
+fn open_with(
+    choice: BackendChoice,
+    memory: Arc<Memory>,
+    threads: usize,
+    prune: bool,
+) -> Result<Box<dyn RetrievalBackend>> {
     Ok(open_backend(
         choice,
         memory,
         CpuOptions {
             threads,
+            prune,
             ..CpuOptions::default()
         },
     )?
@@ -412,14 +567,16 @@ pub fn permissive() -> Thresholds {
     }
 }
 
-/// Times `repeats` global (operator-mode) evaluations: retrieval over every entry + scoring.
+/// Times `repeats` global (operator-mode) evaluations: retrieval over every entry + scoring,
+/// every view of every entry scored (a CPU backend without pruning: the full scan whose
+/// bandwidth the report compares; [`time_pruning`] times pruning against it).
 pub fn time_global_query(
     memory: &Arc<Memory>,
     choice: BackendChoice,
     threads: usize,
     repeats: usize,
 ) -> Result<Vec<Duration>> {
-    let backend = open(choice, memory.clone(), threads)?;
+    let backend = open_with(choice, memory.clone(), threads, false)?;
     let mut monitor = Monitor::new(
         backend,
         &monitor_config(memory),
@@ -663,6 +820,22 @@ pub fn run(opts: &BenchOptions) -> Result<Report> {
                     meets_target: median < 1000.0,
                 });
             }
+            if opts.pruning && dtype == Dtype::F16 {
+                tracing::info!("timing certified pruning on random views");
+                let t = time_pruning(&memory, threads, opts.repeats, |i| {
+                    synthetic_query(&memory, 1000 + i as u64)
+                })?;
+                rows.push(pruning_row(&t, "random views", &memory, dtype, bw, false));
+                drop(memory);
+                tracing::info!("building a pooled-feature {dtype} memory of {n} entries");
+                let memory = Arc::new(pooled_memory(n, opts.views, opts.dim, dtype, 42)?);
+                let stream = pooled_stream(&memory, 42);
+                tracing::info!("timing certified pruning on pooled features");
+                let t = time_pruning(&memory, threads, opts.repeats, |i| {
+                    pooled_stream_query(&memory, &stream, i)
+                })?;
+                rows.push(pruning_row(&t, "pooled features", &memory, dtype, bw, true));
+            }
         }
         tracing::info!(
             "timing batched calibration ({} x {})",
@@ -711,3 +884,62 @@ pub fn run(opts: &BenchOptions) -> Result<Report> {
 }
 #[cfg(feature = "gpu")]
 pub mod gpu;
+
+/// The table row of a pruning comparison: the pruned median, bytes per query, and the ratio
+/// of the full scan's median to it (the speed-up in the same run). Targets (issue 13): on
+/// pooled features at least 3x the full scan (under 3 ms at 50,000 entries); on random views
+/// never more than 5% slower.
+fn pruning_row(
+    t: &PruningTiming,
+    data: &str,
+    memory: &Memory,
+    dtype: Dtype,
+    bw: f64,
+    realistic: bool,
+) -> Row {
+    let (mut p, mut f) = (t.pruned.clone(), t.full.clone());
+    let (median, min) = median_min_ms(&mut p);
+    let (full_median, _) = median_min_ms(&mut f);
+    let speedup = full_median / median;
+    let floor_ms = t.full_bytes / (bw * 1e9) * 1e3;
+    let (target, ratio, meets) = if realistic && memory.len() <= 100_000 {
+        (
+            "< 3 ms (ratio: 3 ms / median)".to_string(),
+            3.0 / median,
+            median < 3.0,
+        )
+    } else if realistic {
+        (">= 3x the full scan".to_string(), speedup, speedup >= 3.0)
+    } else {
+        (
+            ">= 0.95x the full scan".to_string(),
+            speedup,
+            speedup >= 0.95,
+        )
+    };
+    Row {
+        case: format!(
+            "global query, certified pruning + warm start, {data}, N={}, C={}, D={}, {dtype}: \
+             {:.1} of {:.1} MB read per query, full scan {full_median:.2} ms \
+             (bandwidth floor {floor_ms:.2} ms), floor dropped {}/{}; rate: x full scan, limit: x \
+             bandwidth floor",
+            memory.len(),
+            memory.views(),
+            memory.dim(),
+            t.pruned_bytes / 1e6,
+            t.full_bytes / 1e6,
+            t.dropped,
+            t.floored,
+        ),
+        median_ms: median,
+        min_ms: min,
+        // rate: x over the full scan of the same run; limit: x over the full scan's bandwidth
+        // floor (its bytes at the measured read bandwidth).
+        rate: speedup,
+        unit: "x".into(),
+        limit: floor_ms / median,
+        ratio,
+        target,
+        meets_target: meets,
+    }
+}

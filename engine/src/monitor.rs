@@ -298,6 +298,67 @@ pub trait HandoffMonitor: Send {
 /// Candidates kept per trajectory when windows are (re)initialised, for exact rescoring.
 const PER_TRAJECTORY_CANDIDATES: usize = 4;
 
+/// The warm start of consecutive operator-mode (global) retrievals (temporal coherence at
+/// 30 Hz): the scan's floor is the previous evaluation's exact `K`-th score less a margin, so
+/// a pruning backend skips from the first row what a cold scan skips only once its selection
+/// has filled. The floor is a hint: [`exact_top_k`] proves the answer or scans again without
+/// it, so answers never depend on it. The margin doubles after a dropped floor and shrinks by
+/// a tenth after a floor that held, within [`WarmStart::MIN_MARGIN`, 2].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WarmStart {
+    /// The exact `K`-th score of the last global retrieval, while the run of them goes on.
+    pub kth: Option<f64>,
+    /// Current margin below `kth`.
+    pub margin: f64,
+    /// Global retrievals that had a floor.
+    pub floored: u64,
+    /// Of those, the ones whose floor was too optimistic (scanned again without it).
+    pub dropped: u64,
+}
+
+impl WarmStart {
+    /// The smallest margin.
+    pub const MIN_MARGIN: f64 = 0.01;
+
+    fn new() -> Self {
+        Self {
+            kth: None,
+            margin: 0.05,
+            floored: 0,
+            dropped: 0,
+        }
+    }
+
+    /// The floor for the next scan (`-inf` without a previous score), rounded down to f32.
+    fn floor(&self) -> f32 {
+        match self.kth {
+            None => f32::NEG_INFINITY,
+            Some(s) => {
+                let f = s - self.margin;
+                let r = f as f32;
+                if r as f64 > f {
+                    r.next_down()
+                } else {
+                    r
+                }
+            }
+        }
+    }
+
+    fn record(&mut self, floor: f32, search: crate::retrieval::ExactSearch, kth: Option<f64>) {
+        if floor > f32::NEG_INFINITY {
+            self.floored += 1;
+            if search.floor_dropped {
+                self.dropped += 1;
+                self.margin = (self.margin * 2.0).min(2.0);
+            } else {
+                self.margin = (self.margin * 0.9).max(Self::MIN_MARGIN);
+            }
+        }
+        self.kth = kth;
+    }
+}
+
 /// The AutoIntervene monitor (see the module docs).
 ///
 /// One `evaluate` per scheduled step: retrieval (phase-local windows under policy authority,
@@ -363,6 +424,7 @@ pub struct Monitor {
     matches: Vec<TrajectoryMatch>,
     ranges: Vec<Range<u32>>,
     row: Vec<f64>,
+    warm: WarmStart,
     last: Evaluation,
 }
 
@@ -436,6 +498,7 @@ impl Monitor {
             matches: Vec::new(),
             ranges: Vec::new(),
             row: Vec::new(),
+            warm: WarmStart::new(),
             last: Evaluation {
                 step: 0,
                 mode: start,
@@ -477,6 +540,7 @@ impl Monitor {
         self.restrict = Some(ranges);
         self.set_segments();
         self.windows = None;
+        self.warm.kth = None;
         Ok(())
     }
 
@@ -535,6 +599,11 @@ impl Monitor {
     /// The backend's name.
     pub fn backend_name(&self) -> String {
         self.backend.name()
+    }
+
+    /// The retrieval backend (its counters, for benchmarks).
+    pub fn backend(&self) -> &dyn RetrievalBackend {
+        self.backend.as_ref()
     }
 
     /// The current phase-local windows (policy mode, after initialisation).
@@ -642,6 +711,7 @@ impl Monitor {
             scope,
             self.config.k,
             hits.len().max(candidates_for(self.config.k)),
+            f32::NEG_INFINITY,
             usize::MAX,
             &mut self.hits,
             &mut self.row,
@@ -662,22 +732,25 @@ impl Monitor {
         let k = self.config.k;
         let mut initialised = false;
         let mut exhausted = false;
-        let scope_empty;
+        let mut floor = f32::NEG_INFINITY;
         match self.authority {
             Mode::Operator => {
-                scope_empty = self.global_scope().count(self.memory.len()) == 0;
-                if !scope_empty {
-                    let scope = match &self.restrict {
-                        None => Scope::All,
-                        Some(r) => Scope::Ranges(r),
-                    };
-                    self.backend.top_k(
-                        query.embeddings_f32(),
-                        scope,
-                        candidates_for(k),
-                        &mut self.hits,
-                    )?;
+                let scope = match &self.restrict {
+                    None => Scope::All,
+                    Some(r) => Scope::Ranges(r),
+                };
+                if scope.count(self.memory.len()) == 0 {
+                    self.neighbours.clear();
+                    return Ok((false, false));
                 }
+                floor = self.warm.floor();
+                self.backend.top_k_above(
+                    query.embeddings_f32(),
+                    scope,
+                    candidates_for(k),
+                    floor,
+                    &mut self.hits,
+                )?;
             }
             Mode::Policy => {
                 if self.windows.is_none() {
@@ -687,40 +760,44 @@ impl Monitor {
                 let windows = self.windows.as_ref().expect("initialised above");
                 windows.ranges(&self.memory, &mut self.ranges);
                 exhausted = windows.exhausted();
-                scope_empty = self.ranges.is_empty();
-                if !scope_empty {
-                    self.backend.top_k(
-                        query.embeddings_f32(),
-                        Scope::Ranges(&self.ranges),
-                        candidates_for(k),
-                        &mut self.hits,
-                    )?;
+                if self.ranges.is_empty() {
+                    self.neighbours.clear();
+                    return Ok((initialised, exhausted));
                 }
+                self.backend.top_k(
+                    query.embeddings_f32(),
+                    Scope::Ranges(&self.ranges),
+                    candidates_for(k),
+                    &mut self.hits,
+                )?;
             }
         }
-        self.neighbours.clear();
-        if !scope_empty {
-            // Exact neighbours: the f32 pool is rescored in f64 and widened until it provably
-            // holds the true top k (near-duplicate entries within the scan's rounding).
-            let scope = match self.authority {
-                Mode::Operator => match &self.restrict {
-                    None => Scope::All,
-                    Some(r) => Scope::Ranges(r),
-                },
-                Mode::Policy => Scope::Ranges(&self.ranges),
-            };
-            exact_top_k(
-                self.backend.as_mut(),
-                query.embeddings_f32(),
-                query.embeddings_f64(),
-                scope,
-                k,
-                candidates_for(k),
-                usize::MAX,
-                &mut self.hits,
-                &mut self.row,
-                &mut self.neighbours,
-            )?;
+        // Exact neighbours: the f32 pool is rescored in f64 and widened until it provably
+        // holds the true top k (near-duplicate entries within the scan's rounding; a warm
+        // floor that was too optimistic).
+        let scope = match self.authority {
+            Mode::Operator => match &self.restrict {
+                None => Scope::All,
+                Some(r) => Scope::Ranges(r),
+            },
+            Mode::Policy => Scope::Ranges(&self.ranges),
+        };
+        let search = exact_top_k(
+            self.backend.as_mut(),
+            query.embeddings_f32(),
+            query.embeddings_f64(),
+            scope,
+            k,
+            candidates_for(k),
+            floor,
+            usize::MAX,
+            &mut self.hits,
+            &mut self.row,
+            &mut self.neighbours,
+        )?;
+        if self.authority == Mode::Operator {
+            let kth = (self.neighbours.len() >= k && k > 0).then(|| self.neighbours[k - 1].score);
+            self.warm.record(floor, search, kth);
         }
         Ok((initialised, exhausted))
     }
@@ -814,6 +891,12 @@ impl Monitor {
         self.counter = 0;
         self.history.clear();
         self.windows = None;
+        self.warm.kth = None;
+    }
+
+    /// The warm start of global retrievals (how often its floor held).
+    pub fn warm_start(&self) -> WarmStart {
+        self.warm
     }
 
     /// The last evaluation.

@@ -157,3 +157,44 @@ pub fn unit_queries(n: usize, views: usize, dim: usize, seed: u64) -> (Vec<f32>,
     }
     (q32, q64)
 }
+
+/// Embeddings shaped like a CNN's pooled features along demonstrations, `[steps][C][D]`
+/// (not normalised): the "realistic" data of the retrieval benchmarks, where the
+/// neighbour structure of real memories matters (pruning).
+///
+/// Pooled ReLU features are all non-negative and share a large common component, so any two
+/// frames of a task are similar (cosine ~0.8), frames of the same phase in another
+/// demonstration more so (~0.96) and consecutive frames most (~0.99). The generator builds
+/// each view as `max(0, mu + phase(t) + scene + noise)`: `mu` in `[0.5, 1.5]` per component
+/// (shared by the seed), `phase(t)` the linear interpolation between 12 anchors of
+/// amplitude 0.9 along the trajectory (shared by the seed), `scene` a per-trajectory offset
+/// of amplitude 0.35 (lighting, object placement) and `noise` per step of amplitude 0.15, each
+/// uniform. `trajectory` selects the scene and noise; the same arguments give the same values.
+pub fn pooled_features(
+    seed: u64,
+    views: usize,
+    dim: usize,
+    trajectory: u64,
+    steps: usize,
+) -> Vec<f32> {
+    const ANCHORS: usize = 12;
+    let cd = views * dim;
+    let mut shared = Rng::new(seed ^ 0x9E37_79B9_7F4A_7C15);
+    let mu: Vec<f32> = (0..cd).map(|_| 1.0 + 0.5 * shared.symmetric()).collect();
+    let anchors: Vec<f32> = (0..ANCHORS * cd)
+        .map(|_| 0.9 * shared.symmetric())
+        .collect();
+    let mut rng = Rng::new(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ trajectory.wrapping_add(1));
+    let scene: Vec<f32> = (0..cd).map(|_| 0.35 * rng.symmetric()).collect();
+    let mut out = Vec::with_capacity(steps * cd);
+    for t in 0..steps {
+        let phase = t as f32 / (steps.max(2) - 1) as f32 * (ANCHORS - 1) as f32;
+        let p0 = (phase.floor() as usize).min(ANCHORS - 2);
+        let w = phase - p0 as f32;
+        for k in 0..cd {
+            let a = anchors[p0 * cd + k] * (1.0 - w) + anchors[(p0 + 1) * cd + k] * w;
+            out.push((mu[k] + a + scene[k] + 0.15 * rng.symmetric()).max(0.0));
+        }
+    }
+    out
+}

@@ -484,3 +484,105 @@ fn thresholds_read_back_exactly_what_was_written() {
         assert_eq!(back, t, "{text}");
     }
 }
+
+/// Warm-started global retrieval (issue 13): a 30 Hz stream of operator-mode evaluations along
+/// a demonstration the memory does not hold (pooled features, 3 views). Every evaluation equals
+/// that of a monitor whose backend scores every view of every entry, and its references come
+/// from the definition's top K; the floor held along the stream, and a novel observation (a random
+/// view: the K-th score falls from ~0.97 to ~0.2) made the floor too optimistic, which was
+/// caught and searched again without it.
+#[test]
+fn warm_started_global_retrieval_is_exact_along_a_stream() {
+    let (c, d, steps) = (3usize, 32usize, 240usize);
+    let ts: Vec<Trajectory> = (0..6)
+        .map(|i| {
+            Trajectory::from_parts(
+                &format!("demo_{i}"),
+                TrajectoryMeta::default(),
+                steps,
+                c,
+                d,
+                1,
+                crate::synthetic::pooled_features(4, c, d, i, steps),
+                Some((0..steps).map(|t| (t as f32 * 0.05).sin()).collect()),
+                None,
+            )
+            .unwrap()
+        })
+        .collect();
+    let memory = Arc::new(
+        Memory::build(
+            &ts,
+            BuildOptions {
+                chunk_steps: 1,
+                dtype: Dtype::F16,
+                shard_entries: Some(500),
+            },
+        )
+        .unwrap(),
+    );
+    let cfg = MonitorConfig {
+        views: c,
+        ..config(16, 3, 5, 4, 10, 6)
+    };
+    let make = |prune: bool| {
+        let backend = CpuBackend::new(
+            memory.clone(),
+            CpuOptions {
+                threads: 2,
+                parallel_min_bytes: 0,
+                prune,
+                ..CpuOptions::default()
+            },
+        )
+        .unwrap();
+        let mut m = Monitor::new(
+            Box::new(backend),
+            &cfg,
+            Some(thresholds(-2.0, f64::MAX, -2.0, f64::MAX)),
+            Mode::Operator,
+        )
+        .unwrap();
+        m.set_switching(false);
+        m
+    };
+    let (mut pruned, mut full) = (make(true), make(false));
+    let stream = crate::synthetic::pooled_features(4, c, d, 77, steps);
+    let mut rng = crate::synthetic::Rng::new(8);
+    for t in 0..steps {
+        let emb: Vec<f32> = if t == 150 {
+            (0..c * d).map(|_| rng.symmetric()).collect()
+        } else {
+            stream[t * c * d..(t + 1) * c * d].to_vec()
+        };
+        let q = Query::new(&emb, &[(t as f32 * 0.05).sin()], c, d, 1, 1).unwrap();
+        let a = pruned.evaluate(&q, t as u64).unwrap().clone();
+        let b = full.evaluate(&q, t as u64).unwrap().clone();
+        assert_eq!(a, b, "step {t}");
+        let want = crate::retrieval::naive_top_k(&memory, q.embeddings_f64(), Scope::All, 16);
+        // The references (P_g*, M of the K neighbours) come from the definition's top K.
+        for r in &a.scores.as_ref().unwrap().references {
+            let n = want.iter().find(|n| n.entry == r.entry);
+            assert!(
+                n.is_some_and(|n| n.score == r.similarity),
+                "step {t}: reference {} is not among the definition's top K",
+                r.entry
+            );
+        }
+    }
+    let w = pruned.warm_start();
+    assert_eq!(
+        w.floored,
+        steps as u64 - 1,
+        "every evaluation after the first had a floor"
+    );
+    assert!(
+        w.dropped >= 1,
+        "the novel observation's floor was not dropped"
+    );
+    assert!(
+        w.dropped <= 3,
+        "the floor failed {} times along a smooth stream",
+        w.dropped
+    );
+}

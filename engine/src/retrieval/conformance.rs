@@ -255,6 +255,7 @@ pub fn run_all(factory: &mut Factory<'_>) {
         run_case(&case, factory);
     }
     run_near_ties(factory);
+    run_floors(factory);
 }
 
 /// Runs the standard cases below `max_dim` (the fast ones) against backends made by `factory`.
@@ -266,6 +267,7 @@ pub fn run_small(factory: &mut Factory<'_>, max_dim: usize) {
         run_case(&case, factory);
     }
     run_near_ties(factory);
+    run_floors(factory);
 }
 
 /// Runs one case: single queries over all entries and over subsets, a batch (small and large
@@ -559,12 +561,14 @@ pub fn run_near_ties(factory: &mut Factory<'_>) {
                 scope,
                 k,
                 candidates_for(k),
+                f32::NEG_INFINITY,
                 usize::MAX,
                 &mut hits,
                 &mut row,
                 &mut out,
             )
-            .expect("exact_top_k");
+            .expect("exact_top_k")
+            .pool;
             assert_eq!(
                 out,
                 want,
@@ -575,6 +579,108 @@ pub fn run_near_ties(factory: &mut Factory<'_>) {
                 pool > candidates_for(k),
                 "{label}: the pool was not widened"
             );
+        }
+    }
+}
+
+/// Certified pruning and warm starts (issue 13): on pooled-feature memories (f32 and f16,
+/// shards of 700), a stream of queries along a demonstration the memory does not hold, each
+/// searched through [`exact_top_k`] with floors a warm start could give (none, well below,
+/// just below and at the `k`-th exact score, too optimistic above it, above every score).
+/// The answer is always the definition's; a floor above the `k`-th score must be dropped (the
+/// scan repeated without it), one well below it must not.
+pub fn run_floors(factory: &mut Factory<'_>) {
+    use crate::trajectory::{Trajectory, TrajectoryMeta};
+    let (c, d, steps) = (3usize, 40usize, 300usize);
+    let ts: Vec<Trajectory> = (0..8)
+        .map(|i| {
+            Trajectory::from_parts(
+                &format!("demo_{i}"),
+                TrajectoryMeta::default(),
+                steps,
+                c,
+                d,
+                1,
+                synthetic::pooled_features(17, c, d, i, steps),
+                Some((0..steps).map(|t| t as f32).collect()),
+                None,
+            )
+            .expect("pooled trajectory")
+        })
+        .collect();
+    let stream = synthetic::pooled_features(17, c, d, 1000, steps);
+    let k = 16;
+    for dtype in [Dtype::F32, Dtype::F16] {
+        let memory = Arc::new(
+            Memory::build(
+                &ts,
+                BuildOptions {
+                    chunk_steps: 1,
+                    dtype,
+                    shard_entries: Some(700),
+                },
+            )
+            .expect("pooled memory"),
+        );
+        let mut backend = factory(memory.clone());
+        let tail: Vec<Range<u32>> = std::iter::once(100..1900).collect();
+        for step in (0..steps).step_by(23) {
+            let mut q64: Vec<f64> = stream[step * c * d..(step + 1) * c * d]
+                .iter()
+                .map(|x| *x as f64)
+                .collect();
+            for v in q64.chunks_mut(d) {
+                let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+                v.iter_mut().for_each(|x| *x /= n);
+            }
+            let q32: Vec<f32> = q64.iter().map(|x| *x as f32).collect();
+            for (label, scope) in [("all", Scope::All), ("range", Scope::Ranges(&tail))] {
+                let want = naive_top_k(&memory, &q64, scope, k);
+                let kth = want[k - 1].score;
+                for (what, floor, dropped) in [
+                    ("none", f64::NEG_INFINITY, Some(false)),
+                    ("well below", kth - 0.05, Some(false)),
+                    ("just below", kth - 1e-4, None),
+                    ("at", kth, None),
+                    ("above", kth + 0.01, Some(true)),
+                    ("above all", 2.0, Some(true)),
+                ] {
+                    let floor = floor as f32;
+                    let mut hits = Vec::new();
+                    backend
+                        .top_k_above(&q32, scope, candidates_for(k), floor, &mut hits)
+                        .expect("top_k_above");
+                    let (mut out, mut row) = (Vec::new(), Vec::new());
+                    let search = exact_top_k(
+                        backend.as_mut(),
+                        &q32,
+                        &q64,
+                        scope,
+                        k,
+                        candidates_for(k),
+                        floor,
+                        usize::MAX,
+                        &mut hits,
+                        &mut row,
+                        &mut out,
+                    )
+                    .expect("exact_top_k");
+                    assert_eq!(
+                        out,
+                        want,
+                        "{} {dtype} step {step} {label}, floor {what}: differs from the definition",
+                        backend.name()
+                    );
+                    if let Some(d) = dropped {
+                        assert_eq!(
+                            search.floor_dropped,
+                            d,
+                            "{} {dtype} step {step} {label}, floor {what}",
+                            backend.name()
+                        );
+                    }
+                }
+            }
         }
     }
 }

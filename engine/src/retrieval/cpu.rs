@@ -7,10 +7,19 @@
 //! the per-task selections are merged at the end. Buffers live in the backend and are reused,
 //! so a query allocates nothing once the backend is warm.
 //!
+//! Certified pruning (single queries and small batches, on by default): `s = min_v s_v`, so
+//! a row whose score on one view is below the current `k`-th best can never be selected. Each
+//! block is scored on the query's most selective view first (views ordered by a sample of the
+//! scope), the other views only for the rows still at or above the threshold: the larger of the
+//! task's own `k`-th best, the best `k`-th any task has published (an atomic shared by the
+//! parallel tasks) and the caller's floor ([`RetrievalBackend::top_k_above`]). A row's score
+//! does not depend on how it is scored, so the answer is the exhaustive scan's, bit for bit.
+//!
 //! Large batches (calibration): per view a faer matrix product `Q_v X_v^T` over entry tiles,
 //! then the elementwise minimum over views and a top-K per query.
 
 use std::ops::Range;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 
 use faer::{Accum, MatMut, MatRef, Par};
@@ -35,6 +44,10 @@ pub const SUB_ENTRIES: usize = 256;
 /// workers, so scopes below 16 MiB stay on the calling thread; whole-memory scans (300 MB at
 /// 50,000 entries) are memory-bound and two threads halve them.
 pub const PARALLEL_MIN_BYTES: usize = 16 << 20;
+/// Rows sampled per query to order the views of a pruned scan.
+pub const ORDER_SAMPLE: usize = 64;
+/// Scopes of at least this many entries have their views ordered for pruning.
+pub const PRUNE_ORDER_MIN_ENTRIES: usize = 4096;
 /// Entries per GEMM tile.
 const GEMM_TILE: u32 = 2048;
 /// Queries per GEMM tile.
@@ -53,6 +66,11 @@ pub struct CpuOptions {
     /// size x queries) run on the calling thread, even with a pool (see [`PARALLEL_MIN_BYTES`]; lower it on machines where waking a worker is
     /// cheap, 0 always uses the pool).
     pub parallel_min_bytes: usize,
+    /// Certified pruning of single-query scans (see the module docs): an entry whose score on
+    /// one view is already below the current `k`-th best (or the caller's floor) is not scored
+    /// on the other views. The answer is the exhaustive scan's, bit for bit; `false` scores
+    /// every view of every entry (the full-scan reference of the benchmarks).
+    pub prune: bool,
 }
 
 impl Default for CpuOptions {
@@ -62,6 +80,7 @@ impl Default for CpuOptions {
             isa: None,
             gemm_min_queries: 64,
             parallel_min_bytes: PARALLEL_MIN_BYTES,
+            prune: true,
         }
     }
 }
@@ -83,9 +102,21 @@ pub struct CpuBackend {
     pool: Option<rayon::ThreadPool>,
     gemm_min_queries: usize,
     parallel_min_bytes: usize,
+    prune: bool,
     tasks: Vec<Task>,
     partial: Vec<TopK>,
     merged: TopK,
+    /// Per query: the views in scan order (the most selective first).
+    order: Vec<usize>,
+    /// Per query: the best `k`-th score any task has reached (an ordered f32 key): every
+    /// task prunes against it.
+    bounds: Vec<AtomicU32>,
+    /// Per query: the caller's floor.
+    floors: Vec<f32>,
+    /// Rows (entry x view) scored by the last call.
+    rows_scored: AtomicU64,
+    /// Rows scored by every call.
+    rows_total: u64,
 }
 
 impl CpuBackend {
@@ -129,9 +160,15 @@ impl CpuBackend {
             pool,
             gemm_min_queries: options.gemm_min_queries.max(1),
             parallel_min_bytes: options.parallel_min_bytes,
+            prune: options.prune,
             tasks: Vec::new(),
             partial: Vec::new(),
             merged: TopK::new(0),
+            order: Vec::new(),
+            bounds: Vec::new(),
+            floors: Vec::new(),
+            rows_scored: AtomicU64::new(0),
+            rows_total: 0,
         })
     }
 
@@ -143,6 +180,58 @@ impl CpuBackend {
     /// Worker threads.
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    /// Bytes of embeddings the last search read (rows scored x `D` x element size; the GEMM
+    /// path reads every row of the scope).
+    pub fn last_bytes_scored(&self) -> u64 {
+        self.rows_scored.load(Ordering::Relaxed)
+            * (self.memory.dim() * self.memory.dtype().size()) as u64
+    }
+
+    /// Per query, the view order of a pruned scan: ascending by the query's mean score over a
+    /// sample of [`ORDER_SAMPLE`] rows of the scope (with a floor: by how many sampled rows
+    /// reach it), so the view that settles the most entries goes first. Small scopes (under
+    /// [`PRUNE_ORDER_MIN_ENTRIES`]) keep the stored order: sampling would cost more than it saves.
+    fn order_views(&mut self, queries: &[f32], nq: usize, entries: usize) {
+        let (c, d) = (self.memory.views(), self.memory.dim());
+        self.order.clear();
+        for q in 0..nq {
+            let base = self.order.len();
+            self.order.extend(0..c);
+            if !self.prune || c < 2 || entries < PRUNE_ORDER_MIN_ENTRIES {
+                continue;
+            }
+            let qv = &queries[q * c * d..(q + 1) * c * d];
+            let floor = self.floors[q];
+            let mut key = vec![(0f64, 0f64); c];
+            let mut sample = [0f32; 1];
+            let n = ORDER_SAMPLE.min(entries);
+            for i in 0..n {
+                let at = i * entries / n;
+                let Some((task, offset)) = locate(&self.tasks, at) else {
+                    break;
+                };
+                let shard = task.shard as usize;
+                let row = (task.start - self.memory.shard_range(shard).start) as usize + offset;
+                for (v, kv) in key.iter_mut().enumerate() {
+                    score_view(
+                        &self.memory,
+                        self.isa,
+                        shard,
+                        v,
+                        &qv[v * d..(v + 1) * d],
+                        row,
+                        &mut sample,
+                        Combine::Set,
+                    );
+                    kv.0 += (sample[0] >= floor) as u8 as f64;
+                    kv.1 += sample[0] as f64;
+                }
+            }
+            let order = &mut self.order[base..base + c];
+            order.sort_by(|&a, &b| key[a].partial_cmp(&key[b]).expect("finite").then(a.cmp(&b)));
+        }
     }
 
     fn check(&self, queries: &[f32], ranges: &[Range<u32>]) -> Result<usize, RetrievalError> {
@@ -171,8 +260,10 @@ impl CpuBackend {
     }
 
     /// Runs the planned tasks for `nq` queries; `partial[t * nq + q]` receives task `t`'s
-    /// selection for query `q`.
-    fn scan(&mut self, queries: &[f32], nq: usize, k: usize) {
+    /// selection for query `q`. `shared`: one selection per query across tasks (a top-k
+    /// search; per-segment searches select per task group), so tasks prune against each
+    /// other's `k`-th best.
+    fn scan(&mut self, queries: &[f32], nq: usize, k: usize, floor: f32, shared: bool) {
         let n_tasks = self.tasks.len();
         if self.partial.len() < n_tasks * nq {
             self.partial.resize_with(n_tasks * nq, TopK::default);
@@ -180,14 +271,31 @@ impl CpuBackend {
         for t in &mut self.partial[..n_tasks * nq] {
             t.reset(k);
         }
+        let entries: usize = self.tasks.iter().map(|t| (t.end - t.start) as usize).sum();
+        self.floors.clear();
+        self.floors.resize(nq, floor);
+        self.bounds
+            .resize_with(nq.max(self.bounds.len()), || AtomicU32::new(0));
+        for b in &self.bounds[..nq] {
+            b.store(order_key(floor), Ordering::Relaxed);
+        }
+        self.order_views(queries, nq, entries);
+        self.rows_scored.store(0, Ordering::Relaxed);
         let memory = &*self.memory;
-        let isa = self.isa;
+        let plan = ScanPlan {
+            isa: self.isa,
+            prune: self.prune,
+            order: &self.order,
+            bounds: shared.then_some(&self.bounds[..nq]),
+            floors: &self.floors,
+            rows: &self.rows_scored,
+        };
         let tasks = &self.tasks;
         let partial = &mut self.partial[..n_tasks * nq];
-        let entries: usize = tasks.iter().map(|t| (t.end - t.start) as usize).sum();
-        // Bytes scored: every query reads every row of the scope once.
+        // Bytes scored: every query reads every row of the scope once (before pruning).
         let bytes = entries * memory.views() * memory.dim() * memory.dtype().size() * nq;
-        let run = |(task, tops): (&Task, &mut [TopK])| scan_task(memory, isa, queries, task, tops);
+        let run =
+            |(task, tops): (&Task, &mut [TopK])| scan_task(memory, &plan, queries, task, tops);
         match &self.pool {
             Some(pool) if bytes >= self.parallel_min_bytes && n_tasks > 1 => pool.install(|| {
                 tasks
@@ -245,41 +353,185 @@ impl CpuBackend {
     }
 }
 
+/// An f32 mapped to a `u32` whose unsigned order is the float order (finite values and
+/// infinities), so a shared bound can rise with `fetch_max`.
+fn order_key(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b & 0x8000_0000 != 0 {
+        !b
+    } else {
+        b | 0x8000_0000
+    }
+}
+
+/// The inverse of [`order_key`].
+fn from_order_key(k: u32) -> f32 {
+    if k & 0x8000_0000 != 0 {
+        f32::from_bits(k & 0x7FFF_FFFF)
+    } else {
+        f32::from_bits(!k)
+    }
+}
+
+/// The task holding the `at`-th entry of the plan, and the offset in it.
+fn locate(tasks: &[Task], mut at: usize) -> Option<(&Task, usize)> {
+    for t in tasks {
+        let n = (t.end - t.start) as usize;
+        if at < n {
+            return Some((t, at));
+        }
+        at -= n;
+    }
+    None
+}
+
+/// What every task of one scan shares.
+struct ScanPlan<'a> {
+    isa: Isa,
+    prune: bool,
+    order: &'a [usize],
+    bounds: Option<&'a [AtomicU32]>,
+    floors: &'a [f32],
+    rows: &'a AtomicU64,
+}
+
+/// Scores `out.len()` rows of view `v` of `shard`, from row `row0` of the shard, against `qv`.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn score_view(
+    memory: &Memory,
+    isa: Isa,
+    shard: usize,
+    v: usize,
+    qv: &[f32],
+    row0: usize,
+    out: &mut [f32],
+    combine: Combine,
+) {
+    let d = qv.len();
+    let n = out.len();
+    match memory.block(shard, v) {
+        ViewRows::F32(rows) => {
+            score_rows_f32(isa, qv, &rows[row0 * d..(row0 + n) * d], out, combine)
+        }
+        ViewRows::F16(rows) => {
+            score_rows_f16(isa, qv, &rows[row0 * d..(row0 + n) * d], out, combine)
+        }
+    }
+}
+
 /// Scores one task for every query.
-fn scan_task(memory: &Memory, isa: Isa, queries: &[f32], task: &Task, tops: &mut [TopK]) {
+///
+/// Per block of [`SUB_ENTRIES`] rows and query: the first view of the query's order for every
+/// row; with pruning, only the rows still at or above the threshold (the larger of the task's
+/// own `k`-th best, the best any task has published, and the caller's floor) are scored on the
+/// next view, one row at a time when fewer than half survive (contiguously otherwise), and so
+/// on. `s = min_v s_v <= s_v`, and per-row scores are the same whichever way a row is scored,
+/// so a pruned row could never have entered the selection: the answer is the full scan's.
+fn scan_task(
+    memory: &Memory,
+    plan: &ScanPlan<'_>,
+    queries: &[f32],
+    task: &Task,
+    tops: &mut [TopK],
+) {
     let (c, d) = (memory.views(), memory.dim());
     let shard = task.shard as usize;
     let base = memory.shard_range(shard).start;
     let mut scores = [0f32; SUB_ENTRIES];
+    let mut alive = [0u16; SUB_ENTRIES];
+    let mut scored = 0u64;
     let mut start = task.start;
     while start < task.end {
         let n = ((task.end - start) as usize).min(SUB_ENTRIES);
         let row0 = (start - base) as usize;
         for (qi, top) in tops.iter_mut().enumerate() {
             let q = &queries[qi * c * d..(qi + 1) * c * d];
-            for v in 0..c {
-                let combine = if v == 0 { Combine::Set } else { Combine::Min };
-                let qv = &q[v * d..(v + 1) * d];
-                let out = &mut scores[..n];
-                match memory.block(shard, v) {
-                    ViewRows::F32(rows) => {
-                        score_rows_f32(isa, qv, &rows[row0 * d..(row0 + n) * d], out, combine)
-                    }
-                    ViewRows::F16(rows) => {
-                        score_rows_f16(isa, qv, &rows[row0 * d..(row0 + n) * d], out, combine)
-                    }
+            let order = &plan.order[qi * c..(qi + 1) * c];
+            let bound = || {
+                let mut t = top.threshold().max(plan.floors[qi]);
+                if let Some(b) = plan.bounds {
+                    t = t.max(from_order_key(b[qi].load(Ordering::Relaxed)));
                 }
-            }
-            let mut threshold = top.threshold();
+                t
+            };
+            let v0 = order[0];
+            score_view(
+                memory,
+                plan.isa,
+                shard,
+                v0,
+                &q[v0 * d..(v0 + 1) * d],
+                row0,
+                &mut scores[..n],
+                Combine::Set,
+            );
+            scored += n as u64;
+            let mut threshold = bound();
+            let mut m = 0;
             for (r, &s) in scores[..n].iter().enumerate() {
+                alive[m] = r as u16;
+                m += (s >= threshold) as usize;
+            }
+            for &v in &order[1..] {
+                if m == 0 && plan.prune {
+                    break;
+                }
+                let qv = &q[v * d..(v + 1) * d];
+                if !plan.prune || 2 * m >= n {
+                    score_view(
+                        memory,
+                        plan.isa,
+                        shard,
+                        v,
+                        qv,
+                        row0,
+                        &mut scores[..n],
+                        Combine::Min,
+                    );
+                    scored += n as u64;
+                } else {
+                    for &r in &alive[..m] {
+                        let r = r as usize;
+                        score_view(
+                            memory,
+                            plan.isa,
+                            shard,
+                            v,
+                            qv,
+                            row0 + r,
+                            &mut scores[r..r + 1],
+                            Combine::Min,
+                        );
+                    }
+                    scored += m as u64;
+                }
+                threshold = bound();
+                let mut kept = 0;
+                for i in 0..m {
+                    let r = alive[i];
+                    alive[kept] = r;
+                    kept += (scores[r as usize] >= threshold) as usize;
+                }
+                m = kept;
+            }
+            for &r in &alive[..m] {
+                let s = scores[r as usize];
                 if s >= threshold {
                     top.push(start + r as u32, s);
-                    threshold = top.threshold();
+                    threshold = threshold.max(top.threshold());
+                }
+            }
+            if let Some(b) = plan.bounds {
+                let t = top.threshold();
+                if t > f32::NEG_INFINITY {
+                    b[qi].fetch_max(order_key(t), Ordering::Relaxed);
                 }
             }
         }
         start += n as u32;
     }
+    plan.rows.fetch_add(scored, Ordering::Relaxed);
 }
 
 /// Per-thread state of the GEMM path.
@@ -390,6 +642,17 @@ impl RetrievalBackend for CpuBackend {
         k: usize,
         out: &mut Vec<Vec<Hit>>,
     ) -> Result<(), RetrievalError> {
+        self.top_k_above(queries, scope, k, f32::NEG_INFINITY, out)
+    }
+
+    fn top_k_above(
+        &mut self,
+        queries: &[f32],
+        scope: Scope<'_>,
+        k: usize,
+        floor: f32,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), RetrievalError> {
         let ranges: &[Range<u32>] = match scope {
             Scope::All => &[],
             Scope::Ranges(r) => r,
@@ -404,10 +667,25 @@ impl RetrievalBackend for CpuBackend {
             Scope::Ranges(r) => self.plan(r.iter().map(|r| (0, r.clone())), max),
         }
         if gemm {
+            // The batch path scores every row (and ignores the floor, as the contract allows).
+            let rows = self
+                .tasks
+                .iter()
+                .map(|t| (t.end - t.start) as u64)
+                .sum::<u64>();
+            self.rows_scored
+                .store(rows * (self.memory.views() * nq) as u64, Ordering::Relaxed);
+            self.rows_total += self.rows_scored.load(Ordering::Relaxed);
             self.top_k_gemm(queries, nq, k, out);
             return Ok(());
         }
-        self.scan(queries, nq, k);
+        let floor = if floor.is_nan() {
+            f32::NEG_INFINITY
+        } else {
+            floor
+        };
+        self.scan(queries, nq, k, floor, true);
+        self.rows_total += self.rows_scored.load(Ordering::Relaxed);
         for (q, o) in out.iter_mut().enumerate() {
             self.merge_into(0, q, nq, k, o);
         }
@@ -435,7 +713,8 @@ impl RetrievalBackend for CpuBackend {
                 .map(|(g, r)| (g as u32, r.clone())),
             TASK_ENTRIES,
         );
-        self.scan(query, 1, k);
+        self.scan(query, 1, k, f32::NEG_INFINITY, false);
+        self.rows_total += self.rows_scored.load(Ordering::Relaxed);
         out.resize_with(segments.len(), Vec::new);
         // Tasks of one segment are consecutive: merge runs in one pass.
         for o in out.iter_mut() {
@@ -452,6 +731,10 @@ impl RetrievalBackend for CpuBackend {
             out[g as usize].extend_from_slice(self.merged.hits());
         }
         Ok(())
+    }
+
+    fn bytes_scored(&self) -> Option<u64> {
+        Some(self.rows_total * (self.memory.dim() * self.memory.dtype().size()) as u64)
     }
 
     fn sync(&mut self, memory: Arc<Memory>) -> Result<(), RetrievalError> {
@@ -517,6 +800,186 @@ mod tests {
                     conformance::check_answer(&memory, &q64[j * cd..(j + 1) * cd], scope, k, &out[0], &want, "proptest");
                 }
             }
+        }
+    }
+
+    /// Trajectories of pooled-feature embeddings ([`synthetic::pooled_features`]).
+    fn pooled(
+        n: usize,
+        steps: usize,
+        views: usize,
+        dim: usize,
+    ) -> Vec<crate::trajectory::Trajectory> {
+        (0..n)
+            .map(|i| {
+                crate::trajectory::Trajectory::from_parts(
+                    &format!("demo_{i}"),
+                    Default::default(),
+                    steps,
+                    views,
+                    dim,
+                    1,
+                    synthetic::pooled_features(3, views, dim, i as u64, steps),
+                    Some((0..steps).map(|t| t as f32).collect()),
+                    None,
+                )
+                .unwrap()
+            })
+            .collect()
+    }
+
+    /// L2-normalised copies of `[n][C][D]` rows.
+    fn normalised(x: &[f32], d: usize) -> Vec<f32> {
+        let mut out = x.to_vec();
+        for v in out.chunks_mut(d) {
+            let n = v.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
+            v.iter_mut().for_each(|a| *a = (*a as f64 / n) as f32);
+        }
+        out
+    }
+
+    /// Pruning is certified: on pooled features (where it skips most rows) and on random
+    /// vectors (where it can skip few), for both storages, one and two threads, the whole memory
+    /// and ranges, k from 1 to 40 and floors below, at and above the k-th score, the pruned
+    /// scan's hits are the full scan's (every view of every row scored), bit for bit: the k
+    /// best, or, with a floor, those of them at or above it. Per-segment searches too.
+    #[test]
+    fn pruned_scans_return_the_full_scans_hits() {
+        let (views, dim, steps) = (3, 48, 400);
+        for realistic in [true, false] {
+            let ts = if realistic {
+                pooled(10, steps, views, dim)
+            } else {
+                let spec = Spec {
+                    trajectories: 10,
+                    steps,
+                    views,
+                    dim,
+                    noise: 1.0,
+                    seed: 21,
+                    ..Spec::default()
+                };
+                synthetic::trajectories(&spec)
+            };
+            for dtype in [Dtype::F32, Dtype::F16] {
+                let memory = Arc::new(
+                    Memory::build(
+                        &ts,
+                        BuildOptions {
+                            chunk_steps: 4,
+                            dtype,
+                            shard_entries: Some(1500),
+                        },
+                    )
+                    .unwrap(),
+                );
+                let mut full = CpuBackend::new(
+                    memory.clone(),
+                    CpuOptions {
+                        threads: 1,
+                        prune: false,
+                        ..CpuOptions::default()
+                    },
+                )
+                .unwrap();
+                let queries = if realistic {
+                    let q = synthetic::pooled_features(3, views, dim, 99, steps);
+                    normalised(&q, dim)
+                } else {
+                    synthetic::unit_queries(steps, views, dim, 5).0
+                };
+                let cd = views * dim;
+                let ranges = [100..900u32, 1200..3300];
+                let segments: Vec<Range<u32>> = memory
+                    .trajectories()
+                    .iter()
+                    .map(|t| t.entry_range())
+                    .collect();
+                for threads in [1, 2] {
+                    let mut pruned = CpuBackend::new(
+                        memory.clone(),
+                        CpuOptions {
+                            threads,
+                            parallel_min_bytes: 0,
+                            ..CpuOptions::default()
+                        },
+                    )
+                    .unwrap();
+                    let (mut want, mut got) = (Vec::new(), Vec::new());
+                    let (mut bytes_full, mut bytes_pruned) = (0u64, 0u64);
+                    for step in (0..steps).step_by(37) {
+                        let q = &queries[step * cd..(step + 1) * cd];
+                        for k in [1, 16, 40] {
+                            for scope in [Scope::All, Scope::Ranges(&ranges)] {
+                                full.top_k(q, scope, k, &mut want).unwrap();
+                                pruned.top_k(q, scope, k, &mut got).unwrap();
+                                assert_eq!(got, want, "realistic={realistic} {dtype} threads={threads} step {step} k={k}");
+                                if matches!(scope, Scope::All) {
+                                    bytes_full += full.last_bytes_scored();
+                                    bytes_pruned += pruned.last_bytes_scored();
+                                }
+                                let kth = want[0].last().unwrap().score;
+                                for floor in [
+                                    f32::NEG_INFINITY,
+                                    kth - 0.05,
+                                    kth - 1e-6,
+                                    kth,
+                                    kth + 1e-4,
+                                    2.0,
+                                ] {
+                                    pruned.top_k_above(q, scope, k, floor, &mut got).unwrap();
+                                    let above: Vec<Hit> = want[0]
+                                        .iter()
+                                        .copied()
+                                        .filter(|h| h.score >= floor)
+                                        .collect();
+                                    assert_eq!(got[0], above, "realistic={realistic} {dtype} threads={threads} step {step} k={k} floor {floor}");
+                                }
+                            }
+                            full.top_k_per_segment(q, &segments, k, &mut want).unwrap();
+                            pruned.top_k_per_segment(q, &segments, k, &mut got).unwrap();
+                            assert_eq!(
+                                got, want,
+                                "per segment: realistic={realistic} {dtype} step {step} k={k}"
+                            );
+                        }
+                    }
+                    // Bytes, not time: on pooled features most rows are settled by one view.
+                    let ratio = bytes_pruned as f64 / bytes_full as f64;
+                    assert!(
+                        ratio <= 1.0,
+                        "pruning read more than the full scan ({ratio})"
+                    );
+                    if realistic {
+                        assert!(
+                            ratio < 0.6,
+                            "{dtype}: pruning read {ratio} of the full scan's bytes"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The shared bound's key orders floats as they compare.
+    #[test]
+    fn order_keys_sort_like_floats() {
+        let xs = [
+            f32::NEG_INFINITY,
+            -2.0,
+            -1e-30,
+            -0.0,
+            0.0,
+            1e-30,
+            0.5,
+            1.0,
+            f32::INFINITY,
+        ];
+        for w in xs.windows(2) {
+            assert!(order_key(w[0]) <= order_key(w[1]), "{} {}", w[0], w[1]);
+        }
+        for x in xs {
+            assert_eq!(from_order_key(order_key(x)).to_bits(), x.to_bits());
         }
     }
 

@@ -191,6 +191,27 @@ pub trait RetrievalBackend: Send {
         out: &mut Vec<Vec<Hit>>,
     ) -> Result<(), RetrievalError>;
 
+    /// Like [`RetrievalBackend::top_k`], with a floor known to the caller (certified pruning):
+    /// `out[i]` holds, best first, the `k` best entries among those of f32 score `>= floor`,
+    /// and may hold entries scoring below `floor` after them (up to `k` in all). A backend that
+    /// does not prune answers as `top_k` (the default), which meets this contract.
+    ///
+    /// Entries below `floor` need not be scored on every view: `s = min_v s_v <= s_v`, so one
+    /// view under the floor settles it. [`exact_top_k`] uses the floor to warm-start a scan
+    /// from the previous evaluation's `K`-th score, and falls back to an unfloored scan when
+    /// the floor was too optimistic.
+    fn top_k_above(
+        &mut self,
+        queries: &[f32],
+        scope: Scope<'_>,
+        k: usize,
+        floor: f32,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), RetrievalError> {
+        let _ = floor;
+        self.top_k(queries, scope, k, out)
+    }
+
     /// For one query and each segment (entry range), the `k` best entries of that segment into
     /// `out[j]` (best first). Used to find each trajectory's best match when phase-local
     /// windows are (re)initialised.
@@ -201,6 +222,13 @@ pub trait RetrievalBackend: Send {
         k: usize,
         out: &mut Vec<Vec<Hit>>,
     ) -> Result<(), RetrievalError>;
+
+    /// Bytes of embeddings read by every search since the backend was made (rows scored x
+    /// `D` x element size), where the backend counts them (`None` otherwise): what pruning
+    /// saves, in the benchmarks.
+    fn bytes_scored(&self) -> Option<u64> {
+        None
+    }
 
     /// Switches to a memory that extends the current one (appended trajectories): the first
     /// `memory().len()` entries are unchanged, so a device-resident backend uploads only the rest.
@@ -258,31 +286,55 @@ pub fn scan_error_bound(d: usize) -> f64 {
     (u + gamma) * (1.0 + 1.0 / 1024.0)
 }
 
-/// After [`rescore`] of a backend's `n` best candidates (`pool`, best first by f32 score) into
-/// `best` (the exact top `k`): whether they are provably the exact top `k` of a scope of
-/// `scope_len` entries. True when the pool is the whole scope, or when no entry left out can
-/// reach the `k`-th exact score: every one scored at most the pool's last f32 score, so its
-/// exact score is below that plus [`scan_error_bound`]. (An exact tie with the `k`-th is not
-/// proof: the entry index breaks it, so the pool must grow.)
+/// After [`rescore`] of a backend's answer to a request for `requested` candidates with a
+/// floor (`pool`, best first by f32 score; see [`RetrievalBackend::top_k_above`], `-inf` for
+/// none) into `best` (the exact top `k`): whether they are provably the exact top `k` of a
+/// scope of `scope_len` entries. True when the pool is the whole scope, or when no entry left
+/// out can reach the `k`-th exact score: every one scored at most `max(floor, last pool
+/// score)` in f32 (just `floor` when the pool came back short), so its exact score is below
+/// that plus [`scan_error_bound`]. (An exact tie with the `k`-th is not proof: the entry index
+/// breaks it, so the pool must grow.) A floored pool with fewer than `k` entries proves
+/// nothing.
 pub fn pool_is_exact(
     pool: &[Hit],
+    requested: usize,
+    floor: f32,
     best: &[Neighbour],
     k: usize,
     scope_len: usize,
     d: usize,
 ) -> bool {
-    if pool.len() >= scope_len || best.len() < k || k == 0 {
+    if pool.len() >= scope_len || k == 0 {
         return true;
     }
-    let floor = pool.last().map_or(f64::NEG_INFINITY, |h| h.score as f64);
-    floor + scan_error_bound(d) < best[k - 1].score
+    if best.len() < k {
+        // Short of k: exact only if nothing was cut off by a floor (the scope ran out).
+        return floor == f32::NEG_INFINITY && pool.len() < requested;
+    }
+    let left_out = if pool.len() >= requested {
+        pool.last().map_or(f64::NEG_INFINITY, |h| h.score as f64)
+    } else {
+        f64::NEG_INFINITY
+    }
+    .max(floor as f64);
+    left_out + scan_error_bound(d) < best[k - 1].score
 }
 
-/// The exact top `k` of `scope` into `out`: [`rescore`] of the backend's `n` best candidates
-/// of `query` (already in `hits[0]`), then, while [`pool_is_exact`] cannot show them exact
-/// (more than `n - k` entries within the scan's rounding of the `k`-th: near-duplicate frames),
-/// a search for twice as many, up to the whole scope (or the backend's limit, `max_pool`).
-/// Returns the pool size it took.
+/// What [`exact_top_k`] took to prove its answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ExactSearch {
+    /// The candidate pool of the final, proven search.
+    pub pool: usize,
+    /// Whether a floor was given and had to be dropped (too optimistic: a second scan).
+    pub floor_dropped: bool,
+}
+
+/// The exact top `k` of `scope` into `out`: [`rescore`] of the backend's answer to a request
+/// for `n` candidates above `floor` (already in `hits[0]`; `-inf`: no floor), then, while
+/// [`pool_is_exact`] cannot show them exact, a search without the floor (it was too
+/// optimistic), then for twice as many (more than `n - k` entries within the scan's rounding
+/// of the `k`-th: near-duplicate frames), up to the whole scope (or the backend's limit,
+/// `max_pool`).
 #[allow(clippy::too_many_arguments)]
 pub fn exact_top_k(
     backend: &mut dyn RetrievalBackend,
@@ -291,26 +343,38 @@ pub fn exact_top_k(
     scope: Scope<'_>,
     k: usize,
     mut n: usize,
+    mut floor: f32,
     max_pool: usize,
     hits: &mut Vec<Vec<Hit>>,
     row: &mut Vec<f64>,
     out: &mut Vec<Neighbour>,
-) -> Result<usize, RetrievalError> {
+) -> Result<ExactSearch, RetrievalError> {
     let memory = backend.memory().clone();
     let scope_len = scope.count(memory.len());
     let max_pool = max_pool.min(backend.max_k());
+    let mut floor_dropped = false;
     loop {
         rescore(&memory, query_f64, &hits[0], k, row, out);
-        if pool_is_exact(&hits[0], out, k, scope_len, memory.dim()) {
-            return Ok(n);
+        if pool_is_exact(&hits[0], n, floor, out, k, scope_len, memory.dim()) {
+            return Ok(ExactSearch {
+                pool: n,
+                floor_dropped,
+            });
         }
-        if n >= max_pool {
+        if floor > f32::NEG_INFINITY {
+            floor = f32::NEG_INFINITY;
+            floor_dropped = true;
+        } else if n >= max_pool {
             // The backend cannot return a larger pool: score the scope exactly (rare: more
             // than max_pool - k entries within the scan's rounding of the k-th).
             *out = naive_top_k(&memory, query_f64, scope, k);
-            return Ok(scope_len);
+            return Ok(ExactSearch {
+                pool: scope_len,
+                floor_dropped,
+            });
+        } else {
+            n = (n * 2).min(scope_len).min(max_pool);
         }
-        n = (n * 2).min(scope_len).min(max_pool);
         backend.top_k(query_f32, scope, n, hits)?;
     }
 }

@@ -224,6 +224,24 @@ impl RetrievalBackend for FallbackBackend {
         }
     }
 
+    fn top_k_above(
+        &mut self,
+        queries: &[f32],
+        scope: Scope<'_>,
+        k: usize,
+        floor: f32,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), RetrievalError> {
+        match self.primary.top_k_above(queries, scope, k, floor, out) {
+            Err(e) => {
+                let memory = self.primary.memory().clone();
+                self.switch(e, memory)?;
+                self.primary.top_k_above(queries, scope, k, floor, out)
+            }
+            ok => ok,
+        }
+    }
+
     fn top_k_per_segment(
         &mut self,
         query: &[f32],
@@ -239,6 +257,10 @@ impl RetrievalBackend for FallbackBackend {
             }
             ok => ok,
         }
+    }
+
+    fn bytes_scored(&self) -> Option<u64> {
+        self.primary.bytes_scored()
     }
 
     fn sync(&mut self, memory: Arc<Memory>) -> Result<(), RetrievalError> {
