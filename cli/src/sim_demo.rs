@@ -650,12 +650,17 @@ pub fn run(a: DemoArgs) -> Result<()> {
             };
             crate::stage2::write_atomic(&engine_cfg, toml::to_string(&table)?.as_bytes())?;
             if a.config.is_none() {
-                // Half the 40-step chunk per proposal (Diffusion Policy's 8 of 16). With the
-                // runtime's default 6, an ACT policy trained here stopped for good at the
-                // expert's short pauses: its chunk there holds still for about 10 steps and
-                // moves after, so each 6-action prefix ends where it began and the next
-                // proposal repeats it (BENCHMARKS.md, training).
+                // Half the 40-step chunk per proposal (Diffusion Policy's 8 of 16), appended:
+                // the newest proposal waits until the chunk in force has run 20 actions. In
+                // the default "replace" mode every 5 Hz evaluation's proposal takes over when
+                // it arrives, so only 6 actions of each chunk ever run, whatever
+                // actions_per_chunk says; the policies trained here then stop for good where
+                // the expert pauses: the chunk there holds still (or ramps the gripper) for
+                // about 10 steps and moves after, so each 6-action prefix ends about where it
+                // began and the next proposal repeats it. ACT at 8000 steps: 0/20 nominal
+                // replaced, 10/20 appended (BENCHMARKS.md, training).
                 rt.insert("actions_per_chunk".into(), toml::Value::Integer(20));
+                rt.insert("chunk_mode".into(), toml::Value::String("append".into()));
             }
             if let Some(t) = plan.time_limit_s {
                 rt.insert("time_limit_s".into(), toml::Value::Float(t));

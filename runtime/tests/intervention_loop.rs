@@ -276,6 +276,69 @@ fn policy_mode_follows_the_specs_schedule() {
     assert!(largest_target_step(&r) <= STEP_LIMIT);
 }
 
+/// `chunk_mode = "append"` with `actions_per_chunk = 12`: the monitor still evaluates on the
+/// SPEC's 5 Hz schedule (a proposal every 6 steps), but a newer proposal waits until the chunk
+/// in force has run 12 actions; in `replace` mode (the test above) each runs 6. The policies
+/// trained on the simulator need this (BENCHMARKS.md, training: ACT 0/20 replaced, 10/20
+/// appended).
+#[test]
+fn append_mode_runs_actions_per_chunk_actions_while_evaluating_at_5_hz() {
+    let cfg = config(
+        "[runtime]
+time_limit_s = 6.0
+actions_per_chunk = 12
+chunk_mode = \"append\"\n",
+    );
+    let r = run(
+        cfg,
+        loose(),
+        Knobs::default(),
+        &mut SilentOperator,
+        |_, _| {},
+    );
+    let frames: Vec<u64> = evaluations(&r).iter().map(|e| e.frame).collect();
+    assert_eq!(frames, (30..=180).step_by(6).collect::<Vec<_>>());
+    let st = steps(&r);
+    assert!(st.iter().skip(1).all(|s| s.proposal.is_some()));
+    // Every executed action is action (step - t) of the chunk computed at t, as in replace mode.
+    let mut runs: Vec<(u64, usize)> = Vec::new();
+    for s in st.iter().skip(1) {
+        let p = proposals(&r)
+            .into_iter()
+            .find(|p| Some(p.id) == s.proposal)
+            .unwrap();
+        let k = (s.step - p.step) as usize;
+        assert!(k < HORIZON, "action {k} of a {HORIZON}-action chunk");
+        assert_eq!(s.action, p.actions[k * 14..(k + 1) * 14].to_vec());
+        match runs.last_mut() {
+            Some((id, n)) if *id == p.id => *n += 1,
+            _ => runs.push((p.id, 1)),
+        }
+    }
+    // Chunks take over every 12 steps (the first and the last run may be shorter), not at
+    // every 6-step evaluation.
+    let inner = &runs[1..runs.len() - 1];
+    assert!(!inner.is_empty());
+    assert!(
+        inner.iter().all(|&(_, n)| n == 12),
+        "runs of one chunk: {:?}",
+        runs.iter().map(|r| r.1).collect::<Vec<_>>()
+    );
+    // And each is the newest proposal there was when it took over (at most one stride old).
+    for s in st.iter().skip(1) {
+        let p = proposals(&r)
+            .into_iter()
+            .find(|p| Some(p.id) == s.proposal)
+            .unwrap();
+        assert!(
+            s.step - p.step < 12 + 6,
+            "step {} runs a chunk of step {}",
+            s.step,
+            p.step
+        );
+    }
+}
+
 #[test]
 fn operator_mode_evaluates_background_proposals_every_step() {
     // stride_op = round(30 / 30) = 1, first evaluation at step 0; nothing the policy proposes
