@@ -307,16 +307,19 @@ pub fn pool_is_exact(
     if pool.len() >= scope_len || k == 0 {
         return true;
     }
+    let floored = floor > f32::NEG_INFINITY;
     if best.len() < k {
-        // Short of k: exact only if nothing was cut off by a floor (the scope ran out).
-        return floor == f32::NEG_INFINITY && pool.len() < requested;
+        // Short of k: the scope ran out, unless a floor cut the pool short.
+        return !floored;
     }
-    let left_out = if pool.len() >= requested {
-        pool.last().map_or(f64::NEG_INFINITY, |h| h.score as f64)
+    // Without a floor every entry left out scored at most the pool's last; with one, a short
+    // pool holds every entry at or above the floor.
+    let last = pool.last().map_or(f64::NEG_INFINITY, |h| h.score as f64);
+    let left_out = if floored && pool.len() < requested {
+        floor as f64
     } else {
-        f64::NEG_INFINITY
-    }
-    .max(floor as f64);
+        last.max(floor as f64)
+    };
     left_out + scan_error_bound(d) < best[k - 1].score
 }
 
@@ -443,4 +446,116 @@ pub fn naive_top_k(memory: &Memory, query: &[f64], scope: Scope<'_>, k: usize) -
     all.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.entry.cmp(&b.entry)));
     all.truncate(k);
     all
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn hits(scores: &[f32]) -> Vec<Hit> {
+        scores
+            .iter()
+            .enumerate()
+            .map(|(i, &score)| Hit {
+                entry: i as u32,
+                score,
+            })
+            .collect()
+    }
+
+    fn best(scores: &[f64]) -> Vec<Neighbour> {
+        scores
+            .iter()
+            .enumerate()
+            .map(|(i, &score)| Neighbour {
+                entry: i as u32,
+                score,
+            })
+            .collect()
+    }
+
+    /// Hand-worked cases of the proof rule: the K-th exact score must clear what was left out
+    /// (the pool's last f32 score, or the floor) by more than the scan's error bound.
+    #[test]
+    fn pools_are_proven_exact_by_hand_worked_cases() {
+        let d = 64;
+        let e = scan_error_bound(d);
+        // (2^-24 + 65 u / (1 - 65 u)) (1 + 2^-10) = 3.94e-6.
+        assert!(e > 3.93e-6 && e < 3.95e-6, "bound {e}");
+        let ninf = f32::NEG_INFINITY;
+        // k = 2 of a pool of 4 requested: the 2nd exact score 0.9 clears the last (0.5).
+        let pool = hits(&[0.95, 0.9, 0.6, 0.5]);
+        assert!(pool_is_exact(
+            &pool,
+            4,
+            ninf,
+            &best(&[0.95, 0.9]),
+            2,
+            100,
+            d
+        ));
+        // The 2nd exact score within the bound of the last: not proven.
+        let pool = hits(&[0.95, 0.9, 0.9, 0.9]);
+        assert!(!pool_is_exact(
+            &pool,
+            4,
+            ninf,
+            &best(&[0.95, 0.9]),
+            2,
+            100,
+            d
+        ));
+        // An exact tie with the last is no proof (the entry index decides).
+        let pool = hits(&[0.95, 0.5, 0.5, 0.5]);
+        assert!(!pool_is_exact(
+            &pool,
+            4,
+            ninf,
+            &best(&[0.95, 0.5]),
+            2,
+            100,
+            d
+        ));
+        // The whole scope: always exact, whatever the scores.
+        assert!(pool_is_exact(&pool, 4, ninf, &best(&[0.95, 0.5]), 2, 4, d));
+        // A short pool without a floor: the scope ran out.
+        let pool = hits(&[0.95]);
+        assert!(pool_is_exact(&pool, 4, ninf, &best(&[0.95]), 2, 100, d));
+        // A floor of 0.8: a short pool holds everything at or above it; the 2nd exact score
+        // 0.85 clears 0.8 + bound, 0.8000001 does not.
+        let pool = hits(&[0.95, 0.85]);
+        assert!(pool_is_exact(
+            &pool,
+            4,
+            0.8,
+            &best(&[0.95, 0.85]),
+            2,
+            100,
+            d
+        ));
+        assert!(!pool_is_exact(
+            &pool,
+            4,
+            0.8,
+            &best(&[0.95, 0.800_000_1]),
+            2,
+            100,
+            d
+        ));
+        // A floor that left fewer than k entries proves nothing.
+        let pool = hits(&[0.95]);
+        assert!(!pool_is_exact(&pool, 4, 0.8, &best(&[0.95]), 2, 100, d));
+        // A full pool with a floor: the larger of the two is what was left out.
+        let pool = hits(&[0.95, 0.9, 0.85, 0.7]);
+        assert!(!pool_is_exact(
+            &pool,
+            4,
+            0.9,
+            &best(&[0.95, 0.9]),
+            2,
+            100,
+            d
+        ));
+        assert!(pool_is_exact(&pool, 4, 0.6, &best(&[0.95, 0.9]), 2, 100, d));
+    }
 }
