@@ -51,6 +51,10 @@ fn warm_evaluations_allocate_nothing() {
         ..Spec::default()
     };
     let ts = synthetic::trajectories(&spec);
+    // Every monitor (and its backend's worker threads) lives to the end of the test: a pool
+    // dropped after one case winds its threads down while the next case is measured, and the
+    // counter is process-wide (seen in CI under load: 4 allocations in the f16 policy case).
+    let mut keep = Vec::new();
     for dtype in [Dtype::F32, Dtype::F16] {
         let memory = Arc::new(
             Memory::build(
@@ -118,6 +122,7 @@ fn warm_evaluations_allocate_nothing() {
                 "{dtype} {start}: {} allocations in 35 warm evaluations",
                 after - before
             );
+            keep.push(monitor);
         }
     }
 }

@@ -113,6 +113,8 @@ pub struct CpuBackend {
     bounds: Vec<AtomicU32>,
     /// Per query: the caller's floor.
     floors: Vec<f32>,
+    /// Per view: the sample's (rows at or above the floor, sum of scores), for the order.
+    keys: Vec<(f64, f64)>,
     /// Rows (entry x view) scored by the last call.
     rows_scored: AtomicU64,
     /// Rows scored by every call.
@@ -167,6 +169,7 @@ impl CpuBackend {
             order: Vec::new(),
             bounds: Vec::new(),
             floors: Vec::new(),
+            keys: Vec::new(),
             rows_scored: AtomicU64::new(0),
             rows_total: 0,
         })
@@ -204,7 +207,10 @@ impl CpuBackend {
             }
             let qv = &queries[q * c * d..(q + 1) * c * d];
             let floor = self.floors[q];
-            let mut key = vec![(0f64, 0f64); c];
+            // A buffer of the backend: a warm search allocates nothing.
+            let mut key = std::mem::take(&mut self.keys);
+            key.clear();
+            key.resize(c, (0.0, 0.0));
             let mut sample = [0f32; 1];
             let n = ORDER_SAMPLE.min(entries);
             for i in 0..n {
@@ -230,7 +236,10 @@ impl CpuBackend {
                 }
             }
             let order = &mut self.order[base..base + c];
-            order.sort_by(|&a, &b| key[a].partial_cmp(&key[b]).expect("finite").then(a.cmp(&b)));
+            order.sort_unstable_by(|&a, &b| {
+                key[a].partial_cmp(&key[b]).expect("finite").then(a.cmp(&b))
+            });
+            self.keys = key;
         }
     }
 
