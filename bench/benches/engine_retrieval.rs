@@ -36,15 +36,21 @@ fn monitor_with(memory: &Arc<engine::Memory>, start: Mode, prune: bool) -> Monit
     m
 }
 
-fn global_query(c: &mut Criterion) {
+/// Memory sizes of the global-query cases: 50,000 and 1,000,000 entries, or 50,000 alone with
+/// `AUTOINTERVENE_BENCH_LARGE=0`.
+fn sizes() -> &'static [usize] {
     let large = std::env::var("AUTOINTERVENE_BENCH_LARGE")
         .map(|v| v != "0")
         .unwrap_or(true);
-    let sizes: &[usize] = if large {
+    if large {
         &[50_000, 1_000_000]
     } else {
         &[50_000]
-    };
+    }
+}
+
+fn global_query(c: &mut Criterion) {
+    let sizes = sizes();
     let mut group = c.benchmark_group("global_query");
     group.sample_size(10);
     for &dtype in &[Dtype::F16, Dtype::F32] {
@@ -72,14 +78,7 @@ fn global_query(c: &mut Criterion) {
 /// and on pooled features along a 30 Hz stream (`bench::pooled_stream`): each iteration
 /// evaluates the next query of the stream, so the warm start sees real temporal coherence.
 fn pruned_global_query(c: &mut Criterion) {
-    let large = std::env::var("AUTOINTERVENE_BENCH_LARGE")
-        .map(|v| v != "0")
-        .unwrap_or(true);
-    let sizes: &[usize] = if large {
-        &[50_000, 1_000_000]
-    } else {
-        &[50_000]
-    };
+    let sizes = sizes();
     let mut group = c.benchmark_group("pruned_global_query");
     group.sample_size(10);
     for &n in sizes {
