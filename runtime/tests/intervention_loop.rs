@@ -309,6 +309,14 @@ chunk_mode = \"append\"\n",
             .unwrap();
         let k = (s.step - p.step) as usize;
         assert!(k < HORIZON, "action {k} of a {HORIZON}-action chunk");
+        // Each chunk is the newest proposal there was when it took over (at most one
+        // evaluation stride older than the 12 actions it runs).
+        assert!(
+            k < 12 + 6,
+            "step {} runs a chunk of step {}",
+            s.step,
+            p.step
+        );
         assert_eq!(s.action, p.actions[k * 14..(k + 1) * 14].to_vec());
         match runs.last_mut() {
             Some((id, n)) if *id == p.id => *n += 1,
@@ -324,19 +332,6 @@ chunk_mode = \"append\"\n",
         "runs of one chunk: {:?}",
         runs.iter().map(|r| r.1).collect::<Vec<_>>()
     );
-    // And each is the newest proposal there was when it took over (at most one stride old).
-    for s in st.iter().skip(1) {
-        let p = proposals(&r)
-            .into_iter()
-            .find(|p| Some(p.id) == s.proposal)
-            .unwrap();
-        assert!(
-            s.step - p.step < 12 + 6,
-            "step {} runs a chunk of step {}",
-            s.step,
-            p.step
-        );
-    }
 }
 
 #[test]
