@@ -21,8 +21,19 @@ fn monitor(memory: &Arc<engine::Memory>, start: Mode) -> Monitor {
 }
 
 fn monitor_with(memory: &Arc<engine::Memory>, start: Mode, prune: bool) -> Monitor {
+    monitor_tiered(memory, start, prune, true)
+}
+
+/// `compact`: use the memory's int8 tier (when it has one) in pruned scans.
+fn monitor_tiered(
+    memory: &Arc<engine::Memory>,
+    start: Mode,
+    prune: bool,
+    compact: bool,
+) -> Monitor {
     let options = CpuOptions {
         prune,
+        compact,
         ..CpuOptions::default()
     };
     let backend = CpuBackend::new(memory.clone(), options).expect("backend");
@@ -77,6 +88,7 @@ fn global_query(c: &mut Criterion) {
 /// Certified pruning with warm starts (issue 13) against the full scan, f16, on random views
 /// and on pooled features along a 30 Hz stream (`bench::pooled_stream`): each iteration
 /// evaluates the next query of the stream, so the warm start sees real temporal coherence.
+/// Memories carry the compact int8 tier; `pruned+int8` scans it first, `pruned` does not.
 fn pruned_global_query(c: &mut Criterion) {
     let sizes = sizes();
     let mut group = c.benchmark_group("pruned_global_query");
@@ -84,16 +96,19 @@ fn pruned_global_query(c: &mut Criterion) {
     for &n in sizes {
         for pooled in [true, false] {
             let memory = Arc::new(if pooled {
-                bench::pooled_memory(n, 3, 1024, Dtype::F16, 42).expect("memory")
+                bench::pooled_memory(n, 3, 1024, Dtype::F16, 42, true).expect("memory")
             } else {
-                synthetic_memory(n, 3, 1024, Dtype::F16, 42).expect("memory")
+                bench::synthetic_memory_with(n, 3, 1024, Dtype::F16, 42, true).expect("memory")
             });
             let stream = bench::pooled_stream(&memory, 42);
             let data = if pooled { "pooled" } else { "random" };
-            for prune in [true, false] {
-                let mut mon = monitor_with(&memory, Mode::Operator, prune);
+            for (prune, compact, name) in [
+                (true, true, "pruned+int8"),
+                (true, false, "pruned"),
+                (false, false, "full"),
+            ] {
+                let mut mon = monitor_tiered(&memory, Mode::Operator, prune, compact);
                 let i = std::cell::Cell::new(0usize);
-                let name = if prune { "pruned" } else { "full" };
                 group.bench_function(format!("{data}/{name}/N={n}"), |b| {
                     b.iter_batched(
                         || {

@@ -305,7 +305,19 @@ pub fn synthetic_memory(
     dtype: Dtype,
     seed: u64,
 ) -> Result<Memory> {
-    lazy_memory(entries, views, dim, dtype, |i, steps| {
+    synthetic_memory_with(entries, views, dim, dtype, seed, false)
+}
+
+/// [`synthetic_memory`], with the compact int8 tier when `compact`.
+pub fn synthetic_memory_with(
+    entries: usize,
+    views: usize,
+    dim: usize,
+    dtype: Dtype,
+    seed: u64,
+    compact: bool,
+) -> Result<Memory> {
+    lazy_memory(entries, views, dim, dtype, compact, |i, steps| {
         let mut rng = Rng::new(seed.wrapping_add(i as u64 * 7_919));
         let mut emb = Vec::with_capacity(steps * views * dim);
         for _ in 0..steps * views * dim / 2 {
@@ -330,8 +342,9 @@ pub fn pooled_memory(
     dim: usize,
     dtype: Dtype,
     seed: u64,
+    compact: bool,
 ) -> Result<Memory> {
-    lazy_memory(entries, views, dim, dtype, |i, steps| {
+    lazy_memory(entries, views, dim, dtype, compact, |i, steps| {
         engine::synthetic::pooled_features(seed, views, dim, i as u64, steps)
     })
 }
@@ -344,6 +357,7 @@ fn lazy_memory(
     views: usize,
     dim: usize,
     dtype: Dtype,
+    compact: bool,
     embeddings: impl Fn(usize, usize) -> Vec<f32> + Sync,
 ) -> Result<Memory> {
     let h = 40usize;
@@ -388,6 +402,7 @@ fn lazy_memory(
             chunk_steps: h,
             dtype,
             shard_entries: None,
+            compact,
         },
     )?)
 }
@@ -395,7 +410,11 @@ fn lazy_memory(
 /// Timings of the same queries through a pruning and a full-scan CPU backend.
 #[derive(Debug, Clone)]
 pub struct PruningTiming {
-    /// Per query, pruned (certified pruning, warm start).
+    /// Per query, pruned (certified pruning, warm start) with the memory's compact tier.
+    pub tiered: Vec<Duration>,
+    /// Mean bytes read per query (full-precision rows and compact rows), pruned with the tier.
+    pub tiered_bytes: f64,
+    /// Per query, pruned (certified pruning, warm start) without the compact tier.
     pub pruned: Vec<Duration>,
     /// Per query, every view of every entry scored.
     pub full: Vec<Duration>,
@@ -409,21 +428,24 @@ pub struct PruningTiming {
     pub dropped: u64,
 }
 
-/// Times `repeats` operator-mode evaluations of `queries(i)` through a pruning and a
-/// full-scan CPU backend (interleaved query by query, so both see the same machine state),
-/// after one untimed warm-up query each; checks that both decide the same.
+/// Times `repeats` operator-mode evaluations of `queries(i)` through a pruning CPU backend
+/// that scans the memory's compact tier first, one that does not, and a full-scan one
+/// (interleaved query by query, so all see the same machine state), after one untimed
+/// warm-up query each; checks that all decide the same. (Without a tier in the memory the
+/// first two are the same search.)
 pub fn time_pruning(
     memory: &Arc<Memory>,
     threads: usize,
     repeats: usize,
     queries: impl Fn(usize) -> Query,
 ) -> Result<PruningTiming> {
-    let make = |prune: bool| -> Result<Monitor> {
+    let make = |prune: bool, compact: bool| -> Result<Monitor> {
         let backend = engine::retrieval::CpuBackend::new(
             memory.clone(),
             CpuOptions {
                 threads,
                 prune,
+                compact,
                 ..CpuOptions::default()
             },
         )?;
@@ -436,8 +458,11 @@ pub fn time_pruning(
         m.set_switching(false);
         Ok(m)
     };
-    let (mut pruned, mut full) = (make(true)?, make(false)?);
+    let (mut tiered, mut pruned, mut full) =
+        (make(true, true)?, make(true, false)?, make(false, false)?);
     let mut out = PruningTiming {
+        tiered: Vec::with_capacity(repeats),
+        tiered_bytes: 0.0,
         pruned: Vec::with_capacity(repeats),
         full: Vec::with_capacity(repeats),
         pruned_bytes: 0.0,
@@ -446,12 +471,15 @@ pub fn time_pruning(
         dropped: 0,
     };
     let bytes = |m: &Monitor| m.backend().bytes_scored().unwrap_or(0);
-    let (mut bp, mut bf) = (0, 0);
+    let (mut bt, mut bp, mut bf) = (0, 0, 0);
     for i in 0..repeats + 1 {
         let q = queries(i);
         if i == 1 {
-            (bp, bf) = (bytes(&pruned), bytes(&full));
+            (bt, bp, bf) = (bytes(&tiered), bytes(&pruned), bytes(&full));
         }
+        let t = Instant::now();
+        let c = tiered.evaluate(&q, i as u64)?.clone();
+        let tt = t.elapsed();
         let t = Instant::now();
         let a = pruned.evaluate(&q, i as u64)?.clone();
         let tp = t.elapsed();
@@ -459,14 +487,16 @@ pub fn time_pruning(
         let b = full.evaluate(&q, i as u64)?.clone();
         let tf = t.elapsed();
         anyhow::ensure!(
-            a == b,
+            a == b && c == b,
             "query {i}: the pruned and the full scan decided differently"
         );
         if i > 0 {
+            out.tiered.push(tt);
             out.pruned.push(tp);
             out.full.push(tf);
         }
     }
+    out.tiered_bytes = (bytes(&tiered) - bt) as f64 / repeats as f64;
     out.pruned_bytes = (bytes(&pruned) - bp) as f64 / repeats as f64;
     out.full_bytes = (bytes(&full) - bf) as f64 / repeats as f64;
     let w = pruned.warm_start();
@@ -821,20 +851,34 @@ pub fn run(opts: &BenchOptions) -> Result<Report> {
                 });
             }
             if opts.pruning && dtype == Dtype::F16 {
+                drop(memory);
+                tracing::info!("building the random-view {dtype} memory of {n} entries again, with the compact tier");
+                let memory = Arc::new(synthetic_memory_with(
+                    n, opts.views, opts.dim, dtype, 42, true,
+                )?);
                 tracing::info!("timing certified pruning on random views");
                 let t = time_pruning(&memory, threads, opts.repeats, |i| {
                     synthetic_query(&memory, 1000 + i as u64)
                 })?;
-                rows.push(pruning_row(&t, "random views", &memory, dtype, bw, false));
+                rows.extend(pruning_rows(&t, "random views", &memory, dtype, bw, false));
                 drop(memory);
-                tracing::info!("building a pooled-feature {dtype} memory of {n} entries");
-                let memory = Arc::new(pooled_memory(n, opts.views, opts.dim, dtype, 42)?);
+                tracing::info!(
+                    "building a pooled-feature {dtype} memory of {n} entries with the compact tier"
+                );
+                let memory = Arc::new(pooled_memory(n, opts.views, opts.dim, dtype, 42, true)?);
                 let stream = pooled_stream(&memory, 42);
                 tracing::info!("timing certified pruning on pooled features");
                 let t = time_pruning(&memory, threads, opts.repeats, |i| {
                     pooled_stream_query(&memory, &stream, i)
                 })?;
-                rows.push(pruning_row(&t, "pooled features", &memory, dtype, bw, true));
+                rows.extend(pruning_rows(
+                    &t,
+                    "pooled features",
+                    &memory,
+                    dtype,
+                    bw,
+                    true,
+                ));
             }
         }
         tracing::info!(
@@ -885,19 +929,58 @@ pub fn run(opts: &BenchOptions) -> Result<Report> {
 #[cfg(feature = "gpu")]
 pub mod gpu;
 
-/// The table row of a pruning comparison: the pruned median, bytes per query, and the ratio
-/// of the full scan's median to it (the speed-up in the same run). Targets (issue 13): on
-/// pooled features at least 3x the full scan (under 3 ms at 50,000 entries); on random views
-/// never more than 5% slower.
-fn pruning_row(
+/// The table rows of a pruning comparison: pruned with the compact tier, and without it.
+fn pruning_rows(
     t: &PruningTiming,
     data: &str,
     memory: &Memory,
     dtype: Dtype,
     bw: f64,
     realistic: bool,
+) -> [Row; 2] {
+    [
+        pruning_row(
+            t,
+            &t.tiered,
+            t.tiered_bytes,
+            "certified pruning + int8 tier + warm start",
+            data,
+            memory,
+            dtype,
+            bw,
+            realistic,
+        ),
+        pruning_row(
+            t,
+            &t.pruned,
+            t.pruned_bytes,
+            "certified pruning + warm start",
+            data,
+            memory,
+            dtype,
+            bw,
+            realistic,
+        ),
+    ]
+}
+
+/// The table row of a pruning comparison: the pruned median, bytes per query, and the ratio
+/// of the full scan's median to it (the speed-up in the same run). Targets (issue 13): on
+/// pooled features at least 3x the full scan (under 3 ms at 50,000 entries); on random views
+/// never more than 5% slower.
+#[allow(clippy::too_many_arguments)]
+fn pruning_row(
+    t: &PruningTiming,
+    times: &[Duration],
+    bytes: f64,
+    method: &str,
+    data: &str,
+    memory: &Memory,
+    dtype: Dtype,
+    bw: f64,
+    realistic: bool,
 ) -> Row {
-    let (mut p, mut f) = (t.pruned.clone(), t.full.clone());
+    let (mut p, mut f) = (times.to_vec(), t.full.clone());
     let (median, min) = median_min_ms(&mut p);
     let (full_median, _) = median_min_ms(&mut f);
     let speedup = full_median / median;
@@ -919,14 +1002,14 @@ fn pruning_row(
     };
     Row {
         case: format!(
-            "global query, certified pruning + warm start, {data}, N={}, C={}, D={}, {dtype}: \
+            "global query, {method}, {data}, N={}, C={}, D={}, {dtype}: \
              {:.1} of {:.1} MB read per query, full scan {full_median:.2} ms \
              (bandwidth floor {floor_ms:.2} ms), floor dropped {}/{}; rate: x full scan, limit: x \
              bandwidth floor",
             memory.len(),
             memory.views(),
             memory.dim(),
-            t.pruned_bytes / 1e6,
+            bytes / 1e6,
             t.full_bytes / 1e6,
             t.dropped,
             t.floored,

@@ -37,6 +37,11 @@ pub enum MemoryCmd {
         /// Entries per shard (default 2^18, capped so a shard's view block stays under 1 GiB).
         #[arg(long, value_name = "N")]
         shard_entries: Option<u32>,
+        /// Also store the compact int8 tier (one byte per component and 16 bytes per row and
+        /// view: +50% over f16), which pruned CPU searches scan first; the answers are the
+        /// same with or without it.
+        #[arg(long)]
+        compact_tier: bool,
         /// Re-encode recordings with this policy package's encoder: the inputs are then
         /// recordings (.mcap files or directories) of demonstrations and intervention segments,
         /// each recorded step's frames and state proposed on by the package (its embeddings),
@@ -195,6 +200,7 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             out,
             dtype,
             shard_entries,
+            compact_tier,
             policy: Some(package),
             trajectories,
         } => {
@@ -216,6 +222,7 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
                     chunk_steps: config.monitor.chunk_steps,
                     dtype,
                     shard_entries,
+                    compact: compact_tier,
                 },
             )?;
             memory.save(&out)?;
@@ -235,6 +242,7 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             out,
             dtype,
             shard_entries,
+            compact_tier,
             policy: None,
             trajectories,
         } => {
@@ -263,6 +271,7 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
                     chunk_steps: config.monitor.chunk_steps,
                     dtype,
                     shard_entries,
+                    compact: compact_tier,
                 },
                 &out,
                 &mut |n| progress.set_position(n as u64),
@@ -314,6 +323,11 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
                 writeln!(stdout, "chunk (H_r)   {}", s.chunk_steps)?;
                 writeln!(stdout, "actions (A)   {}", s.action_dim)?;
                 writeln!(stdout, "dtype         {}", s.dtype)?;
+                writeln!(
+                    stdout,
+                    "compact tier  {}",
+                    if s.compact { "int8" } else { "none" }
+                )?;
                 writeln!(stdout, "bytes         {}", s.bytes)?;
                 writeln!(
                     stdout,

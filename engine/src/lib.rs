@@ -18,6 +18,7 @@
 
 pub mod baselines;
 pub mod calibration;
+pub mod compact;
 pub mod config;
 pub mod memory;
 pub mod monitor;

@@ -4,15 +4,22 @@
 //! the `C` L2-normalised view vectors of step `u` and the actions `u .. u + H_r`. Entries are
 //! ordered by `(i, u)`; that order is the tie-break everywhere.
 //!
-//! # File layout (version 1, little-endian)
+//! # File layout (version 2, little-endian)
 //!
 //! ```text
 //! [0, 4096)            header (`RawHeader`, 144 bytes, then zeros)
 //! sigma_offset         sigma: A x f64, the per-dimension population std of the actions
 //! actions_offset       actions: every step of every stored trajectory, [rows][A] f32
 //! embeddings_offset    for shard s, for view v: block [rows_s][D] (f32 or f16), each 4096-aligned
+//! (flag 1 only)        for shard s, for view v: compact block, 4096-aligned: codes
+//!                      [rows_s][D64] i8 (D rounded up to 64, zero-padded), then
+//!                      [rows_s] `RowBound` (scale f32, error f32, norm f32, code sum i32)
 //! meta_offset          JSON: trajectory names, tasks, sources, success; xxh3 of every section
 //! ```
+//!
+//! Version 2 turned version 1's reserved header word into `flags`; bit 0 says the file holds
+//! the compact int8 tier ([`crate::compact`]), which is computed from the stored rows. A
+//! version 1 file is a version 2 file without the tier and opens as one.
 //!
 //! Embeddings are view-major in shards of `shard_entries` entries, so one `(shard, view)` block
 //! is a contiguous row-major `[rows][D]` array with the same bytes on the host and on a GPU: the
@@ -37,7 +44,11 @@ use crate::trajectory::{Trajectory, TrajectoryError, TrajectoryMeta};
 
 const MAGIC: [u8; 8] = *b"AIVAMEM\0";
 /// The file format version this build reads and writes.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
+/// The oldest file format version this build reads.
+pub const OLDEST_FORMAT_VERSION: u32 = 1;
+/// Header flag: the file holds the compact int8 tier.
+const FLAG_COMPACT: u32 = 1;
 const HEADER_REGION: u64 = 4096;
 const ALIGN: u64 = 4096;
 /// Largest `(shard, view)` block, so one block always fits a GPU storage binding (< 2 GiB).
@@ -169,7 +180,8 @@ struct RawHeader {
     chunk_steps: u32,
     action_dim: u32,
     shard_entries: u32,
-    reserved: u32,
+    /// Version 1: reserved (0). Version 2: bit 0 = the compact tier is present.
+    flags: u32,
     n_entries: u64,
     n_trajectories: u64,
     n_action_rows: u64,
@@ -217,6 +229,9 @@ struct Checksums {
     sigma: String,
     actions: String,
     blocks: Vec<String>,
+    /// The compact tier's blocks (absent without the tier).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    compact: Vec<String>,
 }
 
 fn hex(x: u64) -> String {
@@ -234,6 +249,7 @@ fn checked_align_up(x: u64) -> Option<u64> {
 /// The end of the data sections for these header sizes, in checked arithmetic (`None` when it
 /// does not fit in a u64). Used to check the sizes of a file's header against its length
 /// before the layout (one entry per block) is allocated.
+#[allow(clippy::too_many_arguments)]
 fn checked_data_end(
     dtype: Dtype,
     views: u64,
@@ -242,6 +258,7 @@ fn checked_data_end(
     shard_entries: u64,
     n_entries: u64,
     n_action_rows: u64,
+    compact: bool,
 ) -> Option<u64> {
     let actions_offset = checked_align_up(HEADER_REGION.checked_add(action_dim.checked_mul(8)?)?)?;
     let actions_bytes = n_action_rows.checked_mul(action_dim)?.checked_mul(4)?;
@@ -252,7 +269,16 @@ fn checked_data_end(
     let full_block = checked_align_up(shard_entries.checked_mul(row_bytes)?)?;
     let rem_block = checked_align_up(rem.checked_mul(row_bytes)?)?;
     let per_view = full.checked_mul(full_block)?.checked_add(rem_block)?;
-    embeddings_offset.checked_add(views.checked_mul(per_view)?)
+    let end = embeddings_offset.checked_add(views.checked_mul(per_view)?)?;
+    if !compact {
+        return Some(end);
+    }
+    let compact_row = (crate::compact::padded_dim(usize::try_from(dim).ok()?) as u64)
+        .checked_add(std::mem::size_of::<crate::compact::RowBound>() as u64)?;
+    let full_block = checked_align_up(shard_entries.checked_mul(compact_row)?)?;
+    let rem_block = checked_align_up(rem.checked_mul(compact_row)?)?;
+    let per_view = full.checked_mul(full_block)?.checked_add(rem_block)?;
+    end.checked_add(views.checked_mul(per_view)?)
 }
 
 /// One stored trajectory: where its entries and action rows are.
@@ -299,6 +325,8 @@ struct Layout {
     embeddings_offset: u64,
     /// `(offset, rows)` of block `shard * views + view`.
     blocks: Vec<(u64, u64)>,
+    /// `(offset, rows)` of the compact block `shard * views + view` (empty without the tier).
+    compact_blocks: Vec<(u64, u64)>,
     /// End of the data sections: where the metadata starts.
     data_end: u64,
 }
@@ -314,6 +342,7 @@ impl Layout {
         shard_entries: u64,
         n_entries: u64,
         n_action_rows: u64,
+        compact: bool,
     ) -> Self {
         let sigma_offset = HEADER_REGION;
         let actions_offset = align_up(sigma_offset + 8 * action_dim as u64);
@@ -329,6 +358,15 @@ impl Layout {
                 offset = align_up(offset + rows * row_bytes);
             }
         }
+        let mut compact_blocks = Vec::new();
+        if compact {
+            let row = (crate::compact::padded_dim(dim)
+                + std::mem::size_of::<crate::compact::RowBound>()) as u64;
+            for &(_, rows) in &blocks {
+                compact_blocks.push((offset, rows));
+                offset = align_up(offset + rows * row);
+            }
+        }
         Layout {
             dtype,
             views,
@@ -342,8 +380,24 @@ impl Layout {
             actions_offset,
             embeddings_offset,
             blocks,
+            compact_blocks,
             data_end: offset,
         }
+    }
+
+    /// The codes and the row records of compact block `b`.
+    fn compact_bytes(&self, b: usize) -> (Range<usize>, Range<usize>) {
+        let (off, rows) = self.compact_blocks[b];
+        let codes = rows as usize * crate::compact::padded_dim(self.dim);
+        let records = rows as usize * std::mem::size_of::<crate::compact::RowBound>();
+        let off = off as usize;
+        (off..off + codes, off + codes..off + codes + records)
+    }
+
+    /// The whole of compact block `b`.
+    fn compact_block_bytes(&self, b: usize) -> Range<usize> {
+        let (codes, records) = self.compact_bytes(b);
+        codes.start..records.end
     }
 
     fn row_bytes(&self) -> usize {
@@ -401,6 +455,17 @@ impl ViewRows<'_> {
     }
 }
 
+/// One `(shard, view)` block of the compact tier.
+#[derive(Debug, Clone, Copy)]
+pub struct CompactRows<'a> {
+    /// `[rows][width]` codes.
+    pub codes: &'a [i8],
+    /// Per row: scale, error and norm bounds, code sum.
+    pub records: &'a [crate::compact::RowBound],
+    /// Codes per row ([`crate::compact::padded_dim`] of `D`).
+    pub width: usize,
+}
+
 /// Options of a memory build.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BuildOptions {
@@ -410,6 +475,9 @@ pub struct BuildOptions {
     pub dtype: Dtype,
     /// Entries per shard; `None` picks the default (capped so a block stays under 1 GiB).
     pub shard_entries: Option<u32>,
+    /// Also store the compact int8 tier ([`crate::compact`]): one byte per component plus 16
+    /// bytes per row and view, scanned first by the CPU backend's pruned search.
+    pub compact: bool,
 }
 
 /// A summary of a memory (what `memory info` prints).
@@ -435,8 +503,10 @@ pub struct MemorySummary {
     pub shards: usize,
     /// Bytes of the whole file.
     pub bytes: u64,
-    /// Bytes of embeddings.
+    /// Bytes of embeddings (the compact tier included).
     pub embedding_bytes: u64,
+    /// Whether the file holds the compact int8 tier.
+    pub compact: bool,
     /// Entries per task label (`null` for unlabelled), in first-seen order.
     pub tasks: Vec<(Option<String>, u64)>,
     /// Per-dimension action standard deviation `sigma`.
@@ -451,7 +521,7 @@ pub struct MemorySummary {
 /// // One trajectory of 3 steps, 1 view of width 2, 1 action dimension, H_r = 2.
 /// let t = Trajectory::from_parts("demo0", TrajectoryMeta::default(), 3, 1, 2, 1,
 ///     vec![3.0, 4.0, 1.0, 0.0, 0.0, 2.0], Some(vec![0.0, 1.0, 2.0]), None).unwrap();
-/// let opts = BuildOptions { chunk_steps: 2, dtype: Dtype::F32, shard_entries: None };
+/// let opts = BuildOptions { chunk_steps: 2, dtype: Dtype::F32, shard_entries: None, compact: false };
 /// let m = Memory::build(&[t], opts).unwrap();
 /// assert_eq!(m.len(), 2); // u = 0 and u = 1
 /// assert_eq!(m.entry_actions(1), &[1.0, 2.0]);
@@ -556,6 +626,26 @@ impl Memory {
             Dtype::F32 => ViewRows::F32(bytemuck::cast_slice(bytes)),
             Dtype::F16 => ViewRows::F16(bytemuck::cast_slice(bytes)),
         }
+    }
+
+    /// Whether the memory holds the compact int8 tier.
+    pub fn has_compact(&self) -> bool {
+        !self.layout.compact_blocks.is_empty()
+    }
+
+    /// The compact tier of block `(shard, view)`, if the memory holds one: the int8 codes of
+    /// its rows (`[rows][padded_dim(D)]`) and their records.
+    pub fn compact_block(&self, shard: usize, view: usize) -> Option<CompactRows<'_>> {
+        if !self.has_compact() {
+            return None;
+        }
+        let (codes, records) = self.layout.compact_bytes(shard * self.layout.views + view);
+        let bytes = self.storage.bytes();
+        Some(CompactRows {
+            codes: bytemuck::cast_slice(&bytes[codes]),
+            records: bytemuck::cast_slice(&bytes[records]),
+            width: crate::compact::padded_dim(self.layout.dim),
+        })
     }
 
     /// The stored (normalised) embedding of `entry` for `view`, widened to f64.
@@ -702,6 +792,7 @@ impl Memory {
             chunk_steps: self.chunk_steps(),
             dtype: self.dtype(),
             shard_entries: Some(self.layout.shard_entries as u32),
+            compact: self.has_compact(),
         }
     }
 
@@ -860,6 +951,7 @@ impl Memory {
             shard_entries,
             n_entries,
             n_rows,
+            opts.compact,
         );
         if let Some(m) = base {
             if m.layout.shard_entries != shard_entries
@@ -922,6 +1014,9 @@ impl Memory {
             }
         }
         let buf = image.bytes_mut();
+        if opts.compact {
+            write_compact(&layout, buf);
+        }
         let sigma = compute_sigma(&layout, buf);
         buf[layout.sigma_bytes()].copy_from_slice(bytemuck::cast_slice(&sigma));
         let checksums = Checksums {
@@ -930,6 +1025,10 @@ impl Memory {
             blocks: (0..layout.blocks.len())
                 .into_par_iter()
                 .map(|b| hex(xxh3_64(&buf[layout.block_bytes(b)])))
+                .collect(),
+            compact: (0..layout.compact_blocks.len())
+                .into_par_iter()
+                .map(|b| hex(xxh3_64(&buf[layout.compact_block_bytes(b)])))
                 .collect(),
         };
         let meta = MetaJson {
@@ -955,7 +1054,7 @@ impl Memory {
             chunk_steps: h as u32,
             action_dim: action_dim as u32,
             shard_entries: shard_entries as u32,
-            reserved: 0,
+            flags: if opts.compact { FLAG_COMPACT } else { 0 },
             n_entries,
             n_trajectories: infos.len() as u64,
             n_action_rows: n_rows,
@@ -1020,7 +1119,7 @@ impl Memory {
             return Err(MemoryError::BadMagic { path: p });
         }
         let header: RawHeader = bytemuck::pod_read_unaligned(&bytes[..HEADER_SIZE]);
-        if header.version != FORMAT_VERSION {
+        if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&header.version) {
             return Err(MemoryError::UnsupportedVersion {
                 path: p,
                 found: header.version,
@@ -1041,6 +1140,15 @@ impl Memory {
         }
         let dtype = Dtype::from_code(header.dtype)
             .ok_or_else(|| corrupted(format!("unknown dtype code {}", header.dtype)))?;
+        let known_flags = if header.version >= 2 { FLAG_COMPACT } else { 0 };
+        if header.flags & !known_flags != 0 {
+            return Err(corrupted(format!(
+                "unknown header flags {:#x} for format version {}",
+                header.flags & !known_flags,
+                header.version
+            )));
+        }
+        let compact = header.flags & FLAG_COMPACT != 0;
         if header.views == 0
             || header.dim == 0
             || header.chunk_steps == 0
@@ -1059,6 +1167,7 @@ impl Memory {
             header.shard_entries.into(),
             header.n_entries,
             header.n_action_rows,
+            compact,
         ) {
             Some(end) if end <= file_len => {}
             need => {
@@ -1090,6 +1199,7 @@ impl Memory {
             header.shard_entries as u64,
             header.n_entries,
             header.n_action_rows,
+            compact,
         );
         if layout.sigma_offset != header.sigma_offset
             || layout.actions_offset != header.actions_offset
@@ -1115,7 +1225,9 @@ impl Memory {
                 "trajectory count disagrees with the header".into(),
             ));
         }
-        if meta.checksums.blocks.len() != layout.blocks.len() {
+        if meta.checksums.blocks.len() != layout.blocks.len()
+            || meta.checksums.compact.len() != layout.compact_blocks.len()
+        {
             return Err(corrupted(
                 "block checksum count disagrees with the layout".into(),
             ));
@@ -1173,6 +1285,17 @@ impl Memory {
                     c.as_str(),
                     format!(
                         "embeddings block (shard {}, view {})",
+                        b / layout.views,
+                        b % layout.views
+                    ),
+                ));
+            }
+            for (b, c) in meta.checksums.compact.iter().enumerate() {
+                jobs.push((
+                    layout.compact_block_bytes(b),
+                    c.as_str(),
+                    format!(
+                        "compact block (shard {}, view {})",
                         b / layout.views,
                         b % layout.views
                     ),
@@ -1390,6 +1513,7 @@ fn summarise(
         shards: layout.blocks.len() / layout.views.max(1),
         bytes,
         embedding_bytes: layout.data_end - layout.embeddings_offset,
+        compact: !layout.compact_blocks.is_empty(),
         tasks,
         sigma: sigma.to_vec(),
     }
@@ -1449,6 +1573,50 @@ fn write_trajectory(layout: &Layout, info: &TrajectoryInfo, t: &Trajectory, buf:
             }
         }
     }
+}
+
+/// Fills the compact tier from the stored rows (block by block, in parallel).
+fn write_compact(layout: &Layout, buf: &mut [u8]) {
+    let (d, width) = (layout.dim, crate::compact::padded_dim(layout.dim));
+    // Each compact block lies after every embeddings block: split there.
+    let split = layout
+        .compact_blocks
+        .first()
+        .map_or(buf.len(), |b| b.0 as usize);
+    let (rows_part, compact_part) = buf.split_at_mut(split);
+    let rows_part = &*rows_part;
+    let mut targets: Vec<(usize, &mut [u8])> = Vec::with_capacity(layout.compact_blocks.len());
+    let mut rest = compact_part;
+    let mut at = split;
+    for b in 0..layout.compact_blocks.len() {
+        let range = layout.compact_block_bytes(b);
+        let (_, tail) = rest.split_at_mut(range.start - at);
+        let (block, tail) = tail.split_at_mut(range.len());
+        targets.push((b, block));
+        rest = tail;
+        at = range.end;
+    }
+    targets.into_par_iter().for_each(|(b, block)| {
+        let rows = layout.compact_blocks[b].1 as usize;
+        let src = &rows_part[layout.block_bytes(b)];
+        let (codes, records) = block.split_at_mut(rows * width);
+        let records: &mut [crate::compact::RowBound] = bytemuck::cast_slice_mut(records);
+        let mut wide = vec![0f64; d];
+        for r in 0..rows {
+            match layout.dtype {
+                Dtype::F32 => {
+                    let x: &[f32] = bytemuck::cast_slice(&src[r * d * 4..(r + 1) * d * 4]);
+                    wide.iter_mut().zip(x).for_each(|(w, v)| *w = *v as f64);
+                }
+                Dtype::F16 => {
+                    let x: &[f16] = bytemuck::cast_slice(&src[r * d * 2..(r + 1) * d * 2]);
+                    wide.iter_mut().zip(x).for_each(|(w, v)| *w = v.to_f64());
+                }
+            }
+            let c: &mut [i8] = bytemuck::cast_slice_mut(&mut codes[r * width..(r + 1) * width]);
+            records[r] = crate::compact::quantize(&wide, c);
+        }
+    });
 }
 
 /// Population standard deviation (ddof = 0) per action dimension over every stored row; a

@@ -379,7 +379,7 @@ impl WarmStart {
 /// let demos = synthetic::trajectories(&spec);
 /// let memory = Arc::new(Memory::build(
 ///     &demos,
-///     BuildOptions { chunk_steps: 10, dtype: Dtype::F32, shard_entries: None },
+///     BuildOptions { chunk_steps: 10, dtype: Dtype::F32, shard_entries: None, compact: false },
 /// )?);
 /// let config = MonitorConfig { views: 3, chunk_steps: 10, k: 4, m: 2, j: 2, b: 8, ..MonitorConfig::default() };
 /// let accept = ModeThresholds { visual_support: 0.5, action_risk: 5.0, samples: 0 };

@@ -167,6 +167,7 @@ mod tests {
                 chunk_steps: 1,
                 dtype: Dtype::F32,
                 shard_entries: None,
+                compact: false,
             },
         )
         .unwrap()
@@ -250,6 +251,7 @@ mod tests {
                 chunk_steps: 2,
                 dtype: Dtype::F32,
                 shard_entries: None,
+                compact: false,
             },
         )
         .unwrap();

@@ -154,6 +154,7 @@ mod tests {
                 chunk_steps: 3,
                 dtype: Dtype::F32,
                 shard_entries: None,
+                compact: false,
             },
         )
         .unwrap()

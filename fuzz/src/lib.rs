@@ -470,6 +470,7 @@ fn config(text: &str) -> Result<bool, Violation> {
             chunk_steps: m.chunk_steps,
             dtype: engine::Dtype::F32,
             shard_entries: None,
+            compact: false,
         },
     )
     .map_err(|e| Violation(format!("test memory for a valid config: {e}")))?;

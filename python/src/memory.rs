@@ -424,6 +424,7 @@ impl Memory {
             chunk_steps: config.inner.monitor.chunk_steps,
             dtype,
             shard_entries,
+            compact: false,
         };
         let memory = py.detach(
             move || -> Result<engine::Memory, Box<dyn std::error::Error + Send + Sync>> {

@@ -458,6 +458,7 @@ pub fn memory() -> Arc<engine::memory::Memory> {
         chunk_steps: 10,
         dtype: Dtype::F32,
         shard_entries: None,
+        compact: false,
     };
     Arc::new(Memory::build(&demos, opts).expect("a well-formed bench memory"))
 }

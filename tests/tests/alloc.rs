@@ -63,6 +63,7 @@ fn warm_evaluations_allocate_nothing() {
                     chunk_steps: 40,
                     dtype,
                     shard_entries: Some(8192),
+                    compact: false,
                 },
             )
             .unwrap(),

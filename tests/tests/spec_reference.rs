@@ -84,6 +84,7 @@ fn random_configurations_agree_with_the_float64_reference() {
                     chunk_steps: h,
                     dtype: Dtype::F32,
                     shard_entries: Some(97),
+                    compact: false,
                 },
             )
             .unwrap(),

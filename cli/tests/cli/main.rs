@@ -49,10 +49,31 @@ alpha_r_op = 0.35
 fn check_against_reference(data: &Path, work: &Path, config_text: &str, label: &str) {
     let cfg = write_config(work, &format!("{label}.toml"), config_text);
     let mem = work.join(format!("{label}.aimem"));
-    build_memory(&cfg, &mem, "f32", &[data.join("demos")]);
+    if label == "variant" {
+        // With the compact int8 tier, which the CPU backend's pruned searches scan first: the
+        // events below must still match the reference's.
+        run_ok(
+            bin()
+                .args([
+                    "memory",
+                    "build",
+                    "--dtype",
+                    "f32",
+                    "--compact-tier",
+                    "--config",
+                ])
+                .arg(&cfg)
+                .arg("--out")
+                .arg(&mem)
+                .arg(data.join("demos")),
+        );
+    } else {
+        build_memory(&cfg, &mem, "f32", &[data.join("demos")]);
+    }
     let info = run_ok(bin().args(["memory", "info", "--json"]).arg(&mem));
     let info: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
     assert_eq!(info["views"], 3);
+    assert_eq!(info["compact"], label == "variant");
 
     // Thresholds.
     let th = work.join(format!("{label}-th.json"));

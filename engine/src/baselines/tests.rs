@@ -222,6 +222,7 @@ fn replay_gives_lazydagger_the_recorded_operator_actions() {
             chunk_steps: 4,
             dtype: Dtype::F32,
             shard_entries: None,
+            compact: false,
         },
     )
     .unwrap();
@@ -276,6 +277,7 @@ fn rnd_replays_a_trajectory_on_the_schedule() {
             chunk_steps: 4,
             dtype: Dtype::F32,
             shard_entries: None,
+            compact: false,
         },
     )
     .unwrap();

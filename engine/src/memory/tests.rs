@@ -30,6 +30,7 @@ fn opts(h: usize, dtype: Dtype) -> BuildOptions {
         chunk_steps: h,
         dtype,
         shard_entries: None,
+        compact: false,
     }
 }
 
@@ -131,6 +132,7 @@ fn save_open_round_trip_and_file_build_agree() {
             chunk_steps: 7,
             dtype,
             shard_entries: Some(33),
+            compact: false,
         };
         let heap = Memory::build(&ts, o).unwrap();
         let p = dir.path().join(format!("heap-{dtype}.aimem"));
@@ -174,6 +176,7 @@ fn append_equals_a_full_build_byte_for_byte() {
             chunk_steps: 4,
             dtype,
             shard_entries: Some(37),
+            compact: false,
         };
         let full = Memory::build(&ts, o).unwrap();
         let first = Memory::build(&ts[..3], o).unwrap();
@@ -194,6 +197,115 @@ fn append_equals_a_full_build_byte_for_byte() {
         drop(opened);
         assert_eq!(std::fs::read(&p).unwrap(), full.storage.bytes());
     }
+}
+
+/// The compact tier: every row's codes reproduce the stored row within its recorded error
+/// (checked against the f64 row, the error norm recomputed here), the tier survives save,
+/// open and append (byte for byte equal to a full build), a flipped bit in it is named, and
+/// a version 1 file (today's files before the bump) still opens, while unknown flags do not.
+#[test]
+fn the_compact_tier_round_trips_and_version_1_files_open() {
+    let spec = Spec {
+        trajectories: 7,
+        steps: 30,
+        jitter: 12,
+        dim: 16,
+        ..Spec::default()
+    };
+    let ts = synthetic::trajectories(&spec);
+    for dtype in [Dtype::F32, Dtype::F16] {
+        let o = BuildOptions {
+            chunk_steps: 4,
+            dtype,
+            shard_entries: Some(37),
+            compact: true,
+        };
+        let full = Memory::build(&ts, o).unwrap();
+        assert!(full.has_compact() && full.summary().compact);
+        let width = crate::compact::padded_dim(16);
+        let mut x = vec![0f64; 16];
+        for e in 0..full.len() as u32 {
+            let (shard, row) = (e as usize / 37, e as usize % 37);
+            for v in 0..full.views() {
+                full.embedding_f64(e, v, &mut x);
+                let t = full.compact_block(shard, v).unwrap();
+                let codes = &t.codes[row * width..(row + 1) * width];
+                let rec = t.records[row];
+                assert!(codes[16..].iter().all(|&c| c == 0), "padding");
+                let err = x
+                    .iter()
+                    .zip(codes)
+                    .map(|(a, &q)| (a - rec.scale as f64 * q as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                let norm = x.iter().map(|a| a * a).sum::<f64>().sqrt();
+                assert!(
+                    err <= rec.err as f64 && (rec.err as f64) < err + 1e-6,
+                    "{e} {v}"
+                );
+                assert!(norm <= rec.norm as f64 && (rec.norm as f64) < norm + 1e-6);
+                // Codes span the range: the largest component maps to +-127.
+                assert_eq!(codes.iter().map(|c| c.unsigned_abs()).max(), Some(127));
+                assert_eq!(rec.code_sum, codes.iter().map(|&c| c as i32).sum::<i32>());
+                // Eight bits: the error is a small part of the row.
+                assert!(err < 0.02, "{err}");
+            }
+        }
+        let first = Memory::build(&ts[..3], o).unwrap();
+        let grown = first.append(&ts[3..]).unwrap();
+        assert_eq!(grown.storage.bytes(), full.storage.bytes(), "{dtype}");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.aimem");
+        full.save(&p).unwrap();
+        let opened = Memory::open(&p).unwrap();
+        assert!(opened.has_compact());
+        assert_eq!(opened.storage.bytes(), full.storage.bytes());
+        // A flipped bit in the tier (shard 1, view 2) is found and named.
+        let l = full.layout.clone();
+        let at = l.compact_blocks[l.views + 2].0 as usize + 3;
+        let e = corrupt_and_open(full.storage.bytes(), |b| b[at] ^= 1);
+        assert!(
+            matches!(&e, MemoryError::Checksum { section, .. } if section == "compact block (shard 1, view 2)"),
+            "{e}"
+        );
+    }
+    // Version 1: the same file without the tier, as the previous build wrote it.
+    let plain = Memory::build(
+        &ts,
+        BuildOptions {
+            chunk_steps: 4,
+            dtype: Dtype::F16,
+            shard_entries: Some(37),
+            compact: false,
+        },
+    )
+    .unwrap();
+    assert!(!plain.has_compact() && plain.compact_block(0, 0).is_none());
+    let rewrite = |version: u32, flags: u32| {
+        let mut b = plain.storage.bytes().to_vec();
+        let mut h: RawHeader = bytemuck::pod_read_unaligned(&b[..HEADER_SIZE]);
+        h.version = version;
+        h.flags = flags;
+        h.header_xxh3 = h.checksum();
+        b[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&h));
+        b
+    };
+    let v1 = Memory::from_bytes(&rewrite(1, 0)).unwrap();
+    assert_eq!(v1.len(), plain.len());
+    assert!(!v1.has_compact());
+    for s in 0..v1.shards() {
+        assert_eq!(v1.block(s, 1).bytes(), plain.block(s, 1).bytes());
+    }
+    for (version, flags) in [(1, 1), (2, 4)] {
+        let e = Memory::from_bytes(&rewrite(version, flags)).unwrap_err();
+        assert!(
+            e.to_string().contains("unknown header flags"),
+            "v{version} flags {flags}: {e}"
+        );
+    }
+    // The flag without the tier's bytes: the sizes no longer fit the file.
+    let e = Memory::from_bytes(&rewrite(2, 1)).unwrap_err();
+    assert!(matches!(e, MemoryError::Corrupted { .. }), "{e}");
 }
 
 fn corrupt_and_open(bytes: &[u8], edit: impl FnOnce(&mut Vec<u8>)) -> MemoryError {
@@ -219,6 +331,7 @@ fn truncated_or_corrupted_files_are_refused() {
             chunk_steps: 5,
             dtype: Dtype::F32,
             shard_entries: Some(64),
+            compact: false,
         },
     )
     .unwrap();
@@ -363,6 +476,7 @@ fn huge_sizes_with_a_valid_checksum_are_refused_before_allocating() {
             chunk_steps: 4,
             dtype: Dtype::F32,
             shard_entries: Some(16),
+            compact: false,
         },
     )
     .unwrap();
@@ -413,7 +527,7 @@ proptest::proptest! {
     #[test]
     fn mutated_headers_never_panic(field in 0usize..16, value in proptest::prelude::any::<u64>(), small in proptest::prelude::any::<bool>()) {
         let ts = synthetic::trajectories(&Spec { trajectories: 2, steps: 12, dim: 4, ..Spec::default() });
-        let m = Memory::build(&ts, BuildOptions { chunk_steps: 3, dtype: Dtype::F32, shard_entries: Some(8) }).unwrap();
+        let m = Memory::build(&ts, BuildOptions { chunk_steps: 3, dtype: Dtype::F32, shard_entries: Some(8), compact: false }).unwrap();
         let mut b = m.storage.bytes().to_vec();
         let mut h: RawHeader = bytemuck::pod_read_unaligned(&b[..HEADER_SIZE]);
         let v = if small { value % 64 } else { value };
@@ -433,7 +547,7 @@ proptest::proptest! {
             12 => h.meta_len = v,
             13 => h.dtype = v as u32,
             14 => h.file_len = v,
-            _ => h.reserved = v as u32,
+            _ => h.flags = v as u32,
         }
         h.header_xxh3 = h.checksum();
         b[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&h));

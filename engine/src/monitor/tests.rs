@@ -68,6 +68,7 @@ fn monitor(
                 chunk_steps: 1,
                 dtype: Dtype::F32,
                 shard_entries: None,
+                compact: false,
             },
         )
         .unwrap(),
@@ -362,6 +363,7 @@ fn config_must_fit_the_memory_and_queries_must_fit_the_config() {
                 chunk_steps: 1,
                 dtype: Dtype::F32,
                 shard_entries: None,
+                compact: false,
             },
         )
         .unwrap(),
@@ -517,6 +519,7 @@ fn warm_started_global_retrieval_is_exact_along_a_stream() {
                 chunk_steps: 1,
                 dtype: Dtype::F16,
                 shard_entries: Some(500),
+                compact: false,
             },
         )
         .unwrap(),

@@ -109,6 +109,8 @@ pub fn build(case: &Case) -> Arc<Memory> {
                 chunk_steps: 5,
                 dtype: case.dtype,
                 shard_entries: case.shard_entries,
+                // f16 memories carry the compact tier (CPU backends scan it when pruning).
+                compact: case.dtype == Dtype::F16,
             },
         )
         .expect("case memory builds"),
@@ -511,6 +513,7 @@ pub fn run_near_ties(factory: &mut Factory<'_>) {
                     chunk_steps: 1,
                     dtype,
                     shard_entries: Some(128),
+                    compact: dtype == Dtype::F16,
                 },
             )
             .expect("near-tie memory"),
@@ -618,6 +621,7 @@ pub fn run_floors(factory: &mut Factory<'_>) {
                     chunk_steps: 1,
                     dtype,
                     shard_entries: Some(700),
+                    compact: dtype == Dtype::F16,
                 },
             )
             .expect("pooled memory"),

@@ -15,6 +15,12 @@
 //! parallel tasks) and the caller's floor ([`RetrievalBackend::top_k_above`]). A row's score
 //! does not depend on how it is scored, so the answer is the exhaustive scan's, bit for bit.
 //!
+//! The compact tier ([`crate::compact`], when the memory holds one and pruning is on): the lead
+//! view of each block is first scored from its int8 codes, whose per-row bound caps the f32
+//! score the exact kernel would give; rows whose cap is below the threshold are dropped
+//! without reading their f16/f32 rows, the rest are scored exactly as before. The cap is a
+//! proven upper bound, so the answer is again the full scan's, bit for bit.
+//!
 //! Large batches (calibration): per view a faer matrix product `Q_v X_v^T` over entry tiles,
 //! then the elementwise minimum over views and a top-K per query.
 
@@ -28,6 +34,7 @@ use rayon::prelude::*;
 
 use super::simd::{score_rows_f16, score_rows_f32, Combine, Isa};
 use super::{Hit, RetrievalBackend, RetrievalError, Scope, TopK};
+use crate::compact::{self, CompactIsa, QueryBound};
 use crate::memory::{Memory, ViewRows};
 
 /// Entries per parallel task: small enough that 50,000 entries make ~50 tasks (even load on
@@ -71,6 +78,11 @@ pub struct CpuOptions {
     /// on the other views. The answer is the exhaustive scan's, bit for bit; `false` scores
     /// every view of every entry (the full-scan reference of the benchmarks).
     pub prune: bool,
+    /// With pruning, scan the lead view's compact int8 tier first when the memory holds one
+    /// ([`crate::memory::BuildOptions::compact`]); the answer is the same either way.
+    pub compact: bool,
+    /// Force the compact tier's kernel (tests, benchmarks); `None` picks the best available.
+    pub compact_isa: Option<CompactIsa>,
 }
 
 impl Default for CpuOptions {
@@ -81,6 +93,8 @@ impl Default for CpuOptions {
             gemm_min_queries: 64,
             parallel_min_bytes: PARALLEL_MIN_BYTES,
             prune: true,
+            compact: true,
+            compact_isa: None,
         }
     }
 }
@@ -103,6 +117,12 @@ pub struct CpuBackend {
     gemm_min_queries: usize,
     parallel_min_bytes: usize,
     prune: bool,
+    /// The compact tier's kernel when pruned scans use the tier.
+    compact: Option<CompactIsa>,
+    /// Per query and view: the query's unsigned codes (`padded_dim(D)` each).
+    qcodes: Vec<u8>,
+    /// Per query and view: the query's bound terms.
+    qbounds: Vec<QueryBound>,
     tasks: Vec<Task>,
     partial: Vec<TopK>,
     merged: TopK,
@@ -117,8 +137,10 @@ pub struct CpuBackend {
     keys: Vec<(f64, f64)>,
     /// Rows (entry x view) scored by the last call.
     rows_scored: AtomicU64,
-    /// Rows scored by every call.
-    rows_total: u64,
+    /// Compact rows (codes + record) scored by the last call.
+    compact_scored: AtomicU64,
+    /// Bytes scored by every call.
+    bytes_total: u64,
 }
 
 impl CpuBackend {
@@ -133,6 +155,16 @@ impl CpuBackend {
             }
             Some(isa) => isa,
             None => Isa::detect(),
+        };
+        let compact = match options.compact_isa {
+            Some(isa) if !isa.available() => {
+                return Err(RetrievalError::Backend {
+                    backend: "cpu".into(),
+                    message: format!("this CPU does not support {isa}"),
+                })
+            }
+            Some(isa) => isa,
+            None => CompactIsa::detect(),
         };
         let threads = if options.threads == 0 {
             std::thread::available_parallelism()
@@ -163,6 +195,9 @@ impl CpuBackend {
             gemm_min_queries: options.gemm_min_queries.max(1),
             parallel_min_bytes: options.parallel_min_bytes,
             prune: options.prune,
+            compact: (options.prune && options.compact).then_some(compact),
+            qcodes: Vec::new(),
+            qbounds: Vec::new(),
             tasks: Vec::new(),
             partial: Vec::new(),
             merged: TopK::new(0),
@@ -171,7 +206,8 @@ impl CpuBackend {
             floors: Vec::new(),
             keys: Vec::new(),
             rows_scored: AtomicU64::new(0),
-            rows_total: 0,
+            compact_scored: AtomicU64::new(0),
+            bytes_total: 0,
         })
     }
 
@@ -185,11 +221,22 @@ impl CpuBackend {
         self.threads
     }
 
-    /// Bytes of embeddings the last search read (rows scored x `D` x element size; the GEMM
-    /// path reads every row of the scope).
+    /// Bytes of embeddings the last search read (rows scored x `D` x element size, plus the
+    /// compact rows read (codes and record); the GEMM path reads every row of the scope).
     pub fn last_bytes_scored(&self) -> u64 {
         self.rows_scored.load(Ordering::Relaxed)
             * (self.memory.dim() * self.memory.dtype().size()) as u64
+            + self.compact_scored.load(Ordering::Relaxed) * self.compact_row_bytes()
+    }
+
+    /// Bytes of one compact row: codes and record.
+    fn compact_row_bytes(&self) -> u64 {
+        (compact::padded_dim(self.memory.dim()) + std::mem::size_of::<compact::RowBound>()) as u64
+    }
+
+    /// The kernel of the compact tier, when pruned scans of this memory use it.
+    pub fn compact_isa(&self) -> Option<CompactIsa> {
+        self.compact.filter(|_| self.memory.has_compact())
     }
 
     /// Per query, the view order of a pruned scan: ascending by the query's mean score over a
@@ -290,9 +337,35 @@ impl CpuBackend {
         }
         self.order_views(queries, nq, entries);
         self.rows_scored.store(0, Ordering::Relaxed);
+        self.compact_scored.store(0, Ordering::Relaxed);
+        let tier = self.compact_isa();
+        let (c, d) = (self.memory.views(), self.memory.dim());
+        let width = compact::padded_dim(d);
+        if tier.is_some() {
+            // Buffers of the backend: a warm search allocates nothing.
+            self.qcodes.resize(nq * c * width, 0);
+            self.qbounds.resize(nq * c, QueryBound::default());
+            for (i, (codes, b)) in self
+                .qcodes
+                .chunks_exact_mut(width)
+                .zip(self.qbounds.iter_mut())
+                .take(nq * c)
+                .enumerate()
+            {
+                *b = compact::quantize_query(&queries[i * d..(i + 1) * d], codes);
+            }
+        }
         let memory = &*self.memory;
         let plan = ScanPlan {
             isa: self.isa,
+            compact: tier.map(|isa| CompactPlan {
+                isa,
+                codes: &self.qcodes,
+                bounds: &self.qbounds,
+                width,
+                gamma: compact::f32_dot_gamma(d),
+                rows: &self.compact_scored,
+            }),
             prune: self.prune,
             order: &self.order,
             bounds: shared.then_some(&self.bounds[..nq]),
@@ -397,10 +470,25 @@ fn locate(tasks: &[Task], mut at: usize) -> Option<(&Task, usize)> {
 /// What every task of one scan shares.
 struct ScanPlan<'a> {
     isa: Isa,
+    /// The compact tier's first pass over the lead view.
+    compact: Option<CompactPlan<'a>>,
     prune: bool,
     order: &'a [usize],
     bounds: Option<&'a [AtomicU32]>,
     floors: &'a [f32],
+    rows: &'a AtomicU64,
+}
+
+/// The quantised queries of a scan over the compact tier.
+struct CompactPlan<'a> {
+    isa: CompactIsa,
+    /// `[query][view][width]` unsigned codes.
+    codes: &'a [u8],
+    /// `[query][view]` bound terms.
+    bounds: &'a [QueryBound],
+    width: usize,
+    /// [`compact::f32_dot_gamma`] of `D`.
+    gamma: f64,
     rows: &'a AtomicU64,
 }
 
@@ -449,7 +537,9 @@ fn scan_task(
     let base = memory.shard_range(shard).start;
     let mut scores = [0f32; SUB_ENTRIES];
     let mut alive = [0u16; SUB_ENTRIES];
+    let mut raw = [0i32; SUB_ENTRIES];
     let mut scored = 0u64;
+    let mut compact_scored = 0u64;
     let mut start = task.start;
     while start < task.end {
         let n = ((task.end - start) as usize).min(SUB_ENTRIES);
@@ -465,22 +555,88 @@ fn scan_task(
                 t
             };
             let v0 = order[0];
-            score_view(
-                memory,
-                plan.isa,
-                shard,
-                v0,
-                &q[v0 * d..(v0 + 1) * d],
-                row0,
-                &mut scores[..n],
-                Combine::Set,
-            );
-            scored += n as u64;
             let mut threshold = bound();
             let mut m = 0;
-            for (r, &s) in scores[..n].iter().enumerate() {
-                alive[m] = r as u16;
-                m += (s >= threshold) as usize;
+            let tier = plan
+                .compact
+                .as_ref()
+                .filter(|_| threshold > f32::NEG_INFINITY)
+                .and_then(|cp| Some((cp, memory.compact_block(shard, v0)?)));
+            if let Some((cp, rows)) = tier {
+                // Caps from the int8 codes: only rows that could reach the threshold are
+                // read at full precision.
+                let w = cp.width;
+                let i = qi * c + v0;
+                compact::dots(
+                    cp.isa,
+                    &cp.codes[i * w..(i + 1) * w],
+                    &rows.codes[row0 * w..(row0 + n) * w],
+                    &mut raw[..n],
+                );
+                compact_scored += n as u64;
+                let (qb, t) = (&cp.bounds[i], threshold as f64);
+                for (r, (&x, rec)) in raw[..n]
+                    .iter()
+                    .zip(&rows.records[row0..row0 + n])
+                    .enumerate()
+                {
+                    alive[m] = r as u16;
+                    m += (compact::upper_bound(x, rec, qb, cp.gamma) >= t) as usize;
+                }
+                let qv = &q[v0 * d..(v0 + 1) * d];
+                if 2 * m >= n {
+                    score_view(
+                        memory,
+                        plan.isa,
+                        shard,
+                        v0,
+                        qv,
+                        row0,
+                        &mut scores[..n],
+                        Combine::Set,
+                    );
+                    scored += n as u64;
+                } else {
+                    for &r in &alive[..m] {
+                        let r = r as usize;
+                        score_view(
+                            memory,
+                            plan.isa,
+                            shard,
+                            v0,
+                            qv,
+                            row0 + r,
+                            &mut scores[r..r + 1],
+                            Combine::Set,
+                        );
+                    }
+                    scored += m as u64;
+                }
+                threshold = bound();
+                let mut kept = 0;
+                for i in 0..m {
+                    let r = alive[i];
+                    alive[kept] = r;
+                    kept += (scores[r as usize] >= threshold) as usize;
+                }
+                m = kept;
+            } else {
+                score_view(
+                    memory,
+                    plan.isa,
+                    shard,
+                    v0,
+                    &q[v0 * d..(v0 + 1) * d],
+                    row0,
+                    &mut scores[..n],
+                    Combine::Set,
+                );
+                scored += n as u64;
+                threshold = bound();
+                for (r, &s) in scores[..n].iter().enumerate() {
+                    alive[m] = r as u16;
+                    m += (s >= threshold) as usize;
+                }
             }
             for &v in &order[1..] {
                 if m == 0 && plan.prune {
@@ -541,6 +697,9 @@ fn scan_task(
         start += n as u32;
     }
     plan.rows.fetch_add(scored, Ordering::Relaxed);
+    if let Some(cp) = &plan.compact {
+        cp.rows.fetch_add(compact_scored, Ordering::Relaxed);
+    }
 }
 
 /// Per-thread state of the GEMM path.
@@ -684,7 +843,8 @@ impl RetrievalBackend for CpuBackend {
                 .sum::<u64>();
             self.rows_scored
                 .store(rows * (self.memory.views() * nq) as u64, Ordering::Relaxed);
-            self.rows_total += self.rows_scored.load(Ordering::Relaxed);
+            self.compact_scored.store(0, Ordering::Relaxed);
+            self.bytes_total += self.last_bytes_scored();
             self.top_k_gemm(queries, nq, k, out);
             return Ok(());
         }
@@ -694,7 +854,7 @@ impl RetrievalBackend for CpuBackend {
             floor
         };
         self.scan(queries, nq, k, floor, true);
-        self.rows_total += self.rows_scored.load(Ordering::Relaxed);
+        self.bytes_total += self.last_bytes_scored();
         for (q, o) in out.iter_mut().enumerate() {
             self.merge_into(0, q, nq, k, o);
         }
@@ -723,7 +883,7 @@ impl RetrievalBackend for CpuBackend {
             TASK_ENTRIES,
         );
         self.scan(query, 1, k, f32::NEG_INFINITY, false);
-        self.rows_total += self.rows_scored.load(Ordering::Relaxed);
+        self.bytes_total += self.last_bytes_scored();
         out.resize_with(segments.len(), Vec::new);
         // Tasks of one segment are consecutive: merge runs in one pass.
         for o in out.iter_mut() {
@@ -743,7 +903,7 @@ impl RetrievalBackend for CpuBackend {
     }
 
     fn bytes_scored(&self) -> Option<u64> {
-        Some(self.rows_total * (self.memory.dim() * self.memory.dtype().size()) as u64)
+        Some(self.bytes_total)
     }
 
     fn sync(&mut self, memory: Arc<Memory>) -> Result<(), RetrievalError> {
@@ -787,7 +947,7 @@ mod tests {
             let spec = Spec { trajectories, steps, jitter: steps / 2, views, dim, seed, ..Spec::default() };
             let ts = synthetic::trajectories(&spec);
             let dtype = if f16 { Dtype::F16 } else { Dtype::F32 };
-            let memory = Arc::new(Memory::build(&ts, BuildOptions { chunk_steps: 2, dtype, shard_entries: Some(shard) }).unwrap());
+            let memory = Arc::new(Memory::build(&ts, BuildOptions { chunk_steps: 2, dtype, shard_entries: Some(shard), compact: false }).unwrap());
             let n = memory.len() as u32;
             let mut ranges: Vec<Range<u32>> = cuts
                 .chunks(2)
@@ -851,11 +1011,13 @@ mod tests {
     /// vectors (where it can skip few), for both storages, one and two threads, the whole memory
     /// and ranges, k from 1 to 40 and floors below, at and above the k-th score, the pruned
     /// scan's hits are the full scan's (every view of every row scored), bit for bit: the k
-    /// best, or, with a floor, those of them at or above it. Per-segment searches too.
+    /// best, or, with a floor, those of them at or above it. Per-segment searches too. With
+    /// the compact int8 tier (every kernel this CPU runs): the same hits, with fewer rows
+    /// read at full precision.
     #[test]
     fn pruned_scans_return_the_full_scans_hits() {
         let (views, dim, steps) = (3, 48, 400);
-        for realistic in [true, false] {
+        for (realistic, compact) in [(true, false), (false, false), (true, true), (false, true)] {
             let ts = if realistic {
                 pooled(10, steps, views, dim)
             } else {
@@ -878,6 +1040,7 @@ mod tests {
                             chunk_steps: 4,
                             dtype,
                             shard_entries: Some(1500),
+                            compact,
                         },
                     )
                     .unwrap(),
@@ -904,18 +1067,38 @@ mod tests {
                     .iter()
                     .map(|t| t.entry_range())
                     .collect();
-                for threads in [1, 2] {
+                let mut configs = vec![(1, None), (2, None)];
+                if compact {
+                    configs.extend(
+                        CompactIsa::all_available()
+                            .into_iter()
+                            .map(|i| (1, Some(i))),
+                    );
+                }
+                for (threads, compact_isa) in configs {
                     let mut pruned = CpuBackend::new(
                         memory.clone(),
                         CpuOptions {
                             threads,
                             parallel_min_bytes: 0,
+                            compact_isa,
+                            ..CpuOptions::default()
+                        },
+                    )
+                    .unwrap();
+                    assert_eq!(pruned.compact_isa().is_some(), compact);
+                    let mut untiered = CpuBackend::new(
+                        memory.clone(),
+                        CpuOptions {
+                            threads: 1,
+                            compact: false,
                             ..CpuOptions::default()
                         },
                     )
                     .unwrap();
                     let (mut want, mut got) = (Vec::new(), Vec::new());
                     let (mut bytes_full, mut bytes_pruned) = (0u64, 0u64);
+                    let (mut full_rows, mut full_rows_untiered, mut compact_rows) = (0, 0, 0);
                     for step in (0..steps).step_by(37) {
                         let q = &queries[step * cd..(step + 1) * cd];
                         for k in [1, 16, 40] {
@@ -926,6 +1109,12 @@ mod tests {
                                 if matches!(scope, Scope::All) {
                                     bytes_full += full.last_bytes_scored();
                                     bytes_pruned += pruned.last_bytes_scored();
+                                    full_rows += pruned.rows_scored.load(Ordering::Relaxed);
+                                    compact_rows += pruned.compact_scored.load(Ordering::Relaxed);
+                                    untiered.top_k(q, scope, k, &mut got).unwrap();
+                                    assert_eq!(got, want);
+                                    full_rows_untiered +=
+                                        untiered.rows_scored.load(Ordering::Relaxed);
                                 }
                                 let kth = want[0].last().unwrap().score;
                                 for floor in [
@@ -959,11 +1148,21 @@ mod tests {
                         ratio <= 1.0,
                         "pruning read more than the full scan ({ratio})"
                     );
-                    if realistic {
+                    if realistic && !compact {
                         assert!(
                             ratio < 0.6,
                             "{dtype}: pruning read {ratio} of the full scan's bytes"
                         );
+                    }
+                    if compact {
+                        // The tier was read, and it settled rows: fewer full-precision rows.
+                        assert!(compact_rows > 0, "{compact_isa:?}: the tier was not used");
+                        assert!(
+                            full_rows < full_rows_untiered,
+                            "realistic={realistic} {dtype} {compact_isa:?}: {full_rows} rows at full precision with the tier, {full_rows_untiered} without"
+                        );
+                    } else {
+                        assert_eq!(compact_rows, 0);
                     }
                 }
             }
@@ -1012,6 +1211,7 @@ mod tests {
                     chunk_steps: 4,
                     dtype,
                     shard_entries: None,
+                    compact: false,
                 },
             )
             .unwrap()

@@ -145,7 +145,7 @@ pub enum RetrievalError {
 /// use engine::synthetic::{self, Spec};
 ///
 /// let spec = Spec { trajectories: 3, steps: 40, views: 2, dim: 16, ..Spec::default() };
-/// let opts = BuildOptions { chunk_steps: 5, dtype: Dtype::F16, shard_entries: None };
+/// let opts = BuildOptions { chunk_steps: 5, dtype: Dtype::F16, shard_entries: None, compact: false };
 /// let memory = Arc::new(Memory::build(&synthetic::trajectories(&spec), opts)?);
 /// let mut backend = CpuBackend::new(memory.clone(), CpuOptions::default())?;
 ///

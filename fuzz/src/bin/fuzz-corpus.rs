@@ -34,6 +34,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 chunk_steps: 8,
                 dtype,
                 shard_entries: Some(10),
+                compact: false,
             },
         )?;
         let p = tmp.path().join(name);

@@ -342,6 +342,7 @@ fn sync_grows_chunks() {
         chunk_steps: 5,
         dtype: Dtype::F16,
         shard_entries: Some(40),
+        compact: false,
     };
     let mut memory = Arc::new(Memory::build(&synthetic::trajectories(&spec), opts).unwrap());
     // 2 views x 32 x 2 B = 128 B per entry: 256 entries per 32 KiB chunk.
