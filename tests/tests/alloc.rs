@@ -63,7 +63,8 @@ fn warm_evaluations_allocate_nothing() {
                     chunk_steps: 40,
                     dtype,
                     shard_entries: Some(8192),
-                    compact: false,
+                    // f16 with the compact tier: its query codes live in the backend too.
+                    compact: dtype == Dtype::F16,
                 },
             )
             .unwrap(),
