@@ -101,6 +101,12 @@ pub struct EvalArgs {
     /// `--episodes` is then the most to run.
     #[arg(long, value_name = "K")]
     pub until: Option<u64>,
+    /// Episodes run at once, each worker with its own simulator, policy and monitor (the
+    /// cores shared out between their inference and retrieval threads). Every episode's result
+    /// is the same as in a run of one at a time (the policy's noise is seeded per episode);
+    /// `--until` runs one at a time, since it stops at the K-th success in episode order.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
     #[command(flatten)]
     pub deploy: PolicyArgs,
 }
@@ -318,8 +324,6 @@ fn demos(a: DemosArgs) -> Result<()> {
     if a.config.is_none() {
         cfg.runtime.time_limit_s = a.scene.task.time_limit_s();
     }
-    let (mut env, mut rig) = sim::build(&a.scene.config()).context("building the simulated rig")?;
-    let mut expert = env.expert(ExpertMode::Demo);
     for (set, wanted, first) in [
         ("train", a.episodes, a.first_episode),
         ("calibration", a.calibration, CALIBRATION_EPISODES),
@@ -341,6 +345,10 @@ fn demos(a: DemosArgs) -> Result<()> {
             }
             let index = first + tried;
             tried += 1;
+            // A fresh rig per episode (see `run_rollouts`).
+            let (mut env, mut rig) =
+                sim::build(&a.scene.config()).context("building the simulated rig")?;
+            let mut expert = env.expert(ExpertMode::Demo);
             let mut parts = Parts {
                 env: &mut env,
                 rig: &mut rig,
@@ -382,6 +390,12 @@ struct Prepared {
 }
 
 fn prepare(a: &PolicyArgs) -> Result<(DeployConfig, Prepared)> {
+    prepare_with(a, None)
+}
+
+/// [`prepare`] with `threads` for the policy's inference and (unless `--retrieval-threads`
+/// says otherwise) the CPU retrieval, for one of several parallel workers.
+fn prepare_with(a: &PolicyArgs, threads: Option<usize>) -> Result<(DeployConfig, Prepared)> {
     let cfg = deploy_config(Some(&a.config))?;
     for (name, v) in [
         ("--reaction-s", a.reaction_s),
@@ -396,10 +410,16 @@ fn prepare(a: &PolicyArgs) -> Result<(DeployConfig, Prepared)> {
         &a.memory,
         &a.thresholds,
         a.backend,
-        a.retrieval_threads,
+        match (a.retrieval_threads, threads) {
+            (0, Some(t)) => t,
+            (n, _) => n,
+        },
         None,
         &a.policy,
-        &LoadOptions::default(),
+        &LoadOptions {
+            threads,
+            ..LoadOptions::default()
+        },
     )?;
     let (policy, mut monitor, memory, mut thresholds) = (
         opened.policy,
@@ -513,7 +533,11 @@ fn monitor_name(m: MonitorKind) -> String {
 }
 
 /// Runs episodes `episodes` of `scene` with `prep`, recording into `out`; `done` is called
-/// after each with its result.
+/// after each with its result. Every episode gets a freshly built rig (physics, simulated
+/// firmware, host rig, clock from zero) and expert: the reset between episodes drives the arms
+/// home only to within its tolerance, so on a reused rig an episode started from where the
+/// previous one left the arms, and its result depended on which episodes ran before it (in a
+/// resumed or parallel evaluation, not the same).
 fn run_rollouts(
     scene: &SceneArgs,
     cfg: DeployConfig,
@@ -524,12 +548,13 @@ fn run_rollouts(
     mut done: impl FnMut(&RolloutResult) -> Result<Flow>,
 ) -> Result<()> {
     let sink = McapSink::new(out, ROLLOUT_PREFIX, WriterOptions::default())?;
-    let (mut env, mut rig) = sim::build(&scene.config()).context("building the simulated rig")?;
-    let mut expert = prep.mode.map(|m| env.expert(m));
     let mut silent = robot::operator::SilentOperator;
     let mut lp = Loop::new(cfg, Some(prep.deployed), Box::new(sink), true);
     for episode in episodes {
         let t = std::time::Instant::now();
+        let (mut env, mut rig) =
+            sim::build(&scene.config()).context("building the simulated rig")?;
+        let mut expert = prep.mode.map(|m| env.expert(m));
         let operator: &mut dyn robot::operator::OperatorInput = match expert.as_mut() {
             Some(e) => e,
             None => &mut silent,
@@ -768,43 +793,53 @@ fn eval(a: EvalArgs) -> Result<()> {
             a.scene.perturbation.name()
         ));
         bar.set_position(results.len() as u64);
-        let (cfg, prep) = prepare(&a.deploy)?;
         let mut file = std::fs::OpenOptions::new()
             .append(true)
             .open(&list)
             .with_context(|| format!("opening {}", list.display()))?;
-        run_rollouts(
-            &a.scene,
-            cfg,
-            prep,
-            a.deploy.monitor,
-            &a.deploy.out,
-            todo,
-            |r| {
-                writeln!(file, "{}", serde_json::to_string(r)?)?;
-                file.sync_data()?;
-                results.push(r.clone());
-                let ok = results
-                    .iter()
-                    .filter(|r| r.outcome == Outcome::Success)
-                    .count();
-                bar.inc(1);
-                bar.set_message(format!("{ok}/{} succeeded", results.len()));
-                tracing::info!(
-                    "episode {}: {:?} ({}), {} steps, {} under the operator",
-                    r.episode,
-                    r.outcome,
-                    r.judged_by,
-                    r.steps,
-                    r.operator_steps
-                );
-                Ok(if enough(&results) {
-                    Flow::Stop
-                } else {
-                    Flow::Continue
-                })
-            },
-        )?;
+        let mut record = |r: &RolloutResult| -> Result<Flow> {
+            writeln!(file, "{}", serde_json::to_string(r)?)?;
+            file.sync_data()?;
+            results.push(r.clone());
+            let ok = results
+                .iter()
+                .filter(|r| r.outcome == Outcome::Success)
+                .count();
+            bar.inc(1);
+            bar.set_message(format!("{ok}/{} succeeded", results.len()));
+            tracing::info!(
+                "episode {}: {:?} ({}), {} steps, {} under the operator",
+                r.episode,
+                r.outcome,
+                r.judged_by,
+                r.steps,
+                r.operator_steps
+            );
+            Ok(if enough(&results) {
+                Flow::Stop
+            } else {
+                Flow::Continue
+            })
+        };
+        let jobs = if a.until.is_some() {
+            1
+        } else {
+            a.jobs.clamp(1, todo.len())
+        };
+        if jobs == 1 {
+            let (cfg, prep) = prepare(&a.deploy)?;
+            run_rollouts(
+                &a.scene,
+                cfg,
+                prep,
+                a.deploy.monitor,
+                &a.deploy.out,
+                todo,
+                &mut record,
+            )?;
+        } else {
+            run_parallel(&a, &todo, jobs, &mut record)?;
+        }
         bar.finish_and_clear();
     }
     results.sort_by_key(|r| r.episode);
@@ -824,6 +859,84 @@ fn eval(a: EvalArgs) -> Result<()> {
         summary.operator_s
     );
     Ok(())
+}
+
+/// Runs `todo` on `jobs` workers (episode `todo[i]` on worker `i % jobs`), each with its own
+/// simulator, policy and monitor and `cores / jobs` inference and retrieval threads; `record`
+/// sees every result on the calling thread, in completion order. A failing worker stops the
+/// others after their current episode, and its error is returned.
+fn run_parallel(
+    a: &EvalArgs,
+    todo: &[u64],
+    jobs: usize,
+    record: &mut dyn FnMut(&RolloutResult) -> Result<Flow>,
+) -> Result<()> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = (cores / jobs).max(1);
+    tracing::info!("{jobs} workers, {threads} inference and retrieval threads each");
+    let (tx, rx) = std::sync::mpsc::channel::<RolloutResult>();
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..jobs)
+            .map(|j| {
+                let mine: Vec<u64> = todo.iter().copied().skip(j).step_by(jobs).collect();
+                let (tx, stop) = (tx.clone(), &stop);
+                std::thread::Builder::new()
+                    .name(format!("rollouts-{j}"))
+                    .spawn_scoped(scope, move || -> Result<()> {
+                        let run = || -> Result<()> {
+                            let (cfg, prep) = prepare_with(&a.deploy, Some(threads))?;
+                            run_rollouts(
+                                &a.scene,
+                                cfg,
+                                prep,
+                                a.deploy.monitor,
+                                &a.deploy.out,
+                                mine,
+                                |r| {
+                                    let gone = tx.send(r.clone()).is_err();
+                                    Ok(if gone || stop.load(Ordering::Relaxed) {
+                                        Flow::Stop
+                                    } else {
+                                        Flow::Continue
+                                    })
+                                },
+                            )
+                        };
+                        let r = run();
+                        if r.is_err() {
+                            stop.store(true, Ordering::Relaxed);
+                        }
+                        r
+                    })
+            })
+            .collect::<std::io::Result<_>>()?;
+        drop(tx);
+        let mut error = None;
+        for r in rx {
+            if error.is_some() {
+                continue;
+            }
+            match record(&r) {
+                Ok(Flow::Continue) => {}
+                Ok(Flow::Stop) => stop.store(true, Ordering::Relaxed),
+                Err(e) => {
+                    stop.store(true, Ordering::Relaxed);
+                    error = Some(e);
+                }
+            }
+        }
+        for (j, w) in workers.into_iter().enumerate() {
+            let r = w
+                .join()
+                .unwrap_or_else(|_| Err(anyhow::anyhow!("rollout worker {j} panicked")));
+            if let Err(e) = r {
+                error.get_or_insert(e.context(format!("rollout worker {j}")));
+            }
+        }
+        error.map_or(Ok(()), Err)
+    })
 }
 
 /// File-name prefix of rollout recordings.

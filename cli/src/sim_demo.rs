@@ -92,6 +92,11 @@ pub struct DemoArgs {
     /// one round.
     #[arg(long)]
     pub quick: bool,
+    /// Evaluation episodes run at once (`sim eval --jobs`; default: one per core). Results do
+    /// not depend on it (each episode gets a fresh rig and its own noise seed), so it is not
+    /// part of the plan and may change when resuming.
+    #[arg(long)]
+    pub jobs: Option<usize>,
     /// Base seed of layouts, perturbations and training.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -253,6 +258,8 @@ struct Task<'a> {
     engine: PathBuf,
     /// The engine's tables and [runtime] (demonstrations, rollouts).
     deploy: PathBuf,
+    /// `sim eval --jobs` of the evaluations (collections run one at a time).
+    jobs: usize,
 }
 
 impl Task<'_> {
@@ -409,7 +416,12 @@ impl Task<'_> {
                 "--first-episode".into(),
                 (crate::sim::EVAL_EPISODES + 100_000).to_string(),
             ]),
-            None => argv.extend(["--episodes".into(), p.episodes.to_string()]),
+            None => argv.extend([
+                "--episodes".into(),
+                p.episodes.to_string(),
+                "--jobs".into(),
+                self.jobs.to_string(),
+            ]),
         }
         // `sim eval` resumes by itself; its summary marks it complete.
         stage(name, &out.join("summary.json"), argv)
@@ -679,6 +691,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
             dir,
             engine: engine_cfg,
             deploy: deploy_cfg,
+            jobs: a
+                .jobs
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
         };
         rows.extend(t.run()?);
         write_results(&a, &plan, &rows)?;

@@ -125,6 +125,14 @@ pub trait PolicyAdapter: Send {
 
     /// Restarts the noise stream from `seed` (`None`: the seed the adapter was loaded with).
     fn reseed(&mut self, seed: Option<u64>);
+
+    /// Restarts the noise stream for episode `episode` (see [`Head::reseed_episode`]): the
+    /// runtime calls it at every episode start, so an episode's proposals are the same whatever
+    /// ran before it. The default restarts from the loaded seed.
+    fn reseed_episode(&mut self, episode: u64) {
+        let _ = episode;
+        self.reseed(None)
+    }
 }
 
 /// Overrides for loading a package (command-line flags, tests).
@@ -399,6 +407,10 @@ impl PolicyAdapter for Policy {
 
     fn reseed(&mut self, seed: Option<u64>) {
         self.head.reseed(seed.or(self.seed));
+    }
+
+    fn reseed_episode(&mut self, episode: u64) {
+        self.head.reseed_episode(self.seed, episode);
     }
 }
 

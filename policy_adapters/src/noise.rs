@@ -9,6 +9,16 @@
 use rand_chacha::rand_core::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// The seed of episode `episode`'s noise stream for an adapter seeded with `seed`: SplitMix64's
+/// finaliser of `seed + (episode + 1) * golden`, so neighbouring episodes (and seeds) get
+/// unrelated streams, and no episode's stream is the plain `seed` stream.
+pub fn episode_seed(seed: u64, episode: u64) -> u64 {
+    let mut z = seed.wrapping_add(episode.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 /// A reproducible stream of standard normal f32 values.
 #[derive(Clone, Debug)]
 pub struct NoiseRng {
@@ -56,6 +66,15 @@ mod tests {
         let mut c = NoiseRng::new(8);
         c.fill_standard_normal(&mut y);
         assert_ne!(x, y);
+    }
+
+    #[test]
+    fn episode_seeds_are_splitmix64() {
+        // SplitMix64 from state 0: its first output is 0xE220A8397B1DCDAF (Steele et al.'s
+        // reference sequence), the seed of episode 0 of seed 0; episode 1 is its second.
+        assert_eq!(episode_seed(0, 0), 0xE220_A839_7B1D_CDAF);
+        assert_eq!(episode_seed(0, 1), 0x6E78_9E6A_A1B9_65F4);
+        assert_ne!(episode_seed(1, 0), episode_seed(0, 0));
     }
 
     #[test]

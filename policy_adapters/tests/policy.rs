@@ -586,6 +586,18 @@ fn sampling_is_seeded_and_reseeding_replays() {
             assert_eq!(p.propose(&obs.view()).unwrap().actions(), first.actions());
             p.reseed(Some(99));
             assert_ne!(p.propose(&obs.view()).unwrap().actions(), first.actions());
+            // Per episode: the stream of episode 7 is the same whatever ran before it, and
+            // differs from episode 8's and from the plain stream.
+            p.reseed_episode(7);
+            let ep7 = p.propose(&obs.view()).unwrap().clone();
+            p.propose(&obs.view()).unwrap();
+            p.reseed_episode(8);
+            let ep8 = p.propose(&obs.view()).unwrap().clone();
+            let mut fresh = Policy::load(dir.path(), &opts(rt)).unwrap();
+            fresh.reseed_episode(7);
+            assert_eq!(fresh.propose(&obs.view()).unwrap().actions(), ep7.actions());
+            assert_ne!(ep7.actions(), ep8.actions());
+            assert_ne!(ep7.actions(), first.actions());
         }
     }
 }

@@ -367,7 +367,10 @@ impl Loop {
                 rig_hz: self.cfg.runtime.rig_hz,
             })));
         if let Some(d) = &self.deployed {
-            if d.worker.send(Job::NewEpisode(mode_of(start))).is_err() {
+            if d.worker
+                .send(Job::NewEpisode(mode_of(start), index))
+                .is_err()
+            {
                 self.fault(
                     &mut ep,
                     t0,

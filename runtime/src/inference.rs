@@ -51,7 +51,7 @@ pub enum Job {
     /// `HandoffMonitor::force_authority`.
     Force(Mode),
     /// A new episode: `HandoffMonitor::reset(start)` and `PolicyAdapter::reset`.
-    NewEpisode(Mode),
+    NewEpisode(Mode, u64),
     /// `HandoffMonitor::observe_operator_action`: the action executed at `step` under
     /// operator authority, sent when the step is recorded. The evaluation at a step decides who
     /// executes it and so comes before its action: the evaluation of `step + 1` is the first to
@@ -178,9 +178,10 @@ impl Worker {
                         }
                         Job::ResetAdapter => w.adapter.reset(),
                         Job::Force(mode) => w.monitor.force_authority(mode),
-                        Job::NewEpisode(mode) => {
+                        Job::NewEpisode(mode, episode) => {
                             w.monitor.reset(mode);
                             w.adapter.reset();
+                            w.adapter.reseed_episode(episode);
                         }
                         Job::OperatorAction { step, action } => {
                             w.monitor.observe_operator_action(step, &action)

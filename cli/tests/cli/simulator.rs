@@ -355,6 +355,94 @@ fn a_rollout_runs_a_policy_package_under_the_monitor_and_the_expert_takes_over()
         .any(|s| s.authority == Authority::Policy && s.proposal.is_some()));
 }
 
+/// `sim eval --jobs 2` runs two workers (each its own simulator, policy and monitor), and
+/// every episode comes out as in a run of one episode at a time: the same outcome, steps,
+/// switches and executed actions (the recordings compared step by step).
+#[test]
+fn parallel_evaluation_gives_every_episode_its_sequential_result() {
+    let work = tempfile::tempdir().unwrap();
+    let (pkg, mem, th) = deployment(work.path());
+    let cfg = write_config(
+        work.path(),
+        "eval.toml",
+        &format!("{ROLLOUT_ENGINE}[runtime]\ntime_limit_s = 3.0\n"),
+    );
+    let eval = |jobs: &str, out: &Path| {
+        run_ok(
+            bin()
+                .args([
+                    "sim",
+                    "eval",
+                    "--task",
+                    "transfer",
+                    "--seed",
+                    "5",
+                    "--episodes",
+                    "4",
+                    "--perturbation",
+                    "random",
+                    "--width",
+                    "48",
+                    "--height",
+                    "36",
+                    "--monitor",
+                    "autointervene",
+                    "--jobs",
+                    jobs,
+                    "--policy",
+                ])
+                .arg(&pkg)
+                .arg("--memory")
+                .arg(&mem)
+                .arg("--thresholds")
+                .arg(&th)
+                .arg("--config")
+                .arg(&cfg)
+                .arg("--out")
+                .arg(out),
+        );
+        let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+        let mut rows: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        rows.sort_by_key(|r| r["episode"].as_u64());
+        rows
+    };
+    let (one, two) = (work.path().join("one"), work.path().join("two"));
+    let a = eval("1", &one);
+    let b = eval("2", &two);
+    assert_eq!(a.len(), 4);
+    assert_eq!(b.len(), 4);
+    let mut switched = 0;
+    for (x, y) in a.iter().zip(&b) {
+        for field in [
+            "episode",
+            "perturbation",
+            "outcome",
+            "steps",
+            "operator_steps",
+            "cut_ins",
+            "cut_outs",
+            "faults",
+        ] {
+            assert_eq!(x[field], y[field], "{field} of episode {}", x["episode"]);
+        }
+        switched += x["cut_ins"].as_u64().unwrap();
+        let name = format!("rollout-{:06}.mcap", x["episode"].as_u64().unwrap());
+        let (ra, rb) = (
+            Recording::open(&one.join(&name)).unwrap(),
+            Recording::open(&two.join(&name)).unwrap(),
+        );
+        assert_eq!(ra.steps.len(), rb.steps.len());
+        for (sa, sb) in ra.steps.iter().zip(&rb.steps) {
+            assert_eq!(sa.action, sb.action, "{name} step {}", sa.step);
+            assert_eq!(sa.authority, sb.authority);
+        }
+    }
+    assert!(switched > 0, "the episodes exercise the monitor's switches");
+}
+
 #[test]
 fn the_human_baseline_leaves_switching_to_the_observer() {
     let work = tempfile::tempdir().unwrap();

@@ -300,6 +300,11 @@ impl Head for Diffusion {
         self.rng = NoiseRng::new(seed.unwrap_or(self.seed));
     }
 
+    fn reseed_episode(&mut self, seed: Option<u64>, episode: u64) {
+        let base = seed.unwrap_or(self.seed);
+        self.rng = NoiseRng::new(crate::noise::episode_seed(base, episode));
+    }
+
     fn describe(&self) -> String {
         let name = match self.scheduler {
             Scheduler::Ddpm => "ddpm",

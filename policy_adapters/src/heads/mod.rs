@@ -65,6 +65,14 @@ pub trait Head: Send {
     /// `None` (a no-op for deterministic heads).
     fn reseed(&mut self, _seed: Option<u64>) {}
 
+    /// Restarts the noise stream for episode `episode`: the stream of
+    /// [`crate::noise::episode_seed`]`(seed or sampler.seed, episode)`, so an episode's noise
+    /// does not depend on the episodes run before it by the same adapter (resumed or parallel
+    /// evaluations). The default is [`reseed`](Self::reseed) (deterministic heads).
+    fn reseed_episode(&mut self, seed: Option<u64>, _episode: u64) {
+        self.reseed(seed)
+    }
+
     /// Forgets any state carried from one proposal to the next. The heads shipped here carry
     /// none (action queues and temporal ensembling belong to the runtime); a stateful head (a
     /// recurrent encoder, inpainting from the previous chunk) clears it here.
