@@ -68,6 +68,10 @@ pub struct HandoffArgs {
     /// The output folder (resumable).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Rollouts run at once (`sim eval --jobs`; default: one per core); results do not
+    /// depend on it.
+    #[arg(long)]
+    pub jobs: Option<usize>,
 }
 
 /// One method of the table: its name and the `sim eval` options that deploy it.
@@ -283,6 +287,10 @@ pub fn run(a: HandoffArgs) -> Result<()> {
                 &a.rollouts.to_string(),
                 "--first-episode",
                 &a.first_episode.to_string(),
+                "--jobs",
+                &a.jobs
+                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+                    .to_string(),
                 "--policy",
                 &s(&a.policy),
                 "--memory",
