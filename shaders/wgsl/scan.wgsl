@@ -9,6 +9,12 @@
 // each view row (neighbouring lanes read neighbouring 32-byte blocks, so loads coalesce), and
 // the lanes' partial sums meet in workgroup memory. The workgroup's best `k` hits go to
 // `lists`, where the merge kernel combines the tasks.
+//
+// Certified pruning (`params.prune != 0`): view 0 is scored alone first; an entry whose
+// running minimum is already below the threshold (the caller's floor, or the workgroup's
+// current k-th best once it has k) can never be selected (`s = min_v s_v`), so its other views
+// are not read and it is not offered. The barriers stay in uniform control flow: a pruned
+// entry's lanes just skip their loads.
 
 // 8-element blocks per padded row (`D_pad / 8`).
 override BLOCKS: u32;
@@ -23,8 +29,9 @@ struct ScanParams {
     q_base: u32,
     lists_per_query: u32,
     k: u32,
-    pad0: u32,
-    pad1: u32,
+    // Pruning: the caller's floor, and whether to prune at all.
+    floor: f32,
+    prune: u32,
     pad2: u32,
 }
 
@@ -48,6 +55,8 @@ struct Task {
 
 // Partial dot products of up to 4 views at a time, one per thread.
 var<workgroup> partial: array<f32, 1024>;
+// Per entry of the iteration (thread group): 1 once pruned.
+var<workgroup> pruned: array<u32, 256>;
 
 @compute @workgroup_size(256)
 fn main(
@@ -65,14 +74,25 @@ fn main(
     var iteration = 0u;
     for (var base = task.row_start; base < task.row_end; base += groups) {
         let row = base + lid / LANES;
+        let slot = lid / LANES;
         let live = row < task.row_end;
         var m = 3.0e38;
-        for (var v0 = 0u; v0 < VIEWS; v0 += 4u) {
-            let nv = min(4u, VIEWS - v0);
+        if lane == 0u {
+            pruned[slot] = 0u;
+        }
+        workgroupBarrier();
+        // Pruning scores view 0 alone first; otherwise up to 4 views per pass.
+        var v0 = 0u;
+        while v0 < VIEWS {
+            var nv = min(4u, VIEWS - v0);
+            if params.prune != 0u && v0 == 0u {
+                nv = 1u;
+            }
+            let alive = live && pruned[slot] == 0u;
             for (var dv = 0u; dv < nv; dv++) {
                 let v = v0 + dv;
                 var acc = 0.0;
-                if live {
+                if alive {
                     let rbase = (v * task.cap + row) * BLOCKS;
                     let qbase = (q * VIEWS + v) * BLOCKS * 2u;
                     for (var b = lane; b < BLOCKS; b += LANES) {
@@ -83,7 +103,7 @@ fn main(
                 partial[dv * WG + lid] = acc;
             }
             workgroupBarrier();
-            if lane == 0u && live {
+            if lane == 0u && alive {
                 for (var dv = 0u; dv < nv; dv++) {
                     var s = 0.0;
                     for (var l = 0u; l < LANES; l++) {
@@ -91,10 +111,14 @@ fn main(
                     }
                     m = min(m, s);
                 }
+                if params.prune != 0u && (m < params.floor || (tk_n_best >= k && m < tk_worst.score)) {
+                    pruned[slot] = 1u;
+                }
             }
             workgroupBarrier();
+            v0 += nv;
         }
-        if lane == 0u && live {
+        if lane == 0u && live && pruned[slot] == 0u {
             tk_offer(Hit(m, task.entry_base + row));
         }
         iteration++;

@@ -24,8 +24,9 @@ struct ScanParams {
     q_base: u32,
     lists_per_query: u32,
     k: u32,
-    pad0: u32,
-    pad1: u32,
+    // Pruning (scan.wgsl): the caller's floor, and whether to prune at all.
+    floor: f32,
+    prune: u32,
     pad2: u32,
 }
 
@@ -71,7 +72,14 @@ fn main(
         let row = base + sg;
         if row < task.row_end {
             var m = 3.0e38;
+            var pruned = false;
             for (var v = 0u; v < VIEWS; v++) {
+                // `m` comes from subgroupAdd, so the whole subgroup (one entry) agrees; the
+                // k-th best changes only at flushes.
+                if params.prune != 0u && (m < params.floor || m < tk_worst.score) {
+                    pruned = true;
+                    break;
+                }
                 let rbase = (v * task.cap + row) * BLOCKS;
                 let qbase = (q * VIEWS + v) * BLOCKS * 2u;
                 var acc = 0.0;
@@ -81,7 +89,7 @@ fn main(
                 }
                 m = min(m, subgroupAdd(acc));
             }
-            if rank == 0u {
+            if rank == 0u && !pruned {
                 tk_offer(Hit(m, task.entry_base + row));
             }
         }

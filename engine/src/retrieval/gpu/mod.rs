@@ -160,6 +160,11 @@ pub struct GpuOptions {
     pub score_matrix_bytes: u64,
     /// Compile kernels without runtime bounds checks (faster; see `kernels.rs`).
     pub trusted_shaders: bool,
+    /// Certified pruning in the scan kernels: view 0 of each entry is scored first, and an
+    /// entry whose running minimum falls below the caller's floor
+    /// ([`RetrievalBackend::top_k_above`]) or its workgroup's current `k`-th best is not read
+    /// further. The answer is the full scan's; `false` reads every view of every entry.
+    pub prune: bool,
 }
 
 impl Default for GpuOptions {
@@ -174,6 +179,7 @@ impl Default for GpuOptions {
             gemm_min_queries: 64,
             score_matrix_bytes: 256 << 20,
             trusted_shaders: false,
+            prune: true,
         }
     }
 }
@@ -564,7 +570,15 @@ impl GpuBackend {
 
     /// Records the scan path for `nq` queries over `groups` of ranges; result list
     /// `q * groups + g` holds query `q`'s best `k` of group `g`.
-    fn record_scan(&mut self, queries: &[f32], nq: usize, groups: &[&[Range<u32>]], k: u32) {
+    /// `floor`: entries below it may be left out (`-inf`: none).
+    fn record_scan(
+        &mut self,
+        queries: &[f32],
+        nq: usize,
+        groups: &[&[Range<u32>]],
+        k: u32,
+        floor: f32,
+    ) {
         self.rec.clear();
         self.push_queries(queries);
         let count: usize = groups
@@ -595,8 +609,9 @@ impl GpuBackend {
                         q_base: q,
                         lists_per_query: lpq,
                         k,
-                        stride: 0,
-                        pad: [0; 2],
+                        // ScanParams: `floor` (f32 bits), `prune`, pad.
+                        stride: floor.max(f32::MIN).to_bits(),
+                        pad: [self.options.prune as u32, 0],
                     });
                     self.rec.ops.push(Op::Scan {
                         chunk,
@@ -932,6 +947,7 @@ impl GpuBackend {
         nq: usize,
         ranges: &[Range<u32>],
         k: usize,
+        floor: f32,
         out: &mut Vec<Vec<Hit>>,
     ) -> Result<(), RetrievalError> {
         out.resize_with(nq, Vec::new);
@@ -962,7 +978,7 @@ impl GpuBackend {
             if gemm {
                 self.record_gemm(qs, n, ranges, k as u32);
             } else {
-                self.record_scan(qs, n, &[ranges], k as u32);
+                self.record_scan(qs, n, &[ranges], k as u32, floor);
             }
             self.execute()?;
             self.unpack(n, k, &mut results);
@@ -1007,7 +1023,26 @@ impl RetrievalBackend for GpuBackend {
             Scope::Ranges(r) => r,
         };
         let nq = self.check(queries, ranges)?;
-        self.search(queries, nq, ranges, k, out)
+        self.search(queries, nq, ranges, k, f32::NEG_INFINITY, out)
+    }
+
+    fn top_k_above(
+        &mut self,
+        queries: &[f32],
+        scope: Scope<'_>,
+        k: usize,
+        floor: f32,
+        out: &mut Vec<Vec<Hit>>,
+    ) -> Result<(), RetrievalError> {
+        let all = 0..self.memory.len() as u32;
+        let ranges: &[Range<u32>] = match scope {
+            Scope::All => std::slice::from_ref(&all),
+            Scope::Ranges(r) => r,
+        };
+        let nq = self.check(queries, ranges)?;
+        // The batched (gemm) path ignores the floor, as the contract allows.
+        let floor = if floor.is_nan() { f32::NEG_INFINITY } else { floor };
+        self.search(queries, nq, ranges, k, floor, out)
     }
 
     fn top_k_per_segment(
@@ -1033,7 +1068,7 @@ impl RetrievalBackend for GpuBackend {
             return Err(GpuError::KTooLarge { k, max: MAX_K }.into());
         }
         let groups: Vec<&[Range<u32>]> = segments.iter().map(std::slice::from_ref).collect();
-        self.record_scan(query, 1, &groups, k as u32);
+        self.record_scan(query, 1, &groups, k as u32, f32::NEG_INFINITY);
         self.execute()?;
         let mut results = Vec::new();
         self.unpack(segments.len(), k, &mut results);
