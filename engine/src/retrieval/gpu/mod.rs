@@ -1041,7 +1041,11 @@ impl RetrievalBackend for GpuBackend {
         };
         let nq = self.check(queries, ranges)?;
         // The batched (gemm) path ignores the floor, as the contract allows.
-        let floor = if floor.is_nan() { f32::NEG_INFINITY } else { floor };
+        let floor = if floor.is_nan() {
+            f32::NEG_INFINITY
+        } else {
+            floor
+        };
         self.search(queries, nq, ranges, k, floor, out)
     }
 
