@@ -272,6 +272,12 @@ mod x86 {
                 _mm512_setzero_si512(),
             );
             let base = rp.add(r * dp);
+            // The first lines of the next group's rows: at D = 1024 a group is one 4 KiB page,
+            // where the hardware prefetchers stop (as for the f16 rows, `retrieval::simd`).
+            for l in 0..4 {
+                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(4 * dp + l * dp) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(4 * dp + l * dp + 64) as *const i8);
+            }
             let mut i = 0;
             while i < dp {
                 let qv = _mm512_loadu_si512(qp.add(i) as *const _);
