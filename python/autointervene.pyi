@@ -104,11 +104,13 @@ class Memory:
         *,
         dtype: Literal["f32", "f16"] = "f32",
         shard_entries: int | None = None,
+        compact_tier: bool = False,
         out: PathLike | None = None,
     ) -> Memory:
         """Builds a memory with the config's ``H_r`` from trajectory files, directories (every
         ``*.safetensors``, sorted by name) or :class:`Trajectory` objects, in order; writes it to
-        ``out`` when given."""
+        ``out`` when given. ``compact_tier`` also stores the int8 tier that pruned CPU searches
+        scan first (the answers are the same; ``memory build --compact-tier``)."""
     @staticmethod
     def open(path: PathLike) -> Memory:
         """Opens (memory-maps and checks) a memory file."""

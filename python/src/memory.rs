@@ -406,15 +406,19 @@ fn parse_dtype(s: &str) -> PyResult<Dtype> {
 #[pymethods]
 impl Memory {
     /// Builds a memory from trajectories (files, directories or `Trajectory` objects) with
-    /// the config's `H_r`; writes it to `out` when given (whole or not at all).
+    /// the config's `H_r`; writes it to `out` when given (whole or not at all). `compact_tier`
+    /// also stores the int8 tier that pruned CPU searches scan first (`memory build
+    /// --compact-tier`).
     #[staticmethod]
-    #[pyo3(signature = (trajectories, config, *, dtype = "f32", shard_entries = None, out = None))]
+    #[pyo3(signature = (trajectories, config, *, dtype = "f32", shard_entries = None, compact_tier = false, out = None))]
+    #[allow(clippy::too_many_arguments)]
     fn build(
         py: Python<'_>,
         trajectories: &Bound<'_, PyAny>,
         config: &Bound<'_, PyAny>,
         dtype: &str,
         shard_entries: Option<u32>,
+        compact_tier: bool,
         out: Option<PathBuf>,
     ) -> PyResult<Memory> {
         let config = Config::from_arg(config)?;
@@ -424,7 +428,7 @@ impl Memory {
             chunk_steps: config.inner.monitor.chunk_steps,
             dtype,
             shard_entries,
-            compact: false,
+            compact: compact_tier,
         };
         let memory = py.detach(
             move || -> Result<engine::Memory, Box<dyn std::error::Error + Send + Sync>> {

@@ -65,6 +65,23 @@ def test_replay_gives_the_command_lines_events(example, rollout, start):
     assert [e.to_json() for e in events] == example["events"][rollout, start]
 
 
+def test_a_memory_with_the_compact_tier_replays_the_same_events(example, tmp_path):
+    """The int8 tier changes what a pruned search reads, never what it finds: the command
+    line's events of the memory without it, from both starts, and its file matches the command
+    line's `memory build --compact-tier`."""
+    mem = ai.Memory.build(DATA / "demos", CONFIG, compact_tier=True, out=tmp_path / "c.aimem")
+    info = mem.info()
+    assert info["compact"] is True
+    assert json.loads(example["info"])["compact"] is False
+    assert info["bytes"] > json.loads(example["info"])["bytes"]
+    for rollout in ("nominal", "perturbed"):
+        for start in ("policy", "operator"):
+            events = ai.replay(tmp_path / "c.aimem", CONFIG, example["thresholds"],
+                               DATA / "rollouts" / f"{rollout}.safetensors", start=start,
+                               backend="cpu")
+            assert [e.to_json() for e in events] == example["events"][rollout, start]
+
+
 def _schedule_loop(monitor, traj, config, start):
     """SPEC section 6 by hand: evaluate at the warm-up step (policy start) or 0, then every
     stride of the authority after each decision."""
