@@ -275,8 +275,8 @@ mod x86 {
             // The first lines of the next group's rows: at D = 1024 a group is one 4 KiB page,
             // where the hardware prefetchers stop (as for the f16 rows, `retrieval::simd`).
             for l in 0..4 {
-                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(4 * dp + l * dp) as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(4 * dp + l * dp + 64) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(4 * dp + l * dp));
+                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(4 * dp + l * dp + 64));
             }
             let mut i = 0;
             while i < dp {
