@@ -517,6 +517,64 @@ fn score_view(
     }
 }
 
+/// One block of `n` rows of a shard, from row `row0`.
+struct Rows<'a> {
+    memory: &'a Memory,
+    isa: Isa,
+    shard: usize,
+    row0: usize,
+    n: usize,
+}
+
+impl Rows<'_> {
+    /// Scores view `v` of the `alive` rows (offsets in the block) into `scores`: the whole
+    /// block in one run when `all` or at least half are alive, else one row at a time.
+    /// Returns the rows scored.
+    #[inline]
+    fn score(
+        &self,
+        v: usize,
+        qv: &[f32],
+        alive: &[u16],
+        all: bool,
+        scores: &mut [f32],
+        combine: Combine,
+    ) -> u64 {
+        let (memory, isa, shard, row0, n) = (self.memory, self.isa, self.shard, self.row0, self.n);
+        if all || 2 * alive.len() >= n {
+            score_view(memory, isa, shard, v, qv, row0, &mut scores[..n], combine);
+            n as u64
+        } else {
+            for &r in alive {
+                let r = r as usize;
+                score_view(
+                    memory,
+                    isa,
+                    shard,
+                    v,
+                    qv,
+                    row0 + r,
+                    &mut scores[r..r + 1],
+                    combine,
+                );
+            }
+            alive.len() as u64
+        }
+    }
+}
+
+/// Keeps, in order, the first `m` alive rows whose score is at least `threshold`; returns how
+/// many.
+fn retain_at_or_above(alive: &mut [u16], m: usize, scores: &[f32], threshold: f32) -> usize {
+    let mut kept = 0;
+    for i in 0..m {
+        let r = alive[i];
+        alive[kept] = r;
+        kept += (scores[r as usize] >= threshold) as usize;
+    }
+    kept
+}
+
 /// Scores one task for every query.
 ///
 /// Per block of [`SUB_ENTRIES`] rows and query: the first view of the query's order for every
@@ -584,42 +642,16 @@ fn scan_task(
                     m += (compact::upper_bound(x, rec, qb, cp.gamma) >= t) as usize;
                 }
                 let qv = &q[v0 * d..(v0 + 1) * d];
-                if 2 * m >= n {
-                    score_view(
-                        memory,
-                        plan.isa,
-                        shard,
-                        v0,
-                        qv,
-                        row0,
-                        &mut scores[..n],
-                        Combine::Set,
-                    );
-                    scored += n as u64;
-                } else {
-                    for &r in &alive[..m] {
-                        let r = r as usize;
-                        score_view(
-                            memory,
-                            plan.isa,
-                            shard,
-                            v0,
-                            qv,
-                            row0 + r,
-                            &mut scores[r..r + 1],
-                            Combine::Set,
-                        );
-                    }
-                    scored += m as u64;
-                }
+                let rows = Rows {
+                    memory,
+                    isa: plan.isa,
+                    shard,
+                    row0,
+                    n,
+                };
+                scored += rows.score(v0, qv, &alive[..m], false, &mut scores, Combine::Set);
                 threshold = bound();
-                let mut kept = 0;
-                for i in 0..m {
-                    let r = alive[i];
-                    alive[kept] = r;
-                    kept += (scores[r as usize] >= threshold) as usize;
-                }
-                m = kept;
+                m = retain_at_or_above(&mut alive, m, &scores, threshold);
             } else {
                 score_view(
                     memory,
@@ -643,42 +675,16 @@ fn scan_task(
                     break;
                 }
                 let qv = &q[v * d..(v + 1) * d];
-                if !plan.prune || 2 * m >= n {
-                    score_view(
-                        memory,
-                        plan.isa,
-                        shard,
-                        v,
-                        qv,
-                        row0,
-                        &mut scores[..n],
-                        Combine::Min,
-                    );
-                    scored += n as u64;
-                } else {
-                    for &r in &alive[..m] {
-                        let r = r as usize;
-                        score_view(
-                            memory,
-                            plan.isa,
-                            shard,
-                            v,
-                            qv,
-                            row0 + r,
-                            &mut scores[r..r + 1],
-                            Combine::Min,
-                        );
-                    }
-                    scored += m as u64;
-                }
+                let rows = Rows {
+                    memory,
+                    isa: plan.isa,
+                    shard,
+                    row0,
+                    n,
+                };
+                scored += rows.score(v, qv, &alive[..m], !plan.prune, &mut scores, Combine::Min);
                 threshold = bound();
-                let mut kept = 0;
-                for i in 0..m {
-                    let r = alive[i];
-                    alive[kept] = r;
-                    kept += (scores[r as usize] >= threshold) as usize;
-                }
-                m = kept;
+                m = retain_at_or_above(&mut alive, m, &scores, threshold);
             }
             for &r in &alive[..m] {
                 let s = scores[r as usize];
