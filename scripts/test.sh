@@ -14,6 +14,8 @@ if [ "${SKIP_INSTALL:-0}" != 1 ]; then
 fi
 # shellcheck source=/dev/null
 source scripts/test-env.sh
+# A clean build gains nothing from incremental compilation's bookkeeping.
+export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
 
 echo "== cargo fmt --check ($(date +%T))"
 cargo fmt --all -- --check
