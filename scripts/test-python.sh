@@ -5,8 +5,9 @@
 # cargo test) and the LeRobot example.
 #
 # The wheel is built with the dev profile (maturin's default; `target/debug`, where `cargo
-# test` left every dependency compiled with the same settings, so only the workspace's own
-# crates are compiled again). Not `--profile test`: cargo builds a library as a test harness
+# test` left its units compiled with the same profile settings; those whose features differ
+# from the workspace-wide `--all-features` build are compiled again: about 4 minutes in CI on
+# 2 cores). Not `--profile test`: cargo builds a library as a test harness
 # under that profile, and the result does not load as an extension module. Timings for
 # BENCHMARKS.md come from a release wheel (`pip install ./python`).
 set -euo pipefail
