@@ -104,7 +104,8 @@ pub struct EvalArgs {
     /// Episodes run at once, each worker with its own simulator, policy and monitor (the
     /// cores shared out between their inference and retrieval threads). Every episode's result
     /// is the same as in a run of one at a time (the policy's noise is seeded per episode);
-    /// `--until` runs one at a time, since it stops at the K-th success in episode order.
+    /// with `--until`, episodes past the K-th success in episode order that a worker had
+    /// started are dropped, so the result is that of a run of one at a time too.
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
     #[command(flatten)]
@@ -750,23 +751,17 @@ fn eval(a: EvalArgs) -> Result<()> {
     results.retain(|r| wanted.contains(&r.episode));
     // Rewrite the list with only the complete, wanted lines (an interrupted run may have left
     // half a line).
-    let mut body = String::new();
-    for r in &results {
-        body.push_str(&serde_json::to_string(r)?);
-        body.push('\n');
-    }
-    write_atomic(&list, body.as_bytes())?;
+    write_results(&list, &results)?;
     let todo: Vec<u64> = wanted
         .iter()
         .copied()
         .filter(|e| !results.iter().any(|r| r.episode == *e))
         .collect();
-    let collected = |rs: &[RolloutResult]| {
-        rs.iter()
-            .filter(|r| r.outcome == Outcome::Success && r.cut_ins > 0)
-            .count() as u64
-    };
-    let enough = |rs: &[RolloutResult]| a.until.is_some_and(|k| collected(rs) >= k);
+    // With `--until K`, the episodes that count are the shortest prefix of `wanted`, every one
+    // of them run, that holds K successes with an intervention: what a run of one episode at a
+    // time would keep, whatever order parallel workers finish in.
+    let last_counted = |rs: &[RolloutResult]| until_prefix(&wanted, rs, a.until?);
+    let enough = |rs: &[RolloutResult]| last_counted(rs).is_some();
     if !todo.is_empty() && !enough(&results) {
         if !results.is_empty() {
             tracing::info!(
@@ -821,11 +816,7 @@ fn eval(a: EvalArgs) -> Result<()> {
                 Flow::Continue
             })
         };
-        let jobs = if a.until.is_some() {
-            1
-        } else {
-            a.jobs.clamp(1, todo.len())
-        };
+        let jobs = a.jobs.clamp(1, todo.len());
         if jobs == 1 {
             let (cfg, prep) = prepare(&a.deploy)?;
             run_rollouts(
@@ -841,6 +832,35 @@ fn eval(a: EvalArgs) -> Result<()> {
             run_parallel(&a, &todo, jobs, &mut record)?;
         }
         bar.finish_and_clear();
+    }
+    if let Some(last) = last_counted(&results) {
+        // Parallel workers may have run episodes past the K-th success; a run of one at a
+        // time would not have, so they are dropped with their recordings (the segments are
+        // cut from every recording in the folder).
+        let beyond: Vec<RolloutResult> = results
+            .iter()
+            .filter(|r| r.episode > last)
+            .cloned()
+            .collect();
+        if !beyond.is_empty() {
+            results.retain(|r| r.episode <= last);
+            write_results(&list, &results)?;
+            for r in &beyond {
+                match std::fs::remove_file(&r.recording) {
+                    Ok(()) => {}
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                    Err(e) => {
+                        return Err(e).with_context(|| format!("removing {}", r.recording));
+                    }
+                }
+            }
+            tracing::info!(
+                "--until {}: reached at episode {last}; dropped {} later episodes a parallel \
+                 worker had run",
+                a.until.unwrap_or(0),
+                beyond.len()
+            );
+        }
     }
     results.sort_by_key(|r| r.episode);
     let summary = summarize(&a, &results);
@@ -861,7 +881,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// Runs `todo` on `jobs` workers (episode `todo[i]` on worker `i % jobs`), each with its own
+/// Runs `todo` on `jobs` workers (each takes the next episode nobody has started), each with its own
 /// simulator, policy and monitor and `cores / jobs` inference and retrieval threads; `record`
 /// sees every result on the calling thread, in completion order. A failing worker stops the
 /// others after their current episode, and its error is returned.
@@ -871,17 +891,24 @@ fn run_parallel(
     jobs: usize,
     record: &mut dyn FnMut(&RolloutResult) -> Result<Flow>,
 ) -> Result<()> {
-    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = (cores / jobs).max(1);
     tracing::info!("{jobs} workers, {threads} inference and retrieval threads each");
     let (tx, rx) = std::sync::mpsc::channel::<RolloutResult>();
     let stop = AtomicBool::new(false);
+    let next = AtomicUsize::new(0);
     std::thread::scope(|scope| {
         let workers: Vec<_> = (0..jobs)
             .map(|j| {
-                let mine: Vec<u64> = todo.iter().copied().skip(j).step_by(jobs).collect();
-                let (tx, stop) = (tx.clone(), &stop);
+                let (tx, stop, next) = (tx.clone(), &stop, &next);
+                // The next episode nobody has started, until `stop`.
+                let mine = std::iter::from_fn(move || {
+                    if stop.load(Ordering::Relaxed) {
+                        return None;
+                    }
+                    todo.get(next.fetch_add(1, Ordering::Relaxed)).copied()
+                });
                 std::thread::Builder::new()
                     .name(format!("rollouts-{j}"))
                     .spawn_scoped(scope, move || -> Result<()> {
@@ -937,6 +964,31 @@ fn run_parallel(
         }
         error.map_or(Ok(()), Err)
     })
+}
+
+/// The last episode of the shortest prefix of `wanted` whose episodes have all run (are in
+/// `results`) and hold `k` successes with at least one intervention; `None` while there is
+/// no such prefix.
+fn until_prefix(wanted: &[u64], results: &[RolloutResult], k: u64) -> Option<u64> {
+    let mut n = 0;
+    for e in wanted {
+        let r = results.iter().find(|r| r.episode == *e)?;
+        n += u64::from(r.outcome == Outcome::Success && r.cut_ins > 0);
+        if n >= k {
+            return Some(*e);
+        }
+    }
+    None
+}
+
+/// Writes `results` as `list`'s JSON lines, whole or not at all.
+fn write_results(list: &Path, results: &[RolloutResult]) -> Result<()> {
+    let mut body = String::new();
+    for r in results {
+        body.push_str(&serde_json::to_string(r)?);
+        body.push('\n');
+    }
+    write_atomic(list, body.as_bytes())
 }
 
 /// File-name prefix of rollout recordings.
@@ -1000,4 +1052,56 @@ fn render(a: RenderArgs) -> Result<()> {
         setup.detail
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(episode: u64, outcome: Outcome, cut_ins: u64) -> RolloutResult {
+        RolloutResult {
+            recording: format!("rollout-{episode:06}.mcap"),
+            task: "transfer".into(),
+            episode,
+            plan: "random".into(),
+            perturbation: None,
+            monitor: "autointervene".into(),
+            outcome,
+            judged_by: "checker".into(),
+            steps: 100,
+            operator_steps: 10 * cut_ins,
+            cut_ins,
+            cut_outs: 0,
+            faults: 0,
+            wall_s: 1.0,
+        }
+    }
+
+    /// `--until` counts in episode order, over episodes that have all run: a success finished
+    /// early by a parallel worker does not count while an earlier episode is still running.
+    #[test]
+    fn until_counts_the_shortest_complete_prefix_in_episode_order() {
+        use Outcome::*;
+        let wanted: Vec<u64> = (10..20).collect();
+        // Episodes 10, 11, 13 and 14 done (in completion order), 12 still running: 13 and 14
+        // succeeded with an intervention, 11 without one, 10 failed.
+        let mut rs = vec![
+            result(11, Success, 0),
+            result(13, Success, 2),
+            result(10, Failure, 1),
+            result(14, Success, 1),
+        ];
+        assert_eq!(until_prefix(&wanted, &rs, 1), None);
+        rs.push(result(12, Timeout, 3));
+        assert_eq!(until_prefix(&wanted, &rs, 1), Some(13));
+        assert_eq!(until_prefix(&wanted, &rs, 2), Some(14));
+        assert_eq!(until_prefix(&wanted, &rs, 3), None);
+        // A success in episode 12 makes it the first counted one.
+        rs.retain(|r| r.episode != 12);
+        rs.push(result(12, Success, 1));
+        assert_eq!(until_prefix(&wanted, &rs, 1), Some(12));
+        assert_eq!(until_prefix(&wanted, &rs, 3), Some(14));
+        // Results outside `wanted` never count.
+        assert_eq!(until_prefix(&wanted[..2], &rs, 1), None);
+    }
 }

@@ -258,7 +258,7 @@ struct Task<'a> {
     engine: PathBuf,
     /// The engine's tables and [runtime] (demonstrations, rollouts).
     deploy: PathBuf,
-    /// `sim eval --jobs` of the evaluations (collections run one at a time).
+    /// `sim eval --jobs` of the evaluations and collections.
     jobs: usize,
 }
 
@@ -416,13 +416,9 @@ impl Task<'_> {
                 "--first-episode".into(),
                 (crate::sim::EVAL_EPISODES + 100_000).to_string(),
             ]),
-            None => argv.extend([
-                "--episodes".into(),
-                p.episodes.to_string(),
-                "--jobs".into(),
-                self.jobs.to_string(),
-            ]),
+            None => argv.extend(["--episodes".into(), p.episodes.to_string()]),
         }
+        argv.extend(["--jobs".into(), self.jobs.to_string()]);
         // `sim eval` resumes by itself; its summary marks it complete.
         stage(name, &out.join("summary.json"), argv)
     }

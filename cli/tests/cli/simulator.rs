@@ -514,6 +514,32 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         assert!(task.join(dir).join("policy/policy.toml").is_file());
         assert!(task.join(dir).join("memory.aimem").is_file());
     }
+    // Each collection (two workers on a 2-core machine) kept what a run of one episode at a
+    // time keeps: consecutive episodes up to the first success with an intervention (quick:
+    // one wanted), at most 3, and no recording of an episode past it.
+    for monitor in ["autointervene", "human"] {
+        let dir = task.join("r0").join(format!("collect-{monitor}"));
+        let text = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
+        let mut rows: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        rows.sort_by_key(|r| r["episode"].as_u64());
+        let first = rows[0]["episode"].as_u64().unwrap();
+        let kept = |r: &serde_json::Value| {
+            r["outcome"] == "success" && r["cut_ins"].as_u64().unwrap() > 0
+        };
+        for (i, r) in rows.iter().enumerate() {
+            assert_eq!(r["episode"].as_u64().unwrap(), first + i as u64, "{monitor}");
+            assert!(i + 1 == rows.len() || !kept(r), "{monitor}: {rows:?}");
+        }
+        assert!(kept(rows.last().unwrap()) || rows.len() == 3, "{monitor}: {rows:?}");
+        let mcaps = files(&dir)
+            .into_iter()
+            .filter(|f| f.ends_with(".mcap"))
+            .count();
+        assert_eq!(mcaps, rows.len(), "{monitor}");
+    }
     // Initial's control data is the demonstrations' recorded time (3 demos of 30 Hz steps).
     let mut demo_steps = 0;
     for f in files(&task.join("demos/train")) {
@@ -653,6 +679,24 @@ fn the_handoff_benchmark_runs_every_monitor_on_the_same_episodes() {
             // The protocol's limits reached every rollout's config.
             assert!(rec.end.steps <= 5 * 30 + 1, "{}", rec.end.steps);
             layouts.push((cond, rec.start.setup.seed));
+            // The row's task success under this condition is what the recording says.
+            let c = &row["success"][usize::from(cond == "nominal")];
+            assert_eq!(c["condition"], cond, "{dir}");
+            assert_eq!(c["success"]["episodes"], 1, "{dir}-{cond}");
+            assert_eq!(
+                c["success"]["successes"],
+                u64::from(rec.end.outcome == Outcome::Success),
+                "{dir}-{cond}"
+            );
+            let op = rec
+                .steps
+                .iter()
+                .filter(|s| s.authority == Authority::Operator)
+                .count() as f64;
+            assert!(
+                (c["operator_s"].as_f64().unwrap() - op / 30.0).abs() < 1e-9,
+                "{dir}-{cond}"
+            );
             if cond == "nominal" {
                 // The false-trigger rate of one nominal rollout: 1 if the monitor or the
                 // operator (the Human observer) took control, else 0 (a fault's hold and the
@@ -681,6 +725,10 @@ fn the_handoff_benchmark_runs_every_monitor_on_the_same_episodes() {
     }
     let md = std::fs::read_to_string(out.join("handoff.md")).unwrap();
     assert!(md.contains("| RND-DAgger (W_rec = 30) |"));
+    assert!(md.contains("| Human | nominal |"), "{md}");
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
-    assert!(html.contains("<svg") || html.contains("<table"));
+    assert!(html.contains("<svg") && html.contains("<table"));
+    // The success table has each method's row under both conditions.
+    assert!(!html.contains("No success rows"));
+    assert_eq!(html.matches("<tr><td>LazyDAgger</td><td>R0</td>").count(), 2);
 }
