@@ -100,6 +100,37 @@ pub struct HandoffResult {
     pub metrics: HandoffMetrics,
     /// Per perturbed rollout: its recording and tally.
     pub rollouts: Vec<(String, RolloutHandoff)>,
+    /// Task success and operator time per condition (the perturbed rollouts first), from
+    /// each condition's `sim eval` summary.
+    #[serde(default)]
+    pub success: Vec<ConditionSuccess>,
+}
+
+/// Task success and operator time of one method's rollouts under one condition.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ConditionSuccess {
+    /// `perturbed` or `nominal`.
+    pub condition: String,
+    /// Successes with the 95 % Wilson interval.
+    pub success: runtime::metrics::Rate,
+    /// Mean fraction of steps under operator authority.
+    pub operator_fraction: f64,
+    /// Mean seconds under operator authority per rollout.
+    pub operator_s: f64,
+}
+
+fn condition_success(dir: &Path, condition: &str) -> Result<ConditionSuccess> {
+    let path = dir.join("summary.json");
+    let text = fileio::read_input_to_string(&path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let sum: crate::sim::EvalSummary =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    Ok(ConditionSuccess {
+        condition: condition.into(),
+        success: sum.success,
+        operator_fraction: sum.operator_fraction,
+        operator_s: sum.operator_s,
+    })
 }
 
 fn s(p: &Path) -> String {
@@ -150,6 +181,31 @@ pub fn markdown(rows: &[HandoffResult]) -> String {
             m.cut_out.missed,
             m.cut_out.extra,
         ));
+    }
+    out
+}
+
+/// Task success and operator time per method and condition, as Markdown.
+pub fn success_markdown(rows: &[HandoffResult]) -> String {
+    let mut out = String::from(
+        "| method | condition | success [95% Wilson] (successes/rollouts) | operator time | operator s per rollout |\n\
+         | --- | --- | --- | --- | --- |\n",
+    );
+    for r in rows {
+        for c in &r.success {
+            out.push_str(&format!(
+                "| {} | {} | {} | {:.1}% | {:.2} |\n",
+                r.method,
+                if c.condition == "perturbed" {
+                    format!("perturbed ({})", r.perturbation)
+                } else {
+                    c.condition.clone()
+                },
+                c.success,
+                100.0 * c.operator_fraction,
+                c.operator_s
+            ));
+        }
     }
     out
 }
@@ -317,6 +373,10 @@ pub fn run(a: HandoffArgs) -> Result<()> {
             Some(d) => tallies(d)?,
             None => Vec::new(),
         };
+        let mut success = vec![condition_success(&dirs[0], "perturbed")?];
+        if let Some(d) = dirs.get(1) {
+            success.push(condition_success(d, "nominal")?);
+        }
         let p: Vec<RolloutHandoff> = perturbed.iter().map(|(_, t)| *t).collect();
         let n: Vec<RolloutHandoff> = nominal.iter().map(|(_, t)| *t).collect();
         rows.push(HandoffResult {
@@ -324,10 +384,11 @@ pub fn run(a: HandoffArgs) -> Result<()> {
             perturbation: perturbation.clone(),
             metrics: handoff::aggregate(&p, &n),
             rollouts: perturbed,
+            success,
         });
         write(&a, &rows)?;
     }
-    println!("{}", markdown(&rows));
+    println!("{}\n{}", markdown(&rows), success_markdown(&rows));
     Ok(())
 }
 
@@ -343,18 +404,45 @@ fn write(a: &HandoffArgs, rows: &[HandoffResult]) -> Result<()> {
     )?;
     let md = format!(
         "# Handoff benchmark\n\nCommand: `{command}`\n\n{} perturbed and nominal rollouts per \
-         method on {}, episodes {}.., seed {}.\n\n{}",
+         method on {}, episodes {}.., seed {}.\n\n{}\nTask success and operator time of the \
+         same rollouts (the monitor and the expert operator deciding together):\n\n{}",
         a.rollouts,
         a.task,
         a.first_episode,
         a.seed,
-        markdown(rows)
+        markdown(rows),
+        success_markdown(rows)
     );
+    let head = policy_adapters::package::PackageConfig::read(&a.policy)
+        .map(|p| p.head)
+        .with_context(|| format!("reading the policy package {}", a.policy.display()))?;
     crate::stage2::write_atomic(&a.out.join("handoff.md"), md.as_bytes())?;
     let report = runtime::report::Report {
         title: format!("Handoff benchmark: {}", a.task),
         command,
         seeds: vec![a.seed],
+        // The deployed policy is the initial one (round R0); one plot group per condition.
+        success: rows
+            .iter()
+            .flat_map(|r| {
+                r.success.iter().map(|c| runtime::report::SuccessRow {
+                    method: r.method.clone(),
+                    round: "R0".into(),
+                    head: head.clone(),
+                    task: a.task.clone(),
+                    condition: if c.condition == "nominal" {
+                        runtime::report::Condition::Nominal
+                    } else {
+                        runtime::report::Condition::Perturbed
+                    },
+                    success: c.success,
+                    operator_time_fraction: c.operator_fraction,
+                    operator_time_s: c.operator_s,
+                    control_data_s: None,
+                    by_perturbation: Default::default(),
+                })
+            })
+            .collect(),
         handoff: Some(
             rows.iter()
                 .map(|r| runtime::report::HandoffRow {
