@@ -96,9 +96,10 @@ pub struct EvalArgs {
     /// 0.., calibration 100000..).
     #[arg(long, default_value_t = EVAL_EPISODES)]
     pub first_episode: u64,
-    /// Stop once this many episodes have succeeded with at least one intervention (collecting
-    /// a round's intervention data: the paper keeps five successful rollouts per round);
-    /// `--episodes` is then the most to run.
+    /// Stop once this many episodes have succeeded with time under operator authority
+    /// (collecting a round's intervention data: the paper keeps five successful rollouts per
+    /// round; whoever switched, the monitor or the Human observer); `--episodes` is then the
+    /// most to run.
     #[arg(long, value_name = "K")]
     pub until: Option<u64>,
     /// Episodes run at once, each worker with its own simulator, policy and monitor (the
@@ -529,6 +530,15 @@ pub struct RolloutResult {
     pub wall_s: f64,
 }
 
+impl RolloutResult {
+    /// Whether the episode succeeded with time under operator authority: the data a round
+    /// keeps, whoever switched (the monitor's cut-in, the Human observer's takeover, a fault's
+    /// hold), since the operator intervals are what `segments extract` cuts.
+    pub fn intervened_success(&self) -> bool {
+        self.outcome == Outcome::Success && self.operator_steps > 0
+    }
+}
+
 fn monitor_name(m: MonitorKind) -> String {
     format!("{m:?}").to_lowercase()
 }
@@ -637,7 +647,7 @@ pub struct EvalSummary {
     pub success: runtime::metrics::Rate,
     /// Success per drawn perturbation (`none` for nominal episodes).
     pub by_perturbation: std::collections::BTreeMap<String, runtime::metrics::Rate>,
-    /// Successful episodes with at least one intervention (what a round's data keeps).
+    /// Successful episodes with time under operator authority (what a round's data keeps).
     pub successful_with_intervention: u64,
     /// Mean fraction of steps under operator authority.
     pub operator_fraction: f64,
@@ -706,7 +716,7 @@ fn summarize(a: &EvalArgs, results: &[RolloutResult]) -> EvalSummary {
         },
         successful_with_intervention: results
             .iter()
-            .filter(|r| r.outcome == Outcome::Success && r.cut_ins > 0)
+            .filter(|r| r.intervened_success())
             .count() as u64,
         operator_fraction: results
             .iter()
@@ -973,7 +983,7 @@ fn until_prefix(wanted: &[u64], results: &[RolloutResult], k: u64) -> Option<u64
     let mut n = 0;
     for e in wanted {
         let r = results.iter().find(|r| r.episode == *e)?;
-        n += u64::from(r.outcome == Outcome::Success && r.cut_ins > 0);
+        n += u64::from(r.intervened_success());
         if n >= k {
             return Some(*e);
         }
@@ -1096,6 +1106,21 @@ mod tests {
         assert_eq!(until_prefix(&wanted, &rs, 1), Some(13));
         assert_eq!(until_prefix(&wanted, &rs, 2), Some(14));
         assert_eq!(until_prefix(&wanted, &rs, 3), None);
+        // A success with operator time but no cut-in by the monitor (the Human observer took
+        // over) counts; one without operator time does not.
+        let mut human = rs.clone();
+        human.retain(|r| r.episode != 13);
+        human.push(RolloutResult {
+            cut_ins: 0,
+            ..result(13, Success, 1)
+        });
+        assert_eq!(until_prefix(&wanted, &human, 1), Some(13));
+        human.retain(|r| r.episode != 13);
+        human.push(RolloutResult {
+            operator_steps: 0,
+            ..result(13, Success, 1)
+        });
+        assert_eq!(until_prefix(&wanted, &human, 1), Some(14));
         // A success in episode 12 makes it the first counted one.
         rs.retain(|r| r.episode != 12);
         rs.push(result(12, Success, 1));

@@ -515,7 +515,7 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         assert!(task.join(dir).join("memory.aimem").is_file());
     }
     // Each collection (two workers on a 2-core machine) kept what a run of one episode at a
-    // time keeps: consecutive episodes up to the first success with an intervention (quick:
+    // time keeps: consecutive episodes up to the first success with operator time (quick:
     // one wanted), at most 3, and no recording of an episode past it.
     for monitor in ["autointervene", "human"] {
         let dir = task.join("r0").join(format!("collect-{monitor}"));
@@ -527,7 +527,7 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         rows.sort_by_key(|r| r["episode"].as_u64());
         let first = rows[0]["episode"].as_u64().unwrap();
         let kept = |r: &serde_json::Value| {
-            r["outcome"] == "success" && r["cut_ins"].as_u64().unwrap() > 0
+            r["outcome"] == "success" && r["operator_steps"].as_u64().unwrap() > 0
         };
         for (i, r) in rows.iter().enumerate() {
             assert_eq!(r["episode"].as_u64().unwrap(), first + i as u64, "{monitor}");
