@@ -465,8 +465,15 @@ impl Task<'_> {
             task: self.task.name().into(),
             method: method.into(),
             round: round.into(),
-            success: sum.success,
-            by_perturbation: sum.by_perturbation,
+            // The intervals from the counts, not as stored: summaries written before the
+            // rounding fix in `runtime::metrics::wilson` hold a lower end just above 0 for 0
+            // successes, which the report refuses.
+            success: Rate::new(sum.success.successes, sum.success.episodes),
+            by_perturbation: sum
+                .by_perturbation
+                .into_iter()
+                .map(|(k, r)| (k, Rate::new(r.successes, r.episodes)))
+                .collect(),
             control_data_s,
             policy: s(&dir.join("policy")),
             operator_fraction: sum.operator_fraction,

@@ -127,7 +127,9 @@ fn condition_success(dir: &Path, condition: &str) -> Result<ConditionSuccess> {
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     Ok(ConditionSuccess {
         condition: condition.into(),
-        success: sum.success,
+        // From the counts (a summary from before the rounding fix of the Wilson interval may
+        // hold a lower end just above a rate of 0).
+        success: runtime::metrics::Rate::new(sum.success.successes, sum.success.episodes),
         operator_fraction: sum.operator_fraction,
         operator_s: sum.operator_s,
     })

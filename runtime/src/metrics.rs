@@ -19,7 +19,9 @@ pub fn wilson(successes: u64, n: u64, z: f64) -> (f64, f64) {
     let denom = 1.0 + z2 / n_f;
     let centre = (p + z2 / (2.0 * n_f)) / denom;
     let half = z * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt() / denom;
-    ((centre - half).max(0.0), (centre + half).min(1.0))
+    // The interval holds p; rounding can put an end a hair past it (0/3 gave a lower end of
+    // 5.6e-17 above the rate 0), which consumers rightly reject.
+    ((centre - half).clamp(0.0, p), (centre + half).clamp(p, 1.0))
 }
 
 /// A success rate with its 95 % Wilson interval.
@@ -72,6 +74,23 @@ mod tests {
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 5e-5
+    }
+
+    #[test]
+    fn wilson_intervals_hold_the_rate_exactly_at_the_ends() {
+        // 0 successes: the lower end is 0, not a rounding error above it (0/3 was 5.6e-17,
+        // and the report refused the row); n of n: the upper end is 1.
+        for n in 1..=300u64 {
+            for k in 0..=n {
+                let r = Rate::new(k, n);
+                assert!(
+                    0.0 <= r.low && r.low <= r.rate && r.rate <= r.high && r.high <= 1.0,
+                    "{k}/{n}: {r:?}"
+                );
+            }
+            assert_eq!(Rate::new(0, n).low, 0.0, "0/{n}");
+            assert_eq!(Rate::new(n, n).high, 1.0, "{n}/{n}");
+        }
     }
 
     #[test]
