@@ -714,10 +714,8 @@ fn summarize(a: &EvalArgs, results: &[RolloutResult]) -> EvalSummary {
                 .map(|(k, (s, n))| (k, runtime::metrics::Rate::new(s, n)))
                 .collect()
         },
-        successful_with_intervention: results
-            .iter()
-            .filter(|r| r.intervened_success())
-            .count() as u64,
+        successful_with_intervention: results.iter().filter(|r| r.intervened_success()).count()
+            as u64,
         operator_fraction: results
             .iter()
             .map(|r| r.operator_steps as f64 / r.steps.max(1) as f64)

@@ -530,10 +530,17 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
             r["outcome"] == "success" && r["operator_steps"].as_u64().unwrap() > 0
         };
         for (i, r) in rows.iter().enumerate() {
-            assert_eq!(r["episode"].as_u64().unwrap(), first + i as u64, "{monitor}");
+            assert_eq!(
+                r["episode"].as_u64().unwrap(),
+                first + i as u64,
+                "{monitor}"
+            );
             assert!(i + 1 == rows.len() || !kept(r), "{monitor}: {rows:?}");
         }
-        assert!(kept(rows.last().unwrap()) || rows.len() == 3, "{monitor}: {rows:?}");
+        assert!(
+            kept(rows.last().unwrap()) || rows.len() == 3,
+            "{monitor}: {rows:?}"
+        );
         let mcaps = files(&dir)
             .into_iter()
             .filter(|f| f.ends_with(".mcap"))
@@ -730,5 +737,8 @@ fn the_handoff_benchmark_runs_every_monitor_on_the_same_episodes() {
     assert!(html.contains("<svg") && html.contains("<table"));
     // The success table has each method's row under both conditions.
     assert!(!html.contains("No success rows"));
-    assert_eq!(html.matches("<tr><td>LazyDAgger</td><td>R0</td>").count(), 2);
+    assert_eq!(
+        html.matches("<tr><td>LazyDAgger</td><td>R0</td>").count(),
+        2
+    );
 }
