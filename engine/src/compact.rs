@@ -28,9 +28,10 @@
 //! unsigned bytes, which is the operand order of AVX-512 VNNI's `vpdpbusd` (64 byte products
 //! per instruction, accumulated in i32 without saturation). Rows are padded with zero codes to
 //! a multiple of 64 ([`padded_dim`]); the query's padding is 128 (a zero code), so padding adds
-//! nothing. Without VNNI the portable kernel (vectorised by the compiler; with AVX2 enabled at
-//! run time) computes the same integers. AMX tiles would only pay for batches of queries (a
-//! single query against many rows is a matrix-vector product, bound by memory bandwidth), and
+//! nothing. Without VNNI, the AVX2 kernel splits the unsigned query bytes into their low seven
+//! bits and their top bit so that `vpmaddubsw` cannot saturate, and the portable kernel
+//! (vectorised by the compiler) computes the same integers. AMX tiles would only pay for
+//! batches of queries (a single query against many rows is a matrix-vector product, bound by memory bandwidth), and
 //! batches already take the GEMM path.
 
 use bytemuck::{Pod, Zeroable};
@@ -164,7 +165,7 @@ pub fn upper_bound(raw: i32, row: &RowBound, query: &QueryBound, gamma: f64) -> 
 pub enum CompactIsa {
     /// Portable code.
     Scalar,
-    /// The portable kernel compiled for AVX2 (`vpmaddwd`).
+    /// AVX2 (`vpmaddubsw` on the query split in two halves, `vpmaddwd`).
     Avx2,
     /// AVX-512 VNNI (`vpdpbusd`).
     Vnni,
@@ -251,9 +252,85 @@ fn dots_portable(q: &[u8], rows: &[i8], out: &mut [i32]) {
 mod x86 {
     use std::arch::x86_64::*;
 
+    /// `u * x` for unsigned `u` and signed `x` bytes, summed in i32 lanes: `vpmaddubsw` adds
+    /// pairs of products in i16 with saturation, which `u` up to 255 could reach, so `u` is
+    /// split into `u & 0x7f` and `u & 0x80`. Each pair then stays within i16 (at most
+    /// `2 * 127 * 128 = 32512` and `2 * 128 * 128 = 32768` in magnitude, the latter only as
+    /// -32768), and `vpmaddwd` by ones widens to i32 exactly.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn madd_u8i8(lo: __m256i, hi: __m256i, x: __m256i, ones: __m256i) -> __m256i {
+        _mm256_add_epi32(
+            _mm256_madd_epi16(_mm256_maddubs_epi16(lo, x), ones),
+            _mm256_madd_epi16(_mm256_maddubs_epi16(hi, x), ones),
+        )
+    }
+
+    /// How far ahead of the current byte the AVX2 kernel prefetches (256 B to 4 KiB measured,
+    /// 2-4 KiB best).
+    const PREFETCH_AHEAD: usize = 2048;
+
+    /// (A plain function, not a closure: a closure in a `target_feature` function is compiled
+    /// without the feature.)
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn ld(p: *const i8) -> __m256i {
+        _mm256_loadu_si256(p as *const __m256i)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn hsum_epi32(v: __m256i) -> i32 {
+        let s = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b01_00_11_10>(s));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b10_11_00_01>(s));
+        _mm_cvtsi128_si32(s)
+    }
+
+    /// Row by row, in memory order, asking for the line [`PREFETCH_AHEAD`] bytes ahead at each
+    /// step. Measured on a 2-core AMD EPYC (Zen 3) VM, 50,000 rows of 1,024 codes from DRAM on
+    /// 2 threads (`engine/examples/dots_speed.rs`): 1.80 ms against 2.67 ms with only the next
+    /// row's first lines prefetched and 3.00 ms for the compiler-vectorised portable kernel.
+    /// (Four interleaved rows, the VNNI kernel's order, were slower from DRAM again.)
     #[target_feature(enable = "avx2")]
     pub unsafe fn dots_avx2(q: &[u8], rows: &[i8], out: &mut [i32]) {
-        super::dots_portable(q, rows, out)
+        let dp = q.len();
+        let qp = q.as_ptr();
+        let rp = rows.as_ptr();
+        let m7 = _mm256_set1_epi8(0x7f);
+        let m8 = _mm256_set1_epi8(0x80u8 as i8);
+        let ones = _mm256_set1_epi16(1);
+        for (r, o) in out.iter_mut().enumerate() {
+            let base = rp.add(r * dp);
+            let (mut a, mut b) = (_mm256_setzero_si256(), _mm256_setzero_si256());
+            let mut i = 0;
+            while i < dp {
+                // A prefetch never faults, whatever the address.
+                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(i + PREFETCH_AHEAD));
+                let q0 = ld(qp.add(i) as *const i8);
+                let q1 = ld(qp.add(i + 32) as *const i8);
+                a = _mm256_add_epi32(
+                    a,
+                    madd_u8i8(
+                        _mm256_and_si256(q0, m7),
+                        _mm256_and_si256(q0, m8),
+                        ld(base.add(i)),
+                        ones,
+                    ),
+                );
+                b = _mm256_add_epi32(
+                    b,
+                    madd_u8i8(
+                        _mm256_and_si256(q1, m7),
+                        _mm256_and_si256(q1, m8),
+                        ld(base.add(i + 32)),
+                        ones,
+                    ),
+                );
+                i += 64;
+            }
+            *o = hsum_epi32(_mm256_add_epi32(a, b));
+        }
     }
 
     /// Four rows at a time share each 64-byte load of the query.
@@ -380,6 +457,25 @@ mod tests {
                 dots(isa, &q, &rows, &mut out);
                 assert_eq!(out, naive, "{isa} at {dp}");
             }
+        }
+        // The saturation corners of `vpmaddubsw`: every pair of products at its extremes
+        // (query bytes 255, 128, 127 and 0 against row codes -128, -127 and 127), over more
+        // rows than a group of four.
+        let dp = 64;
+        let q: Vec<u8> = (0..dp)
+            .map(|i| [255u8, 255, 128, 128, 127, 0][i % 6])
+            .collect();
+        let rows: Vec<i8> = (0..7 * dp)
+            .map(|i| [-128i8, -128, 127, 127, -127, -128, 127][(i / dp + i) % 7])
+            .collect();
+        let naive: Vec<i32> = rows
+            .chunks(dp)
+            .map(|r| r.iter().zip(&q).map(|(&a, &b)| a as i32 * b as i32).sum())
+            .collect();
+        for isa in CompactIsa::all_available() {
+            let mut out = vec![0; 7];
+            dots(isa, &q, &rows, &mut out);
+            assert_eq!(out, naive, "{isa} at the extremes");
         }
     }
 

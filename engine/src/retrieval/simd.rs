@@ -304,9 +304,14 @@ mod x86 {
         s
     }
 
+    /// How far ahead of the current byte the AVX2 f16 kernel prefetches in a run of
+    /// contiguous rows (two rows at D = 1024). Measured on a 2-core AMD EPYC (Zen 3) VM, where
+    /// the next row's first lines alone left the scan at 0.52-0.76 of the read bandwidth.
+    const F16_AHEAD: usize = 4096;
+
     #[inline]
     #[target_feature(enable = "avx2,fma,f16c")]
-    unsafe fn dot_f16_avx2(q: *const f32, x: *const u16, d: usize) -> f32 {
+    unsafe fn dot_f16_avx2<const AHEAD: bool>(q: *const f32, x: *const u16, d: usize) -> f32 {
         let (mut a0, mut a1, mut a2, mut a3) = (
             _mm256_setzero_ps(),
             _mm256_setzero_ps(),
@@ -315,6 +320,10 @@ mod x86 {
         );
         let mut i = 0;
         while i + 32 <= d {
+            if AHEAD {
+                // A prefetch never faults, whatever the address.
+                _mm_prefetch::<_MM_HINT_T0>((x as *const i8).wrapping_add(2 * i + F16_AHEAD));
+            }
             a0 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i)), load_ph8(x.add(i)), a0);
             a1 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i + 8)), load_ph8(x.add(i + 8)), a1);
             a2 = _mm256_fmadd_ps(_mm256_loadu_ps(q.add(i + 16)), load_ph8(x.add(i + 16)), a2);
@@ -376,10 +385,19 @@ mod x86 {
     pub unsafe fn rows_f16_avx2(q: &[f32], rows: &[f16], out: &mut [f32], combine: Combine) {
         let d = q.len();
         let base = rows.as_ptr() as *const u16;
+        if out.len() == 1 {
+            // One row (a survivor of pruning): the rows after it are most likely not wanted.
+            apply(
+                &mut out[0],
+                dot_f16_avx2::<false>(q.as_ptr(), base, d),
+                combine,
+            );
+            return;
+        }
         for (r, o) in out.iter_mut().enumerate() {
             let row = base.add(r * d);
             prefetch_row(row.wrapping_add(d) as *const u8, d * 2);
-            apply(o, dot_f16_avx2(q.as_ptr(), row, d), combine);
+            apply(o, dot_f16_avx2::<true>(q.as_ptr(), row, d), combine);
         }
     }
 }
