@@ -391,9 +391,13 @@ pub(crate) fn encode_recordings(
     args: &[PathBuf],
     keep: Keep,
 ) -> Result<Vec<Trajectory>> {
-    let mut policy =
-        policy_adapters::Policy::load(package, &policy_adapters::LoadOptions::default())
-            .with_context(|| format!("cannot load the policy package {}", package.display()))?;
+    // Batch work, frame after frame: the runtime's workers may spin between frames.
+    let options = policy_adapters::LoadOptions {
+        spin: true,
+        ..Default::default()
+    };
+    let mut policy = policy_adapters::Policy::load(package, &options)
+        .with_context(|| format!("cannot load the policy package {}", package.display()))?;
     let cameras = policy.config().cameras.clone();
     let paths = runtime::recording::expand_paths(args)?;
     let progress = bar(paths.len(), "encoding");

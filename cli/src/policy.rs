@@ -91,6 +91,7 @@ impl RuntimeArgs {
             device: self.device,
             threads: self.threads,
             seed: self.seed,
+            spin: false,
         }
     }
 }

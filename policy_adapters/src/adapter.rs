@@ -146,6 +146,9 @@ pub struct LoadOptions {
     pub threads: Option<usize>,
     /// Noise seed instead of `sampler.seed`.
     pub seed: Option<u64>,
+    /// Let the runtime's intra-op workers spin between parallel sections
+    /// ([`RuntimeOptions::spin`]); off by default.
+    pub spin: bool,
 }
 
 /// A loaded policy package: preprocessing, a head over its networks, postprocessing.
@@ -198,6 +201,7 @@ impl Policy {
             kind: options.runtime.unwrap_or(config.runtime),
             device: options.device.unwrap_or(config.device),
             threads: options.threads.unwrap_or(config.threads),
+            spin: options.spin,
         };
         let head = heads::build(&config, &runtime)?;
         let img = &config.image;

@@ -79,6 +79,7 @@ impl Policy {
             device,
             threads,
             seed,
+            spin: false,
         };
         let policy = py
             .detach(move || policy_adapters::Policy::load(&path, &options))

@@ -196,6 +196,11 @@ pub struct RuntimeOptions {
     /// Intra-op threads; 0 leaves the runtime's default. For libtorch this sets the process-wide
     /// thread count (libtorch has no per-module pool).
     pub threads: usize,
+    /// Let ONNX Runtime's intra-op workers spin (busy-wait) after each parallel section, its
+    /// own default. That pays for back-to-back batch work (encoding a memory's recordings:
+    /// about 15% less wall time on 2 cores); beside a control loop and retrieval threads it only
+    /// takes cores from them, so a policy in the loop runs with it off. libtorch ignores it.
+    pub spin: bool,
 }
 
 /// Opens `path` with the runtime `options` name. `network` names it in errors.

@@ -143,6 +143,9 @@ impl OrtNetwork {
         if options.threads > 0 {
             builder = builder.with_intra_threads(options.threads).map_err(err)?;
         }
+        // In a simulated rollout on 2 cores (`sim eval --jobs 1`, 2 inference threads) 27% of all
+        // CPU samples were ONNX Runtime's spin loop while it spun.
+        builder = builder.with_intra_op_spinning(options.spin).map_err(err)?;
         if let Device::Cuda(id) = options.device {
             let id = i32::try_from(id).map_err(|_| PolicyError::Runtime {
                 runtime: "ort",
