@@ -706,7 +706,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
 }
 
 fn write_results(a: &DemoArgs, plan: &Plan, rows: &[Row]) -> Result<()> {
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let command = crate::stage2::command_line();
     let results = Results {
         command: command.clone(),
         plan: plan.clone(),

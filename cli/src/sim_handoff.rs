@@ -395,7 +395,7 @@ pub fn run(a: HandoffArgs) -> Result<()> {
 }
 
 fn write(a: &HandoffArgs, rows: &[HandoffResult]) -> Result<()> {
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let command = crate::stage2::command_line();
     crate::stage2::write_atomic(
         &a.out.join("handoff.json"),
         serde_json::to_string_pretty(&serde_json::json!({

@@ -18,6 +18,65 @@ pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
     fileio::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// This process's command line as a reader would retype it, for the reports' "Command:" lines:
+/// the program's file name rather than the path it was started by (a build directory), then
+/// the arguments.
+pub(crate) fn command_line() -> String {
+    command_line_of(std::env::args())
+}
+
+/// [`command_line`] of `args` (the program first): arguments holding anything but letters,
+/// digits and `-_./:=,+@%` are single-quoted.
+fn command_line_of(args: impl IntoIterator<Item = String>) -> String {
+    let mut args = args.into_iter();
+    let program = args.next().map_or_else(
+        || "autointervene".to_string(),
+        |p| {
+            std::path::Path::new(&p)
+                .file_name()
+                .map_or(p.clone(), |f| f.to_string_lossy().into_owned())
+        },
+    );
+    let plain = |a: &str| {
+        !a.is_empty()
+            && a.chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_./:=,+@%".contains(c))
+    };
+    std::iter::once(program)
+        .chain(args.map(|a| {
+            if plain(&a) {
+                a
+            } else {
+                format!("'{}'", a.replace('\'', "'\\''"))
+            }
+        }))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+#[cfg(test)]
+mod command_line_tests {
+    #[test]
+    fn the_program_is_named_by_its_file_name_and_odd_arguments_are_quoted() {
+        let args = [
+            "/tmp/reltarget/release/autointervene",
+            "sim",
+            "demo",
+            "--out",
+            "/work/exp/a b",
+            "--rounds",
+            "3",
+            "it's",
+            "",
+        ];
+        assert_eq!(
+            super::command_line_of(args.iter().map(|s| s.to_string())),
+            "autointervene sim demo --out '/work/exp/a b' --rounds 3 'it'\\''s' ''"
+        );
+        assert_eq!(super::command_line_of(Vec::new()), "autointervene");
+    }
+}
+
 fn parse_fraction(s: &str) -> Result<f64, String> {
     let v = match s.split_once('/') {
         Some((a, b)) => {
