@@ -31,8 +31,8 @@
 //! nothing. Without VNNI, the AVX2 kernel splits the unsigned query bytes into their low seven
 //! bits and their top bit so that `vpmaddubsw` cannot saturate, and the portable kernel
 //! (vectorised by the compiler) computes the same integers. AMX tiles would only pay for
-//! batches of queries (a single query against many rows is a matrix-vector product, bound by memory bandwidth), and
-//! batches already take the GEMM path.
+//! batches of queries (a single query against many rows is a matrix-vector product, bound by
+//! memory bandwidth), and batches already take the GEMM path.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -289,9 +289,10 @@ mod x86 {
 
     /// Row by row, in memory order, asking for the line [`PREFETCH_AHEAD`] bytes ahead at each
     /// step. Measured on a 2-core AMD EPYC (Zen 3) VM, 50,000 rows of 1,024 codes from DRAM on
-    /// 2 threads (`engine/examples/dots_speed.rs`): 1.80 ms against 2.67 ms with only the next
-    /// row's first lines prefetched and 3.00 ms for the compiler-vectorised portable kernel.
-    /// (Four interleaved rows, the VNNI kernel's order, were slower from DRAM again.)
+    /// 2 threads (the loop of `engine/examples/dots_speed.rs`, which then also held the
+    /// candidates): 1.80 ms, against 2.67 ms with only the next row's first lines prefetched
+    /// and 3.00 ms for the portable loop compiled for AVX2, this kernel's predecessor. Four
+    /// interleaved rows (the VNNI kernel's order) were slower from DRAM again.
     #[target_feature(enable = "avx2")]
     pub unsafe fn dots_avx2(q: &[u8], rows: &[i8], out: &mut [i32]) {
         let dp = q.len();

@@ -305,8 +305,9 @@ mod x86 {
     }
 
     /// How far ahead of the current byte the AVX2 f16 kernel prefetches in a run of
-    /// contiguous rows (two rows at D = 1024). Measured on a 2-core AMD EPYC (Zen 3) VM, where
-    /// the next row's first lines alone left the scan at 0.52-0.76 of the read bandwidth.
+    /// contiguous rows (two rows at D = 1024). On a 2-core AMD EPYC (Zen 3) VM the 1M-entry full
+    /// scan reached 0.80-0.86 of the read bandwidth with it, 0.65-0.74 with only the next row's
+    /// first lines prefetched (BENCHMARKS.md).
     const F16_AHEAD: usize = 4096;
 
     #[inline]

@@ -198,7 +198,7 @@ pub struct RuntimeOptions {
     pub threads: usize,
     /// Let ONNX Runtime's intra-op workers spin (busy-wait) after each parallel section, its
     /// own default. That pays for back-to-back batch work (encoding a memory's recordings:
-    /// about 15% less wall time on 2 cores); beside a control loop and retrieval threads it only
+    /// 10-15% less wall time on 2 cores); beside a control loop and retrieval threads it only
     /// takes cores from them, so a policy in the loop runs with it off. libtorch ignores it.
     pub spin: bool,
 }
