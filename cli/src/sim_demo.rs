@@ -256,8 +256,10 @@ struct Task<'a> {
     dir: PathBuf,
     /// The engine's tables (memory, calibrate).
     engine: PathBuf,
-    /// The engine's tables and [runtime] (demonstrations, rollouts).
+    /// The engine's tables and [runtime] (demonstrations, collections).
     deploy: PathBuf,
+    /// `deploy` with the cameras captured on demand (the unassisted evaluations).
+    eval: PathBuf,
     /// `sim eval --jobs` of the evaluations and collections.
     jobs: usize,
 }
@@ -400,7 +402,14 @@ impl Task<'_> {
             "--thresholds".into(),
             s(&dir.join("thresholds.json")),
             "--config".into(),
-            s(&self.deploy),
+            // The evaluations count outcomes and keep no frames for anything after them, so
+            // their cameras render only for the proposals (the same rollouts, several times
+            // faster); the collections feed segments and training, which need every step's.
+            s(if until.is_some() {
+                &self.deploy
+            } else {
+                &self.eval
+            }),
             "--monitor".into(),
             monitor.into(),
             "--out".into(),
@@ -688,12 +697,29 @@ pub fn run(a: DemoArgs) -> Result<()> {
             table.insert("runtime".into(), toml::Value::Table(rt));
             crate::stage2::write_atomic(&deploy_cfg, toml::to_string(&table)?.as_bytes())?;
         }
+        // Written every time from deploy.toml (an output folder of an earlier version has none).
+        let eval_cfg = dir.join("eval.toml");
+        let mut table: toml::Table = fileio::read_input_to_string(&deploy_cfg)
+            .with_context(|| format!("reading {}", deploy_cfg.display()))?
+            .parse()
+            .with_context(|| format!("{}: not TOML", deploy_cfg.display()))?;
+        match table
+            .entry("runtime")
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+        {
+            toml::Value::Table(rt) => {
+                rt.insert("capture".into(), toml::Value::String("on_demand".into()));
+            }
+            _ => bail!("{}: [runtime] must be a table", deploy_cfg.display()),
+        }
+        crate::stage2::write_atomic(&eval_cfg, toml::to_string(&table)?.as_bytes())?;
         let t = Task {
             plan: &plan,
             task,
             dir,
             engine: engine_cfg,
             deploy: deploy_cfg,
+            eval: eval_cfg,
             jobs: a
                 .jobs
                 .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),

@@ -28,6 +28,21 @@ pub enum ChunkMode {
     Append,
 }
 
+/// When the cameras are captured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Capture {
+    /// At every policy step; the recording holds every step's frames (what `memory build`,
+    /// `segments extract`, training and the LeRobot export need).
+    EveryStep,
+    /// Only at the steps where a frame is used: a proposal or a monitor evaluation. The
+    /// recording holds the frames of those steps, and each `/step` row's `frame_seq` names
+    /// the capture in force. For evaluations that only count outcomes: a simulated camera
+    /// renders at every capture, and rendering is most of a rollout's time there; the rollout
+    /// itself is the same either way (a frame is taken from the state of its step).
+    OnDemand,
+}
+
 /// Who is in control when an episode starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -51,6 +66,8 @@ pub struct RuntimeConfig {
     pub chunk_mode: ChunkMode,
     /// What the rig does between two policy actions.
     pub between_actions: Between,
+    /// When the cameras are captured.
+    pub capture: Capture,
     /// Who starts each episode.
     pub start: Start,
     /// Episode time limit, s (the episode ends as `timeout`).
@@ -83,6 +100,7 @@ impl Default for RuntimeConfig {
             actions_per_chunk: 6,
             chunk_mode: ChunkMode::Replace,
             between_actions: Between::Interpolate,
+            capture: Capture::EveryStep,
             start: Start::Policy,
             time_limit_s: 60.0,
             camera_stale_s: 0.2,

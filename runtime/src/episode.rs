@@ -6,7 +6,9 @@
 //! environment to the cycle's time, read the operator, start a policy step when one is due,
 //! collect finished proposals, submit this cycle's policy target, `Rig::cycle`. Policy steps
 //! are `1 / policy_action_hz` apart (30 Hz); step `s` starts at the first cycle at or after
-//! `t0 + s / policy_action_hz`. At each step the cameras are read and the step recorded.
+//! `t0 + s / policy_action_hz`. At each step the cameras are read and the step recorded
+//! (`runtime.capture = "on_demand"`: the cameras are read only at the steps that request a
+//! proposal or an evaluation, and the frames recorded there).
 //! Between two actions the rig either interpolates from `a_k` toward `a_{k+1}` or holds `a_k`
 //! (`runtime.between_actions`; interpolation by default, since a 30 Hz staircase at 200 Hz
 //! makes the followers jerk at every action).
@@ -43,7 +45,7 @@
 //! worker made before such a forced change is recorded but not applied (`applied = false`):
 //! each forced change starts a new authority epoch.
 
-use crate::config::{Between, ChunkMode, DeployConfig, Start};
+use crate::config::{Between, Capture, ChunkMode, DeployConfig, Start};
 use crate::inference::{Done, Job, Request, Worker, ACTION_DIM};
 use crate::record::*;
 use crate::recorder::Recorder;
@@ -183,6 +185,8 @@ struct Episode {
     next_eval: Option<u64>,
     next_chunk: u64,
     frames: Arc<Vec<Frame>>,
+    /// The step of the last capture (`frames`).
+    captured: Option<u64>,
     step_action: [f32; ACTION_DIM],
     stats: EpisodeStats,
     last_eval: Option<(Option<f64>, Option<f64>, usize)>,
@@ -340,6 +344,7 @@ impl Loop {
             next_eval: None,
             next_chunk: 0,
             frames: Arc::new(vec![Frame::default(); cameras.len()]),
+            captured: None,
             step_action: [0.0; ACTION_DIM],
             stats: EpisodeStats::default(),
             last_eval: None,
@@ -418,7 +423,7 @@ impl Loop {
                 }
             }
             self.collect(parts.rig, &mut ep, now, &state, simulated);
-            self.request(&mut ep, now, &state, simulated);
+            self.request(parts, &mut ep, now, &state, simulated);
             self.collect(parts.rig, &mut ep, now, &state, simulated);
             if step >= first {
                 self.record_step(parts.rig, &mut ep, now, &state);
@@ -678,7 +683,16 @@ impl Loop {
         if !parts.env.simulated() {
             ep.step_wall.push(ep.wall0.elapsed());
         }
-        // Cameras.
+        if self.cfg.runtime.capture == Capture::EveryStep {
+            self.capture(parts, ep, now);
+        }
+    }
+
+    /// Reads the cameras for the current step and records the frames (a failed or stale
+    /// capture is a fault, which hands control to the operator).
+    fn capture(&mut self, parts: &mut Parts<'_>, ep: &mut Episode, now: Duration) {
+        let step = ep.step.expect("a step has begun");
+        ep.captured = Some(step);
         let frames = Arc::make_mut(&mut ep.frames);
         if let Err(e) = parts.env.cameras().capture(now, frames) {
             self.fault(ep, now, "camera", "camera_error", e.to_string());
@@ -763,17 +777,39 @@ impl Loop {
     }
 
     /// Starts a proposal when one is due and none is in flight.
-    fn request(&mut self, ep: &mut Episode, now: Duration, state: &RigState, simulated: bool) {
-        let Some(d) = &self.deployed else { return };
+    fn request(
+        &mut self,
+        parts: &mut Parts<'_>,
+        ep: &mut Episode,
+        now: Duration,
+        state: &RigState,
+        simulated: bool,
+    ) {
+        if self.deployed.is_none() {
+            return;
+        }
         let Some(step) = ep.step else { return };
         if ep.in_flight.is_some() {
             return;
         }
-        let due_eval = ep.next_eval.is_some_and(|e| step >= e);
-        let due_chunk = ep.authority == Authority::Policy && step >= ep.next_chunk;
-        if !(due_eval || due_chunk) {
+        let due = |ep: &Episode| {
+            let due_eval = ep.next_eval.is_some_and(|e| step >= e);
+            let due_chunk = ep.authority == Authority::Policy && step >= ep.next_chunk;
+            (due_eval, due_eval || due_chunk)
+        };
+        if !due(ep).1 {
             return;
         }
+        // Captured on demand: now, from the state of this step (nothing has moved since it
+        // began). A failed capture hands control to the operator, as at the step's start.
+        if ep.captured != Some(step) {
+            self.capture(parts, ep, now);
+        }
+        let (due_eval, any) = due(ep);
+        if !any {
+            return;
+        }
+        let Some(d) = &self.deployed else { return };
         if let (true, Some(e)) = (due_eval, ep.next_eval) {
             let stride = match ep.authority {
                 Authority::Policy => self.cfg.engine.schedule.stride_policy(),

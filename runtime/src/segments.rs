@@ -170,6 +170,7 @@ pub fn extract(
             rec.end.outcome
         )));
     }
+    rec.require_frames_every_step("an intervention segment")?;
     std::fs::create_dir_all(out_dir).map_err(|source| RecordingError::Io {
         path: out_dir.display().to_string(),
         source,

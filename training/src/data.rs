@@ -228,6 +228,7 @@ fn load_one(
     idle_tolerance: f32,
 ) -> Result<Loaded, TrainError> {
     let rec = Recording::open(path)?;
+    rec.require_frames_every_step("a training set")?;
     let bad = |reason: String| TrainError::Data(format!("{}: {reason}", path.display()));
     if rec.steps.len() as u64 != entry.steps {
         return Err(bad(format!(

@@ -355,6 +355,160 @@ fn a_rollout_runs_a_policy_package_under_the_monitor_and_the_expert_takes_over()
         .any(|s| s.authority == Authority::Policy && s.proposal.is_some()));
 }
 
+/// `[runtime] capture = "on_demand"` renders the cameras only at the steps that request a
+/// proposal (or an evaluation), and the rollout is the one of capturing every step: the same
+/// executed actions, states, proposals and decisions, and the frames it keeps are those steps'
+/// frames of the every-step recording. Recordings without every step's frames are refused by
+/// what needs them, with an error that says why.
+#[test]
+fn capturing_on_demand_renders_only_the_used_frames_and_changes_nothing_else() {
+    let work = tempfile::tempdir().unwrap();
+    let every = rollout(
+        "autointervene",
+        "time_limit_s = 6.0\n",
+        &work.path().join("every"),
+    );
+    let lazy = rollout(
+        "autointervene",
+        "time_limit_s = 6.0\ncapture = \"on_demand\"\n",
+        &work.path().join("lazy"),
+    );
+    assert!(every.end.stats.cut_ins >= 1, "{:?}", every.end.stats);
+    assert_eq!(every.end.outcome, lazy.end.outcome);
+    assert_eq!(every.end.steps, lazy.end.steps);
+    assert_eq!(every.end.stats.cut_ins, lazy.end.stats.cut_ins);
+    assert_eq!(
+        every.end.stats.operator_steps,
+        lazy.end.stats.operator_steps
+    );
+    assert_eq!(every.steps.len(), lazy.steps.len());
+    for (a, b) in every.steps.iter().zip(&lazy.steps) {
+        assert_eq!(
+            (
+                a.step,
+                a.time,
+                a.authority,
+                &a.state,
+                &a.action,
+                &a.leader,
+                a.proposal
+            ),
+            (
+                b.step,
+                b.time,
+                b.authority,
+                &b.state,
+                &b.action,
+                &b.leader,
+                b.proposal
+            ),
+            "step {}",
+            a.step
+        );
+    }
+    assert_eq!(every.proposals.len(), lazy.proposals.len());
+    for (a, b) in every.proposals.iter().zip(&lazy.proposals) {
+        assert_eq!(
+            (a.step, a.background, &a.embeddings, &a.actions),
+            (b.step, b.background, &b.embeddings, &b.actions)
+        );
+    }
+    assert_eq!(every.evaluations.len(), lazy.evaluations.len());
+    for (a, b) in every.evaluations.iter().zip(&lazy.evaluations) {
+        assert_eq!(
+            (
+                a.frame,
+                a.visual_support,
+                a.action_risk,
+                a.switched,
+                a.authority
+            ),
+            (
+                b.frame,
+                b.visual_support,
+                b.action_risk,
+                b.switched,
+                b.authority
+            )
+        );
+    }
+    // Every step has its frames in the first; the second has frames exactly at the proposals'
+    // steps, the images of those steps.
+    assert_eq!(every.frame_sets.len(), every.steps.len());
+    let mut asked: Vec<u64> = lazy.proposals.iter().map(|p| p.step).collect();
+    asked.dedup();
+    let kept: Vec<u64> = lazy.frame_sets.iter().map(|f| f.step).collect();
+    assert_eq!(kept, asked);
+    // Under the policy a proposal is asked for at every 5 Hz evaluation (every 6 steps) and
+    // after 6 actions; under the operator the background evaluations run at 30 Hz, every step.
+    let policy_steps: Vec<u64> = lazy
+        .steps
+        .iter()
+        .filter(|s| s.authority == Authority::Policy)
+        .map(|s| s.step)
+        .collect();
+    let policy_captures = kept.iter().filter(|s| policy_steps.contains(s)).count();
+    assert!(
+        policy_captures * 5 < policy_steps.len() && kept.len() < lazy.steps.len(),
+        "{policy_captures} captures in {} steps under the policy, {} in {}",
+        policy_steps.len(),
+        kept.len(),
+        lazy.steps.len()
+    );
+    let images = |rec: &Recording, steps: &[u64]| -> Vec<Vec<Vec<u8>>> {
+        rec.frames(0..u64::MAX)
+            .unwrap()
+            .map(|f| f.unwrap())
+            .filter(|f| steps.contains(&f.step))
+            .map(|f| f.frames.iter().map(|x| x.rgb.clone()).collect())
+            .collect()
+    };
+    assert_eq!(images(&every, &kept), images(&lazy, &kept));
+    // Each step names the capture in force: the frames of the last proposal's step.
+    for s in &lazy.steps {
+        let seq = s.frame_seq[0];
+        let at = lazy
+            .frame_sets
+            .iter()
+            .rev()
+            .find(|f| f.step <= s.step)
+            .map_or(0, |f| f.frames[0].seq);
+        assert_eq!(seq, at, "step {}", s.step);
+    }
+    // What needs every step's frames refuses the recording (a LeRobot export takes rollouts;
+    // memory building, training and segments go through the same check), and writes nothing.
+    let ds = work.path().join("dataset");
+    let o = bin()
+        .args(["export", "lerobot", "--out"])
+        .arg(&ds)
+        .arg(work.path().join("lazy"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("rollout-000002.mcap")
+            && err.contains("needs the camera frames of every step")
+            && err.contains("capture = \"on_demand\""),
+        "{err}"
+    );
+    assert!(!ds.exists());
+    assert!(every.require_frames_every_step("a test").is_ok());
+    let e = lazy
+        .require_frames_every_step("a test")
+        .unwrap_err()
+        .to_string();
+    let first_gap = (0..).find(|s| !kept.contains(s)).unwrap();
+    assert!(
+        e.contains(&format!(
+            "{} frame sets for {} steps",
+            kept.len(),
+            lazy.steps.len()
+        )) && e.contains(&format!("the first step without its own: {first_gap}")),
+        "{e}"
+    );
+}
+
 /// `sim eval --jobs 2` runs two workers (each its own simulator, policy and monitor), and
 /// every episode comes out as in a run of one episode at a time: the same outcome, steps,
 /// switches and executed actions (the recordings compared step by step).

@@ -395,6 +395,7 @@ fn write_dataset(
             .enumerate()
             .map(|(i, s)| (s.step, i))
             .collect();
+        rec.require_frames_every_step("a LeRobot dataset")?;
         let n = rec.frame_sets.len();
         if n == 0 {
             return Err(bad("no frames".into()));

@@ -30,6 +30,7 @@ impl std::fmt::Debug for ReplayCameras {
 impl ReplayCameras {
     /// The images of every step of `rec`.
     pub fn new(rec: &Recording) -> Result<Self, RecordingError> {
+        rec.require_frames_every_step("a camera replay")?;
         let sets = rec
             .encoded_frames(0..u64::MAX)?
             .collect::<Result<Vec<_>, _>>()?;

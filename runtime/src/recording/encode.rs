@@ -45,6 +45,7 @@ pub fn encode(
     cameras: &[String],
     keep: Keep,
 ) -> Result<Trajectory, EncodeError> {
+    rec.require_frames_every_step("a memory or calibration trajectory")?;
     let path = rec.path.display().to_string();
     let bad = |reason: String| EncodeError::Mismatch {
         path: path.clone(),

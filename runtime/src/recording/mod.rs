@@ -175,6 +175,14 @@ pub enum RecordingError {
         /// Why.
         reason: String,
     },
+    /// A whole recording that lacks what its use needs (the camera frames of every step).
+    #[error("{path}: {reason}")]
+    Unfit {
+        /// The file.
+        path: String,
+        /// What is missing and what needed it.
+        reason: String,
+    },
     /// The writer was used out of order or given a bad record.
     #[error("{path}: {reason}")]
     Write {
@@ -194,6 +202,7 @@ impl From<RecordingError> for crate::record::RecordError {
                     RecordingError::NotMcap { path }
                     | RecordingError::Truncated { path, .. }
                     | RecordingError::Foreign { path, .. }
+                    | RecordingError::Unfit { path, .. }
                     | RecordingError::BadMessage { path, .. }
                     | RecordingError::Write { path, .. } => path.clone(),
                     RecordingError::Io { .. } => unreachable!(),

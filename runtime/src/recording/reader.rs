@@ -668,6 +668,44 @@ impl Recording {
         Ok(rec)
     }
 
+    /// Refuses a recording without the frames of every step (one captured with
+    /// `runtime.capture = "on_demand"`, or cut short), naming the first step without them
+    /// and `what` needed them: a memory, a training set or a segment built from it would
+    /// otherwise pair steps with another step's images.
+    pub fn require_frames_every_step(&self, what: &str) -> Result<(), RecordingError> {
+        let mut sets = self.frame_sets.iter().map(|f| f.step);
+        let missing = self.steps.iter().find(|s| sets.next() != Some(s.step));
+        match missing {
+            None if self.frame_sets.len() == self.steps.len() => Ok(()),
+            _ => {
+                let captured_on_demand = self
+                    .start
+                    .config
+                    .lines()
+                    .any(|l| l.replace(' ', "") == "capture=\"on_demand\"");
+                Err(RecordingError::Unfit {
+                    path: self.path.display().to_string(),
+                    reason: format!(
+                        "{what} needs the camera frames of every step, and this recording has \
+                         {} frame sets for {} steps{}{}",
+                        self.frame_sets.len(),
+                        self.steps.len(),
+                        missing.map_or(String::new(), |s| format!(
+                            " (the first step without its own: {})",
+                            s.step
+                        )),
+                        if captured_on_demand {
+                            "; it was captured on demand ([runtime] capture = \"on_demand\"): \
+                             record with capture = \"every_step\""
+                        } else {
+                            ""
+                        }
+                    ),
+                })
+            }
+        }
+    }
+
     /// Demonstration, rollout or segment.
     pub fn kind(&self) -> Kind {
         if self.segment.is_some() {

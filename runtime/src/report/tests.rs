@@ -205,7 +205,7 @@ fn frames_at_a_switch_are_the_recorded_images_of_that_step() {
     assert_eq!(many, one);
     assert!(many[2].is_none() && many[0].as_ref().unwrap().step == 40);
     assert_eq!(frames_at_steps(&rec, &[]).unwrap(), vec![]);
-    // A step without frames of its own takes the next recorded one.
+    // Large frames are shrunk to thumbnails.
     let big = tempfile::tempdir().unwrap();
     let mut ep = SyntheticEpisode::rollout();
     ep.width = 400;

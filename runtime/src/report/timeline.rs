@@ -280,13 +280,26 @@ pub fn shrink(
     (w, h, out)
 }
 
-/// The camera frames at `step` (or the first recorded step after it that has frames), as
-/// thumbnails; `None` when the recording has no frames at or after `step`.
+/// The recorded step whose frames stand for `step`: `step` itself, else the last one before it
+/// with frames (the capture in force there, in a recording captured on demand), else the first
+/// one after it; `None` past the recording's last step.
+fn frame_step(rec: &Recording, step: u64) -> Option<u64> {
+    if rec.steps.last().is_none_or(|last| step > last.step) {
+        return None;
+    }
+    let before = rec.frame_sets.iter().rev().find(|f| f.step <= step);
+    before
+        .or_else(|| rec.frame_sets.iter().find(|f| f.step >= step))
+        .map(|f| f.step)
+}
+
+/// The camera frames in force at `step` (those of `step`, else of the last step before it with
+/// frames, else of the first after it), as thumbnails; `None` when the recording has no frames
+/// or ends before `step`.
 pub fn frames_at(rec: &Recording, step: u64) -> Result<Option<SwitchFrames>, ReportError> {
-    let Some(info) = rec.frame_sets.iter().find(|f| f.step >= step) else {
+    let Some(at) = frame_step(rec, step) else {
         return Ok(None);
     };
-    let at = info.step;
     let path = rec.path.display().to_string();
     let set = match rec.frames(at..at + 1)?.next() {
         Some(set) => set?,
@@ -314,17 +327,14 @@ pub fn frames_at(rec: &Recording, step: u64) -> Result<Option<SwitchFrames>, Rep
 
 /// [`frames_at`] for many steps in one pass over the recording (the stored images are read
 /// without decoding, and only the chosen ones are decoded): entry `k` is the frames at
-/// `steps[k]`, or `None` when no step at or after it has frames.
+/// `steps[k]`, or `None` when the recording has no frames or ends before it.
 pub fn frames_at_steps(
     rec: &Recording,
     steps: &[u64],
 ) -> Result<Vec<Option<SwitchFrames>>, ReportError> {
     let path = rec.path.display().to_string();
     // The recorded step whose frames each request shows.
-    let chosen: Vec<Option<u64>> = steps
-        .iter()
-        .map(|s| rec.frame_sets.iter().find(|f| f.step >= *s).map(|f| f.step))
-        .collect();
+    let chosen: Vec<Option<u64>> = steps.iter().map(|s| frame_step(rec, *s)).collect();
     let (Some(lo), Some(hi)) = (
         chosen.iter().flatten().min().copied(),
         chosen.iter().flatten().max().copied(),
