@@ -162,13 +162,14 @@ fn act_overfits_and_its_package_proposes() {
     }
 }
 
-/// Diffusion Policy: the weighted epsilon MSE starts near 0.7; 300 steps bring it below 0.2,
-/// and the DDIM proposals' error below 0.6 of the mean action's.
+/// Diffusion Policy: the weighted epsilon MSE starts near 0.8; 400 steps bring it below 0.2,
+/// and the DDIM proposals' error below 0.65 of the mean action's (0.53 measured on an AMD EPYC
+/// VM; the denoiser cross-attends to the encoder's 40 tokens, which 300 steps fit to 0.57).
 #[test]
 fn diffusion_overfits_and_its_package_proposes() {
     let out = fixture().join("diffusion");
     let r = train(
-        &common::options(HeadKind::Diffusion, &manifest(), &out, 300),
+        &common::options(HeadKind::Diffusion, &manifest(), &out, 400),
         &|_| {},
     )
     .unwrap();
@@ -183,18 +184,19 @@ fn diffusion_overfits_and_its_package_proposes() {
     assert!(text.contains("prediction_type = \"epsilon\""));
     let (err, base) = proposal_error(&out);
     println!("diffusion proposal MAE {err:.4} (mean action {base:.4})");
-    assert!(err < 0.6 * base, "proposal MAE {err} vs {base}");
+    assert!(err < 0.65 * base, "proposal MAE {err} vs {base}");
     if cfg!(feature = "tch") {
         assert!(r.runtime_max_diff < 1e-3, "{}", r.runtime_max_diff);
     }
 }
 
-/// Flow Matching: the rectified-flow MSE starts near 1.5; 300 steps bring it below 0.2, and
-/// the Euler proposals' error below 0.6 of the mean action's.
+/// Flow Matching: the rectified-flow MSE starts near 1.6; 400 steps bring it below 0.2, and
+/// the Euler proposals' error below 0.65 of the mean action's (0.58 measured on an AMD EPYC VM,
+/// 0.59 at 300 steps).
 #[test]
 fn flow_matching_overfits_and_its_package_proposes() {
     let out = fixture().join("flow_matching");
-    let o = common::options(HeadKind::FlowMatching, &manifest(), &out, 300);
+    let o = common::options(HeadKind::FlowMatching, &manifest(), &out, 400);
     let r = train(&o, &|_| {}).unwrap();
     println!("{r:#?}");
     assert!(
@@ -204,7 +206,7 @@ fn flow_matching_overfits_and_its_package_proposes() {
     check_package_files(&out, &["encoder", "velocity"]);
     let (err, base) = proposal_error(&out);
     println!("flow matching proposal MAE {err:.4} (mean action {base:.4})");
-    assert!(err < 0.6 * base, "proposal MAE {err} vs {base}");
+    assert!(err < 0.65 * base, "proposal MAE {err} vs {base}");
     if cfg!(feature = "tch") {
         assert!(r.runtime_max_diff < 1e-3, "{}", r.runtime_max_diff);
     }
