@@ -661,6 +661,25 @@ pub struct EvalSummary {
     pub wall_s: f64,
 }
 
+impl EvalSummary {
+    /// Reads DIR/summary.json. The rates are recomputed from their counts, not taken as
+    /// stored: summaries written before the rounding fix in `runtime::metrics::wilson` hold a
+    /// lower end just above 0 for 0 successes, which the reports refuse.
+    pub fn load(path: &Path) -> Result<EvalSummary> {
+        let text = fileio::read_input_to_string(path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let mut sum: EvalSummary =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let fresh =
+            |r: &runtime::metrics::Rate| runtime::metrics::Rate::new(r.successes, r.episodes);
+        sum.success = fresh(&sum.success);
+        for r in sum.by_perturbation.values_mut() {
+            *r = fresh(r);
+        }
+        Ok(sum)
+    }
+}
+
 fn read_results(path: &Path) -> Result<Vec<RolloutResult>> {
     let text = match fileio::read_input_to_string(path) {
         Ok(t) => t,

@@ -465,24 +465,13 @@ impl Task<'_> {
     }
 
     fn row(&self, method: &str, round: &str, dir: &Path, control_data_s: f64) -> Result<Row> {
-        let path = dir.join("eval/summary.json");
-        let text = fileio::read_input_to_string(&path)
-            .with_context(|| format!("reading {}", path.display()))?;
-        let sum: crate::sim::EvalSummary =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let sum = crate::sim::EvalSummary::load(&dir.join("eval/summary.json"))?;
         Ok(Row {
             task: self.task.name().into(),
             method: method.into(),
             round: round.into(),
-            // The intervals from the counts, not as stored: summaries written before the
-            // rounding fix in `runtime::metrics::wilson` hold a lower end just above 0 for 0
-            // successes, which the report refuses.
-            success: Rate::new(sum.success.successes, sum.success.episodes),
-            by_perturbation: sum
-                .by_perturbation
-                .into_iter()
-                .map(|(k, r)| (k, Rate::new(r.successes, r.episodes)))
-                .collect(),
+            success: sum.success,
+            by_perturbation: sum.by_perturbation,
             control_data_s,
             policy: s(&dir.join("policy")),
             operator_fraction: sum.operator_fraction,

@@ -48,7 +48,8 @@ pub struct HandoffArgs {
     #[arg(long, value_name = "THRESH.json")]
     pub thresholds: PathBuf,
     /// Deployment config (engine tables and [runtime]); the protocol sets time_limit_s = 60
-    /// and max_handoff_cycles = 5 unless the file sets them.
+    /// and max_handoff_cycles = 5 unless the file sets them, and capture = "on_demand" (the
+    /// metrics read the authority and the world events only) unless it sets capture.
     #[arg(long, value_name = "CFG")]
     pub config: PathBuf,
     /// A fitted LazyDAgger (`baseline fit --kind lazydagger`); without it LazyDAgger is left
@@ -120,16 +121,10 @@ pub struct ConditionSuccess {
 }
 
 fn condition_success(dir: &Path, condition: &str) -> Result<ConditionSuccess> {
-    let path = dir.join("summary.json");
-    let text = fileio::read_input_to_string(&path)
-        .with_context(|| format!("reading {}", path.display()))?;
-    let sum: crate::sim::EvalSummary =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let sum = crate::sim::EvalSummary::load(&dir.join("summary.json"))?;
     Ok(ConditionSuccess {
         condition: condition.into(),
-        // From the counts (a summary from before the rounding fix of the Wilson interval may
-        // hold a lower end just above a rate of 0).
-        success: runtime::metrics::Rate::new(sum.success.successes, sum.success.episodes),
+        success: sum.success,
         operator_fraction: sum.operator_fraction,
         operator_s: sum.operator_s,
     })
@@ -233,6 +228,10 @@ pub fn run(a: HandoffArgs) -> Result<()> {
     rt.entry("time_limit_s").or_insert(toml::Value::Float(60.0));
     rt.entry("max_handoff_cycles")
         .or_insert(toml::Value::Integer(5));
+    // The metrics read the authority and the simulator's events, and the report's switch
+    // frames are captured either way (each switch follows an evaluation).
+    rt.entry("capture")
+        .or_insert(toml::Value::String("on_demand".into()));
     let cfg = a.out.join("deploy.toml");
     crate::stage2::write_atomic(&cfg, toml::to_string(&table)?.as_bytes())?;
 

@@ -839,6 +839,9 @@ fn the_handoff_benchmark_runs_every_monitor_on_the_same_episodes() {
             let rec = Recording::open(&d.join(&names[0])).unwrap();
             // The protocol's limits reached every rollout's config.
             assert!(rec.end.steps <= 5 * 30 + 1, "{}", rec.end.steps);
+            let cfg = runtime::config::DeployConfig::parse(&rec.start.config, "recorded").unwrap();
+            assert_eq!(cfg.runtime.capture, runtime::config::Capture::OnDemand);
+            assert!(rec.frame_sets.len() <= rec.steps.len(), "{dir}-{cond}");
             layouts.push((cond, rec.start.setup.seed));
             // The row's task success under this condition is what the recording says.
             let c = &row["success"][usize::from(cond == "nominal")];

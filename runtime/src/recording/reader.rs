@@ -678,11 +678,15 @@ impl Recording {
         match missing {
             None if self.frame_sets.len() == self.steps.len() => Ok(()),
             _ => {
-                let captured_on_demand = self
-                    .start
-                    .config
-                    .lines()
-                    .any(|l| l.replace(' ', "") == "capture=\"on_demand\"");
+                // The recorded configuration is `DeployConfig::to_toml`'s text; one that
+                // does not parse (a foreign writer) just gets no hint.
+                let captured_on_demand = toml::from_str::<toml::Table>(&self.start.config)
+                    .ok()
+                    .and_then(|t| {
+                        let capture = t.get("runtime")?.get("capture")?.clone();
+                        capture.try_into::<crate::config::Capture>().ok()
+                    })
+                    == Some(crate::config::Capture::OnDemand);
                 Err(RecordingError::Unfit {
                     path: self.path.display().to_string(),
                     reason: format!(
