@@ -228,8 +228,9 @@ pub fn run(a: HandoffArgs) -> Result<()> {
     rt.entry("time_limit_s").or_insert(toml::Value::Float(60.0));
     rt.entry("max_handoff_cycles")
         .or_insert(toml::Value::Integer(5));
-    // The metrics read the authority and the simulator's events, and the report's switch
-    // frames are captured either way (each switch follows an evaluation).
+    // The metrics read the authority and the simulator's events only. The report's switch
+    // frames stay real: a monitor's switch follows an evaluation, whose frames are recorded;
+    // a fault's switch shows the last frames captured before it.
     rt.entry("capture")
         .or_insert(toml::Value::String("on_demand".into()));
     let cfg = a.out.join("deploy.toml");
