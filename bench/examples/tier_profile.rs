@@ -3,7 +3,8 @@
 //! evaluations along the 30 Hz stream, each after reading a 256 MB buffer (so the memory
 //! comes from DRAM, as it does in the bench, where the full scan runs between), and prints
 //! the median. Run under `perf record` to see where a query's time goes:
-//! `cargo run --release -p bench --example tier_profile -- 50000 400 [THREADS [no-tier]]`.
+//! `cargo run --release -p bench --example tier_profile -- 50000 400 [THREADS [no-tier|tier
+//! [no-prefix]]]`.
 use bench::{permissive, pooled_memory, pooled_stream, pooled_stream_query};
 use engine::config::MonitorConfig;
 use engine::Dtype;
@@ -18,6 +19,7 @@ fn main() -> anyhow::Result<()> {
     let repeats: usize = args.get(2).map_or(Ok(200), |s| s.parse())?;
     let threads: usize = args.get(3).map_or(Ok(0), |s| s.parse())?;
     let compact = args.get(4).is_none_or(|s| s != "no-tier");
+    let prefix = args.get(5).is_none_or(|s| s != "no-prefix");
     let memory = Arc::new(pooled_memory(n, 3, 1024, Dtype::F16, 42, true)?);
     let stream = pooled_stream(&memory, 42);
     let backend = CpuBackend::new(
@@ -26,9 +28,11 @@ fn main() -> anyhow::Result<()> {
             threads,
             prune: true,
             compact,
+            prefix,
             ..CpuOptions::default()
         },
     )?;
+    eprintln!("backend ready (prefix tier: {})", backend.has_prefix());
     let config = MonitorConfig {
         views: memory.views(),
         chunk_steps: memory.chunk_steps(),
@@ -58,7 +62,7 @@ fn main() -> anyhow::Result<()> {
     }
     times.sort_by(f64::total_cmp);
     println!(
-        "n {n} tier {compact}: median {:.3} ms, min {:.3} ms, p90 {:.3} ms ({sink})",
+        "n {n} tier {compact} prefix {prefix}: median {:.3} ms, min {:.3} ms, p90 {:.3} ms ({sink})",
         times[times.len() / 2],
         times[0],
         times[times.len() * 9 / 10]

@@ -410,6 +410,11 @@ fn lazy_memory(
 /// Timings of the same queries through a pruning and a full-scan CPU backend.
 #[derive(Debug, Clone)]
 pub struct PruningTiming {
+    /// Per query, pruned (certified pruning, warm start) with the rotated-prefix tier
+    /// (`engine::prefix`, derived when the backend opens the memory) and the compact tier.
+    pub prefixed: Vec<Duration>,
+    /// Mean bytes read per query with the prefix tier (prefix rows, compact rows, rows).
+    pub prefixed_bytes: f64,
     /// Per query, pruned (certified pruning, warm start) with the memory's compact tier.
     pub tiered: Vec<Duration>,
     /// Mean bytes read per query (full-precision rows and compact rows), pruned with the tier.
@@ -429,7 +434,8 @@ pub struct PruningTiming {
 }
 
 /// Times `repeats` operator-mode evaluations of `queries(i)` through a pruning CPU backend
-/// that scans the memory's compact tier first, one that does not, and a full-scan one
+/// that scans the rotated-prefix tier and the memory's compact tier first, one with the compact
+/// tier only, one with neither, and a full-scan one
 /// (interleaved query by query, so all see the same machine state), after one untimed
 /// warm-up query each; checks that all decide the same. (Without a tier in the memory the
 /// first two are the same search.)
@@ -439,13 +445,14 @@ pub fn time_pruning(
     repeats: usize,
     queries: impl Fn(usize) -> Query,
 ) -> Result<PruningTiming> {
-    let make = |prune: bool, compact: bool| -> Result<Monitor> {
+    let make = |prune: bool, compact: bool, prefix: bool| -> Result<Monitor> {
         let backend = engine::retrieval::CpuBackend::new(
             memory.clone(),
             CpuOptions {
                 threads,
                 prune,
                 compact,
+                prefix,
                 ..CpuOptions::default()
             },
         )?;
@@ -458,9 +465,15 @@ pub fn time_pruning(
         m.set_switching(false);
         Ok(m)
     };
-    let (mut tiered, mut pruned, mut full) =
-        (make(true, true)?, make(true, false)?, make(false, false)?);
+    let (mut prefixed, mut tiered, mut pruned, mut full) = (
+        make(true, true, true)?,
+        make(true, true, false)?,
+        make(true, false, false)?,
+        make(false, false, false)?,
+    );
     let mut out = PruningTiming {
+        prefixed: Vec::with_capacity(repeats),
+        prefixed_bytes: 0.0,
         tiered: Vec::with_capacity(repeats),
         tiered_bytes: 0.0,
         pruned: Vec::with_capacity(repeats),
@@ -471,12 +484,20 @@ pub fn time_pruning(
         dropped: 0,
     };
     let bytes = |m: &Monitor| m.backend().bytes_scored().unwrap_or(0);
-    let (mut bt, mut bp, mut bf) = (0, 0, 0);
+    let (mut bx, mut bt, mut bp, mut bf) = (0, 0, 0, 0);
     for i in 0..repeats + 1 {
         let q = queries(i);
         if i == 1 {
-            (bt, bp, bf) = (bytes(&tiered), bytes(&pruned), bytes(&full));
+            (bx, bt, bp, bf) = (
+                bytes(&prefixed),
+                bytes(&tiered),
+                bytes(&pruned),
+                bytes(&full),
+            );
         }
+        let t = Instant::now();
+        let x = prefixed.evaluate(&q, i as u64)?.clone();
+        let tx = t.elapsed();
         let t = Instant::now();
         let c = tiered.evaluate(&q, i as u64)?.clone();
         let tt = t.elapsed();
@@ -487,15 +508,17 @@ pub fn time_pruning(
         let b = full.evaluate(&q, i as u64)?.clone();
         let tf = t.elapsed();
         anyhow::ensure!(
-            a == b && c == b,
+            a == b && c == b && x == b,
             "query {i}: the pruned and the full scan decided differently"
         );
         if i > 0 {
+            out.prefixed.push(tx);
             out.tiered.push(tt);
             out.pruned.push(tp);
             out.full.push(tf);
         }
     }
+    out.prefixed_bytes = (bytes(&prefixed) - bx) as f64 / repeats as f64;
     out.tiered_bytes = (bytes(&tiered) - bt) as f64 / repeats as f64;
     out.pruned_bytes = (bytes(&pruned) - bp) as f64 / repeats as f64;
     out.full_bytes = (bytes(&full) - bf) as f64 / repeats as f64;
@@ -929,7 +952,8 @@ pub fn run(opts: &BenchOptions) -> Result<Report> {
 #[cfg(feature = "gpu")]
 pub mod gpu;
 
-/// The table rows of a pruning comparison: pruned with the compact tier, and without it.
+/// The table rows of a pruning comparison: pruned with the prefix and compact tiers, with the
+/// compact tier, and with neither.
 fn pruning_rows(
     t: &PruningTiming,
     data: &str,
@@ -937,8 +961,19 @@ fn pruning_rows(
     dtype: Dtype,
     bw: f64,
     realistic: bool,
-) -> [Row; 2] {
+) -> [Row; 3] {
     [
+        pruning_row(
+            t,
+            &t.prefixed,
+            t.prefixed_bytes,
+            "certified pruning + prefix tier + int8 tier + warm start",
+            data,
+            memory,
+            dtype,
+            bw,
+            realistic,
+        ),
         pruning_row(
             t,
             &t.tiered,

@@ -22,6 +22,7 @@ pub mod compact;
 pub mod config;
 pub mod memory;
 pub mod monitor;
+pub mod prefix;
 pub mod query;
 pub mod replay;
 pub mod retrieval;

@@ -36,6 +36,7 @@ use super::simd::{score_rows_f16, score_rows_f32, Combine, Isa};
 use super::{Hit, RetrievalBackend, RetrievalError, Scope, TopK};
 use crate::compact::{self, CompactIsa, QueryBound};
 use crate::memory::{Memory, ViewRows};
+use crate::prefix::{self, PrefixQuery, PrefixTier};
 
 /// Entries per parallel task: small enough that 50,000 entries make ~50 tasks (even load on
 /// every thread), large enough that a task reads 2-4 MB per view in one sequential stream.
@@ -83,6 +84,15 @@ pub struct CpuOptions {
     pub compact: bool,
     /// Force the compact tier's kernel (tests, benchmarks); `None` picks the best available.
     pub compact_isa: Option<CompactIsa>,
+    /// With pruning, derive the rotated-prefix tier ([`crate::prefix`]) when the backend opens
+    /// a memory of at least `prefix_min_entries` entries and `D >= prefix_min_dim`, and scan it
+    /// before the lead view's int8 codes or rows in scopes of at least `prefix_min_entries`
+    /// entries; the answer is the same either way.
+    pub prefix: bool,
+    /// See `prefix` (default [`prefix::MIN_ENTRIES`]).
+    pub prefix_min_entries: usize,
+    /// See `prefix` (default [`prefix::MIN_DIM`]).
+    pub prefix_min_dim: usize,
 }
 
 impl Default for CpuOptions {
@@ -95,6 +105,9 @@ impl Default for CpuOptions {
             prune: true,
             compact: true,
             compact_isa: None,
+            prefix: true,
+            prefix_min_entries: prefix::MIN_ENTRIES,
+            prefix_min_dim: prefix::MIN_DIM,
         }
     }
 }
@@ -123,6 +136,18 @@ pub struct CpuBackend {
     qcodes: Vec<u8>,
     /// Per query and view: the query's bound terms.
     qbounds: Vec<QueryBound>,
+    /// The kernel of the int8 products (compact and prefix tiers).
+    tier_isa: CompactIsa,
+    /// The rotated-prefix tier of `memory`, when built (see [`CpuOptions::prefix`]).
+    prefix: Option<PrefixTier>,
+    /// `(prefix, min entries, min dim)` of the options, to rebuild the tier on `sync`.
+    prefix_rule: (bool, usize, usize),
+    /// Per query: the prefix codes of its lead view ([`prefix::WIDTH`] each).
+    pcodes: Vec<u8>,
+    /// Per query: the prefix bound terms of its lead view.
+    pqueries: Vec<PrefixQuery>,
+    /// Prefix rows (codes + record) scored by the last call.
+    prefix_scored: AtomicU64,
     tasks: Vec<Task>,
     partial: Vec<TopK>,
     merged: TopK,
@@ -187,6 +212,12 @@ impl CpuBackend {
         } else {
             None
         };
+        let prefix_rule = (
+            options.prune && options.prefix,
+            options.prefix_min_entries,
+            options.prefix_min_dim,
+        );
+        let prefix = Self::build_prefix(&memory, prefix_rule, threads, pool.as_ref());
         Ok(Self {
             memory,
             isa,
@@ -198,6 +229,12 @@ impl CpuBackend {
             compact: (options.prune && options.compact).then_some(compact),
             qcodes: Vec::new(),
             qbounds: Vec::new(),
+            tier_isa: compact,
+            prefix,
+            prefix_rule,
+            pcodes: Vec::new(),
+            pqueries: Vec::new(),
+            prefix_scored: AtomicU64::new(0),
             tasks: Vec::new(),
             partial: Vec::new(),
             merged: TopK::new(0),
@@ -209,6 +246,45 @@ impl CpuBackend {
             compact_scored: AtomicU64::new(0),
             bytes_total: 0,
         })
+    }
+
+    /// The prefix tier of `memory` under `rule` (see [`CpuOptions::prefix`]).
+    fn build_prefix(
+        memory: &Memory,
+        (on, min_entries, min_dim): (bool, usize, usize),
+        threads: usize,
+        pool: Option<&rayon::ThreadPool>,
+    ) -> Option<PrefixTier> {
+        if !on || memory.len() < min_entries.max(1) || memory.dim() < min_dim {
+            return None;
+        }
+        let t = std::time::Instant::now();
+        let build = || PrefixTier::build(memory, threads);
+        let tier = match pool {
+            Some(p) => p.install(build),
+            None => build(),
+        };
+        tracing::debug!(
+            entries = memory.len(),
+            seconds = t.elapsed().as_secs_f64(),
+            "built the rotated-prefix tier"
+        );
+        Some(tier)
+    }
+
+    /// Rows the last search read from each tier: `(prefix rows, compact rows, full-precision
+    /// rows)` (entry x view each).
+    pub fn last_rows_read(&self) -> (u64, u64, u64) {
+        (
+            self.prefix_scored.load(Ordering::Relaxed),
+            self.compact_scored.load(Ordering::Relaxed),
+            self.rows_scored.load(Ordering::Relaxed),
+        )
+    }
+
+    /// Whether pruned scans use the rotated-prefix tier.
+    pub fn has_prefix(&self) -> bool {
+        self.prefix.is_some()
     }
 
     /// The instruction set in use.
@@ -227,6 +303,8 @@ impl CpuBackend {
         self.rows_scored.load(Ordering::Relaxed)
             * (self.memory.dim() * self.memory.dtype().size()) as u64
             + self.compact_scored.load(Ordering::Relaxed) * self.compact_row_bytes()
+            + self.prefix_scored.load(Ordering::Relaxed)
+                * self.prefix.as_ref().map_or(0, |p| p.row_bytes() as u64)
     }
 
     /// Bytes of one compact row: codes and record.
@@ -355,9 +433,42 @@ impl CpuBackend {
                 *b = compact::quantize_query(&queries[i * d..(i + 1) * d], codes);
             }
         }
+        self.prefix_scored.store(0, Ordering::Relaxed);
+        if self.prefix.is_some() {
+            self.pcodes.resize(nq * prefix::WIDTH, 0);
+            self.pqueries.clear();
+            self.pqueries.resize(nq, PrefixQuery::default());
+        }
+        // Scopes under `prefix_min_entries` (phase-local windows) skip the tier: projecting
+        // the query would cost more than the prefix saves.
+        if let Some(tier) = self
+            .prefix
+            .as_ref()
+            .filter(|_| entries >= self.prefix_rule.1)
+        {
+            for (qi, (codes, pq)) in self
+                .pcodes
+                .chunks_exact_mut(prefix::WIDTH)
+                .zip(self.pqueries.iter_mut())
+                .take(nq)
+                .enumerate()
+            {
+                let v0 = self.order[qi * c];
+                let qv = &queries[(qi * c + v0) * d..(qi * c + v0 + 1) * d];
+                *pq = tier.query(v0, qv, codes);
+            }
+        }
         let memory = &*self.memory;
         let plan = ScanPlan {
             isa: self.isa,
+            prefix: self.prefix.as_ref().map(|tier| PrefixPlan {
+                isa: self.tier_isa,
+                tier,
+                codes: &self.pcodes,
+                queries: &self.pqueries,
+                gamma: prefix::scan_gamma(d),
+                rows: &self.prefix_scored,
+            }),
             compact: tier.map(|isa| CompactPlan {
                 isa,
                 codes: &self.qcodes,
@@ -470,12 +581,27 @@ fn locate(tasks: &[Task], mut at: usize) -> Option<(&Task, usize)> {
 /// What every task of one scan shares.
 struct ScanPlan<'a> {
     isa: Isa,
+    /// The prefix tier's first pass over the lead view.
+    prefix: Option<PrefixPlan<'a>>,
     /// The compact tier's first pass over the lead view.
     compact: Option<CompactPlan<'a>>,
     prune: bool,
     order: &'a [usize],
     bounds: Option<&'a [AtomicU32]>,
     floors: &'a [f32],
+    rows: &'a AtomicU64,
+}
+
+/// The projected queries of a scan over the prefix tier.
+struct PrefixPlan<'a> {
+    isa: CompactIsa,
+    tier: &'a PrefixTier,
+    /// `[query][WIDTH]` unsigned codes of each query's lead view.
+    codes: &'a [u8],
+    /// `[query]` bound terms.
+    queries: &'a [PrefixQuery],
+    /// [`prefix::scan_gamma`] of `D`.
+    gamma: f64,
     rows: &'a AtomicU64,
 }
 
@@ -598,6 +724,7 @@ fn scan_task(
     let mut raw = [0i32; SUB_ENTRIES];
     let mut scored = 0u64;
     let mut compact_scored = 0u64;
+    let mut prefix_scored = 0u64;
     let mut start = task.start;
     while start < task.end {
         let n = ((task.end - start) as usize).min(SUB_ENTRIES);
@@ -615,6 +742,35 @@ fn scan_task(
             let v0 = order[0];
             let mut threshold = bound();
             let mut m = 0;
+            // Filters of the lead view before its rows are read: the prefix tier's caps, then
+            // the compact tier's. Each cap is a proven upper bound on the row's f32 score.
+            let mut filtered = false;
+            let pre = plan
+                .prefix
+                .as_ref()
+                .filter(|pp| threshold > f32::NEG_INFINITY && pp.queries[qi].selective);
+            if let Some(pp) = pre {
+                let block = pp.tier.block(shard, v0);
+                let w = prefix::WIDTH;
+                prefix::dots(
+                    pp.isa,
+                    &pp.codes[qi * w..(qi + 1) * w],
+                    block,
+                    row0,
+                    &mut raw[..n],
+                );
+                prefix_scored += n as u64;
+                let (pq, t) = (&pp.queries[qi], threshold as f64);
+                for (r, (&x, rec)) in raw[..n]
+                    .iter()
+                    .zip(&block.records[row0..row0 + n])
+                    .enumerate()
+                {
+                    alive[m] = r as u16;
+                    m += (prefix::upper_bound(x, rec, pq, pp.gamma) >= t) as usize;
+                }
+                filtered = true;
+            }
             let tier = plan
                 .compact
                 .as_ref()
@@ -625,22 +781,46 @@ fn scan_task(
                 // read at full precision.
                 let w = cp.width;
                 let i = qi * c + v0;
-                compact::dots(
-                    cp.isa,
-                    &cp.codes[i * w..(i + 1) * w],
-                    &rows.codes[row0 * w..(row0 + n) * w],
-                    &mut raw[..n],
-                );
-                compact_scored += n as u64;
+                let qc = &cp.codes[i * w..(i + 1) * w];
                 let (qb, t) = (&cp.bounds[i], threshold as f64);
-                for (r, (&x, rec)) in raw[..n]
-                    .iter()
-                    .zip(&rows.records[row0..row0 + n])
-                    .enumerate()
-                {
-                    alive[m] = r as u16;
-                    m += (compact::upper_bound(x, rec, qb, cp.gamma) >= t) as usize;
+                if filtered {
+                    // The prefix's survivors, row by row.
+                    let mut kept = 0;
+                    for j in 0..m {
+                        let r = alive[j] as usize;
+                        let at = row0 + r;
+                        compact::dots(
+                            cp.isa,
+                            qc,
+                            &rows.codes[at * w..(at + 1) * w],
+                            &mut raw[r..r + 1],
+                        );
+                        alive[kept] = r as u16;
+                        kept += (compact::upper_bound(raw[r], &rows.records[at], qb, cp.gamma) >= t)
+                            as usize;
+                    }
+                    compact_scored += m as u64;
+                    m = kept;
+                } else {
+                    compact::dots(
+                        cp.isa,
+                        qc,
+                        &rows.codes[row0 * w..(row0 + n) * w],
+                        &mut raw[..n],
+                    );
+                    compact_scored += n as u64;
+                    for (r, (&x, rec)) in raw[..n]
+                        .iter()
+                        .zip(&rows.records[row0..row0 + n])
+                        .enumerate()
+                    {
+                        alive[m] = r as u16;
+                        m += (compact::upper_bound(x, rec, qb, cp.gamma) >= t) as usize;
+                    }
                 }
+                filtered = true;
+            }
+            if filtered {
                 let qv = &q[v0 * d..(v0 + 1) * d];
                 let rows = Rows {
                     memory,
@@ -705,6 +885,9 @@ fn scan_task(
     plan.rows.fetch_add(scored, Ordering::Relaxed);
     if let Some(cp) = &plan.compact {
         cp.rows.fetch_add(compact_scored, Ordering::Relaxed);
+    }
+    if let Some(pp) = &plan.prefix {
+        pp.rows.fetch_add(prefix_scored, Ordering::Relaxed);
     }
 }
 
@@ -850,6 +1033,7 @@ impl RetrievalBackend for CpuBackend {
             self.rows_scored
                 .store(rows * (self.memory.views() * nq) as u64, Ordering::Relaxed);
             self.compact_scored.store(0, Ordering::Relaxed);
+            self.prefix_scored.store(0, Ordering::Relaxed);
             self.bytes_total += self.last_bytes_scored();
             self.top_k_gemm(queries, nq, k, out);
             return Ok(());
@@ -918,6 +1102,10 @@ impl RetrievalBackend for CpuBackend {
                 backend: "cpu".into(),
                 message: "sync needs a memory with the same C and D".into(),
             });
+        }
+        if !Arc::ptr_eq(&memory, &self.memory) {
+            self.prefix =
+                Self::build_prefix(&memory, self.prefix_rule, self.threads, self.pool.as_ref());
         }
         self.memory = memory;
         Ok(())
@@ -1011,6 +1199,143 @@ mod tests {
             v.iter_mut().for_each(|a| *a = (*a as f64 / n) as f32);
         }
         out
+    }
+
+    /// The rotated-prefix tier is certified too: pooled features and random vectors, D = 48
+    /// (the prefix spans every component) and 256 (a 64-component prefix and the tail bound),
+    /// f16 and f32, with and without the int8 tier, every kernel, one and two threads, k from 1
+    /// to 40, whole memory and ranges, floors: the hits are the full scan's, bit for bit. On
+    /// pooled features at D = 256 the prefix settles most rows (fewer bytes than the int8 tier
+    /// alone reads).
+    #[test]
+    fn pruned_scans_with_the_prefix_tier_return_the_full_scans_hits() {
+        let (views, steps) = (3, 300);
+        for dim in [48, 256] {
+            for realistic in [true, false] {
+                let ts = if realistic {
+                    pooled(8, steps, views, dim)
+                } else {
+                    synthetic::trajectories(&Spec {
+                        trajectories: 8,
+                        steps,
+                        views,
+                        dim,
+                        noise: 1.0,
+                        seed: 23,
+                        ..Spec::default()
+                    })
+                };
+                let queries = if realistic {
+                    normalised(&synthetic::pooled_features(3, views, dim, 77, steps), dim)
+                } else {
+                    synthetic::unit_queries(steps, views, dim, 6).0
+                };
+                for (dtype, compact) in
+                    [(Dtype::F16, true), (Dtype::F32, false), (Dtype::F16, false)]
+                {
+                    let memory = Arc::new(
+                        Memory::build(
+                            &ts,
+                            BuildOptions {
+                                chunk_steps: 4,
+                                dtype,
+                                shard_entries: Some(700),
+                                compact,
+                            },
+                        )
+                        .unwrap(),
+                    );
+                    let opts = |threads, compact_isa, prefix| CpuOptions {
+                        threads,
+                        parallel_min_bytes: 0,
+                        compact_isa,
+                        prefix,
+                        prefix_min_entries: 0,
+                        prefix_min_dim: 0,
+                        ..CpuOptions::default()
+                    };
+                    let mut full = CpuBackend::new(
+                        memory.clone(),
+                        CpuOptions {
+                            threads: 1,
+                            prune: false,
+                            ..CpuOptions::default()
+                        },
+                    )
+                    .unwrap();
+                    let mut without =
+                        CpuBackend::new(memory.clone(), opts(1, None, false)).unwrap();
+                    assert!(!without.has_prefix());
+                    let mut configs = vec![(1, None), (2, None)];
+                    configs.extend(
+                        CompactIsa::all_available()
+                            .into_iter()
+                            .map(|i| (1, Some(i))),
+                    );
+                    for (threads, isa) in configs {
+                        let mut pruned =
+                            CpuBackend::new(memory.clone(), opts(threads, isa, true)).unwrap();
+                        assert!(pruned.has_prefix());
+                        let ranges = [50..700u32, 900..1500];
+                        let (mut want, mut got) = (Vec::new(), Vec::new());
+                        let (mut bytes_with, mut bytes_without, mut prefix_rows) =
+                            (0u64, 0u64, 0u64);
+                        let cd = views * dim;
+                        for step in (0..steps).step_by(29) {
+                            let q = &queries[step * cd..(step + 1) * cd];
+                            for k in [1, 16, 40] {
+                                for scope in [Scope::All, Scope::Ranges(&ranges)] {
+                                    full.top_k(q, scope, k, &mut want).unwrap();
+                                    pruned.top_k(q, scope, k, &mut got).unwrap();
+                                    let at = format!("D={dim} realistic={realistic} {dtype} compact={compact} {isa:?} threads={threads} step {step} k={k}");
+                                    assert_eq!(got, want, "{at}");
+                                    if matches!(scope, Scope::All) {
+                                        bytes_with += pruned.last_bytes_scored();
+                                        prefix_rows += pruned.prefix_scored.load(Ordering::Relaxed);
+                                        without.top_k(q, scope, k, &mut got).unwrap();
+                                        assert_eq!(got, want, "{at} (no prefix)");
+                                        bytes_without += without.last_bytes_scored();
+                                    }
+                                    let kth = want[0].last().unwrap().score;
+                                    for floor in [kth - 0.05, kth - 1e-6, kth, kth + 1e-4] {
+                                        pruned.top_k_above(q, scope, k, floor, &mut got).unwrap();
+                                        let above: Vec<Hit> = want[0]
+                                            .iter()
+                                            .copied()
+                                            .filter(|h| h.score >= floor)
+                                            .collect();
+                                        assert_eq!(got[0], above, "{at} floor {floor}");
+                                    }
+                                }
+                                full.top_k_per_segment(q, &[0..400, 400..1200], k, &mut want)
+                                    .unwrap();
+                                pruned
+                                    .top_k_per_segment(q, &[0..400, 400..1200], k, &mut got)
+                                    .unwrap();
+                                assert_eq!(
+                                    got, want,
+                                    "per segment D={dim} realistic={realistic} k={k}"
+                                );
+                            }
+                        }
+                        if realistic {
+                            assert!(
+                                prefix_rows > 0,
+                                "D={dim} {isa:?}: the prefix tier was not read"
+                            );
+                        }
+                        if realistic && dim == 256 {
+                            // A small memory (2,400 entries, the first blocks of each task
+                            // unpruned): the bench measures the large ones.
+                            assert!(
+                                (bytes_with as f64) < 0.85 * bytes_without as f64,
+                                "D={dim} {dtype} compact={compact}: {bytes_with} bytes with the prefix, {bytes_without} without"
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// Pruning is certified: on pooled features (where it skips most rows) and on random
@@ -1256,6 +1581,32 @@ mod tests {
                 },
                 64,
             );
+        }
+    }
+
+    /// The whole suite (near-ties, floors, duplicates included) with the rotated-prefix tier
+    /// built for every memory, however small (this CPU's best int8 kernel; the kernels are
+    /// compared with each other above).
+    #[test]
+    fn conformance_with_the_prefix_tier() {
+        {
+            let isa = CompactIsa::detect();
+            conformance::run_all(&mut |m| {
+                let b = CpuBackend::new(
+                    m,
+                    CpuOptions {
+                        threads: 2,
+                        parallel_min_bytes: 0,
+                        compact_isa: Some(isa),
+                        prefix_min_entries: 0,
+                        prefix_min_dim: 0,
+                        ..CpuOptions::default()
+                    },
+                )
+                .unwrap();
+                assert!(b.has_prefix());
+                Box::new(b)
+            });
         }
     }
 
