@@ -62,6 +62,10 @@ const PROJECT_ROWS: usize = 2048;
 /// it the bound is too loose to rule rows out (random views), and reading the prefix would only
 /// add bytes. A choice of speed, not of correctness.
 pub const MAX_TAIL_PRODUCT: f64 = 0.1;
+/// A view whose sampled rows have a median `t_x` above this gets no prefix rows (random
+/// views: the basis sees little of them, so no query could use the tier); its queries never
+/// use the tier.
+pub const MAX_MEDIAN_TAIL: f64 = 0.5;
 
 /// Per-row record of the prefix tier (24 bytes, beside the `WIDTH` codes).
 #[repr(C)]
@@ -277,10 +281,33 @@ impl PrefixTier {
                 0.5 * (gram32[(i, j)] as f64 + gram32[(j, i)] as f64)
             });
             let basis = basis_from_gram(&gram, p, d);
-            // Every row's projection and record.
             let bt = MatRef::from_row_major_slice(&basis, p, d).transpose();
-            let mut y = vec![0f32; PROJECT_ROWS * p];
+            // The sample's tails first: a view the basis does not fit gets no rows.
+            let mut y = vec![0f32; PROJECT_ROWS.max(rows) * p];
+            let mut scratch = vec![0i8; WIDTH];
             let mut tails = Vec::with_capacity(entries);
+            if rows > 0 {
+                let x = MatRef::from_row_major_slice(&sample, rows, d);
+                let dst = MatMut::from_row_major_slice_mut(&mut y[..rows * p], rows, p);
+                faer::linalg::matmul::matmul(dst, Accum::Replace, x, bt, 1.0f32, par);
+                for i in 0..rows {
+                    let r = row_record(
+                        &sample[i * d..(i + 1) * d],
+                        &y[i * p..(i + 1) * p],
+                        &mut scratch,
+                    );
+                    tails.push(r.tail as f64);
+                }
+            }
+            tails.sort_unstable_by(|a, b| a.total_cmp(b));
+            let sample_median = tails.get(tails.len() / 2).copied().unwrap_or(f64::INFINITY);
+            tails.clear();
+            if !(sample_median <= MAX_MEDIAN_TAIL) {
+                median_tail.push(f64::INFINITY);
+                bases.push(basis);
+                continue;
+            }
+            // Every row's projection and record.
             for shard in 0..memory.shards() {
                 let rows = memory.block(shard, v);
                 let n = block_rows(&rows, d);
@@ -330,7 +357,12 @@ impl PrefixTier {
         WIDTH + std::mem::size_of::<PrefixRecord>()
     }
 
-    /// The median `t_x` of view `v`'s rows.
+    /// Whether view `v` has prefix rows (see [`MAX_MEDIAN_TAIL`]).
+    pub fn has_view(&self, v: usize) -> bool {
+        self.median_tail[v].is_finite()
+    }
+
+    /// The median `t_x` of view `v`'s rows (infinite without rows).
     pub fn median_tail(&self, v: usize) -> f64 {
         self.median_tail[v]
     }
@@ -596,6 +628,36 @@ mod tests {
             );
             assert!(tight * 10 >= total * 9, "{tight} of {total} tight");
         }
+    }
+
+    /// Random unit views (no low-rank structure): the basis sees about `P / D` of each row, so
+    /// the tier keeps no rows for them; pooled features keep every view.
+    #[test]
+    fn random_views_get_no_prefix_rows() {
+        let d = 256;
+        let ts = synthetic::trajectories(&synthetic::Spec {
+            trajectories: 4,
+            steps: 300,
+            views: 2,
+            dim: d,
+            noise: 1.0,
+            seed: 5,
+            ..Default::default()
+        });
+        let opts = BuildOptions {
+            chunk_steps: 4,
+            dtype: Dtype::F16,
+            shard_entries: None,
+            compact: false,
+        };
+        let memory = Memory::build(&ts, opts).unwrap();
+        let tier = PrefixTier::build(&memory, 1);
+        assert!(!tier.has_view(0) && !tier.has_view(1));
+        let mut codes = vec![0u8; WIDTH];
+        let q = synthetic::unit_queries(1, 2, d, 9).0;
+        assert!(!tier.query(0, &q[..d], &mut codes).selective);
+        let tier = PrefixTier::build(&pooled_memory(d, Dtype::F16), 1);
+        assert!(tier.has_view(0) && tier.has_view(1));
     }
 
     /// Kernels agree with the portable one on the prefix codes.

@@ -32,7 +32,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 use half::f16;
 use rayon::prelude::*;
 
-use super::simd::{score_rows_f16, score_rows_f32, Combine, Isa};
+use super::simd::{prefetch, score_rows_f16, score_rows_f32, Combine, Isa};
 use super::{Hit, RetrievalBackend, RetrievalError, Scope, TopK};
 use crate::compact::{self, CompactIsa, QueryBound};
 use crate::memory::{Memory, ViewRows};
@@ -671,7 +671,14 @@ impl Rows<'_> {
             score_view(memory, isa, shard, v, qv, row0, &mut scores[..n], combine);
             n as u64
         } else {
-            for &r in alive {
+            let block = memory.block(shard, v);
+            let (d, size) = (qv.len(), memory.dtype().size());
+            for (j, &r) in alive.iter().enumerate() {
+                // The next survivor's row, while this one is scored.
+                if let Some(&next) = alive.get(j + 1) {
+                    let at = (row0 + next as usize) * d;
+                    prefetch(block.bytes()[at * size..].as_ptr(), d * size);
+                }
                 let r = r as usize;
                 score_view(
                     memory,
@@ -789,6 +796,10 @@ fn scan_task(
                     for j in 0..m {
                         let r = alive[j] as usize;
                         let at = row0 + r;
+                        if j + 1 < m {
+                            let next = (row0 + alive[j + 1] as usize) * w;
+                            prefetch(rows.codes[next..].as_ptr() as *const u8, w);
+                        }
                         compact::dots(
                             cp.isa,
                             qc,

@@ -142,6 +142,27 @@ pub fn dot_f32_scalar(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
+/// Asks for the cache lines of `bytes` bytes from `p` (at most 32 lines): a hint for a row that
+/// will be read next, when rows are read one at a time out of order (survivors of pruning),
+/// where the hardware prefetchers cannot guess the address. A prefetch never faults, whatever
+/// the address; elsewhere than x86-64 this does nothing.
+#[inline(always)]
+pub fn prefetch(p: *const u8, bytes: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        for l in 0..bytes.div_ceil(64).min(32) {
+            // SAFETY: a prefetch only hints the cache; it reads nothing and never faults.
+            #[allow(unused_unsafe)]
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(l * 64) as *const i8)
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (p, bytes);
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{apply, Combine};
