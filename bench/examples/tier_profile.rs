@@ -22,6 +22,7 @@ fn main() -> anyhow::Result<()> {
     let prefix = args.get(5).is_none_or(|s| s != "no-prefix");
     let memory = Arc::new(pooled_memory(n, 3, 1024, Dtype::F16, 42, true)?);
     let stream = pooled_stream(&memory, 42);
+    let opened = Instant::now();
     let backend = CpuBackend::new(
         memory.clone(),
         CpuOptions {
@@ -32,7 +33,11 @@ fn main() -> anyhow::Result<()> {
             ..CpuOptions::default()
         },
     )?;
-    eprintln!("backend ready (prefix tier: {})", backend.has_prefix());
+    eprintln!(
+        "backend opened in {:.2} s (prefix tier: {})",
+        opened.elapsed().as_secs_f64(),
+        backend.has_prefix()
+    );
     let config = MonitorConfig {
         views: memory.views(),
         chunk_steps: memory.chunk_steps(),

@@ -42,6 +42,7 @@
 
 use bytemuck::{Pod, Zeroable};
 use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
+use rayon::prelude::*;
 
 use crate::compact::{self, CompactIsa, QueryBound};
 use crate::memory::{Memory, ViewRows};
@@ -311,27 +312,39 @@ impl PrefixTier {
             for shard in 0..memory.shards() {
                 let rows = memory.block(shard, v);
                 let n = block_rows(&rows, d);
-                let block = &mut blocks[shard * c + v];
-                block.codes = vec![0i8; n * WIDTH];
-                block.records = Vec::with_capacity(n);
-                let mut r0 = 0;
-                while r0 < n {
-                    let m = PROJECT_ROWS.min(n - r0);
-                    widen(&rows, d, r0, m, &mut buf);
-                    let x = MatRef::from_row_major_slice(&buf, m, d);
-                    let dst = MatMut::from_row_major_slice_mut(&mut y[..m * p], m, p);
-                    faer::linalg::matmul::matmul(dst, Accum::Replace, x, bt, 1.0f32, par);
-                    for i in 0..m {
-                        let rec = row_record(
-                            &buf[i * d..(i + 1) * d],
-                            &y[i * p..(i + 1) * p],
-                            &mut block.codes[(r0 + i) * WIDTH..(r0 + i + 1) * WIDTH],
-                        );
-                        tails.push(rec.tail as f64);
-                        block.records.push(rec);
-                    }
-                    r0 += m;
-                }
+                let mut codes = vec![0i8; n * WIDTH];
+                let mut records = vec![PrefixRecord::zeroed(); n];
+                // Runs of rows in parallel (the caller's rayon pool), one product each.
+                codes
+                    .par_chunks_mut(PROJECT_ROWS * WIDTH)
+                    .zip(records.par_chunks_mut(PROJECT_ROWS))
+                    .enumerate()
+                    .for_each_init(
+                        || (Vec::new(), vec![0f32; PROJECT_ROWS * p]),
+                        |(buf, y), (ci, (cs, rs))| {
+                            let (r0, m) = (ci * PROJECT_ROWS, rs.len());
+                            widen(&rows, d, r0, m, buf);
+                            let x = MatRef::from_row_major_slice(buf, m, d);
+                            let dst = MatMut::from_row_major_slice_mut(&mut y[..m * p], m, p);
+                            faer::linalg::matmul::matmul(
+                                dst,
+                                Accum::Replace,
+                                x,
+                                bt,
+                                1.0f32,
+                                Par::Seq,
+                            );
+                            for (i, r) in rs.iter_mut().enumerate() {
+                                *r = row_record(
+                                    &buf[i * d..(i + 1) * d],
+                                    &y[i * p..(i + 1) * p],
+                                    &mut cs[i * WIDTH..(i + 1) * WIDTH],
+                                );
+                            }
+                        },
+                    );
+                tails.extend(records.iter().map(|r| r.tail as f64));
+                blocks[shard * c + v] = PrefixBlock { codes, records };
             }
             tails.sort_unstable_by(|a, b| a.total_cmp(b));
             median_tail.push(tails.get(tails.len() / 2).copied().unwrap_or(f64::INFINITY));
