@@ -303,7 +303,7 @@ impl PrefixTier {
             tails.sort_unstable_by(|a, b| a.total_cmp(b));
             let sample_median = tails.get(tails.len() / 2).copied().unwrap_or(f64::INFINITY);
             tails.clear();
-            if !(sample_median <= MAX_MEDIAN_TAIL) {
+            if sample_median.is_nan() || sample_median > MAX_MEDIAN_TAIL {
                 median_tail.push(f64::INFINITY);
                 bases.push(basis);
                 continue;
