@@ -21,19 +21,22 @@ fn monitor(memory: &Arc<engine::Memory>, start: Mode) -> Monitor {
 }
 
 fn monitor_with(memory: &Arc<engine::Memory>, start: Mode, prune: bool) -> Monitor {
-    monitor_tiered(memory, start, prune, true)
+    monitor_tiered(memory, start, prune, true, true)
 }
 
-/// `compact`: use the memory's int8 tier (when it has one) in pruned scans.
+/// `compact`: use the memory's int8 tier (when it has one) in pruned scans; `prefix`: derive and
+/// use the rotated-prefix tier (`engine::prefix`).
 fn monitor_tiered(
     memory: &Arc<engine::Memory>,
     start: Mode,
     prune: bool,
     compact: bool,
+    prefix: bool,
 ) -> Monitor {
     let options = CpuOptions {
         prune,
         compact,
+        prefix,
         ..CpuOptions::default()
     };
     let backend = CpuBackend::new(memory.clone(), options).expect("backend");
@@ -88,7 +91,8 @@ fn global_query(c: &mut Criterion) {
 /// Certified pruning with warm starts (issue 13) against the full scan, f16, on random views
 /// and on pooled features along a 30 Hz stream (`bench::pooled_stream`): each iteration
 /// evaluates the next query of the stream, so the warm start sees real temporal coherence.
-/// Memories carry the compact int8 tier; `pruned+int8` scans it first, `pruned` does not.
+/// Memories carry the compact int8 tier; `pruned+prefix+int8` scans the rotated-prefix tier and
+/// then the int8 codes first, `pruned+int8` the int8 codes only, `pruned` neither.
 fn pruned_global_query(c: &mut Criterion) {
     let sizes = sizes();
     let mut group = c.benchmark_group("pruned_global_query");
@@ -102,12 +106,13 @@ fn pruned_global_query(c: &mut Criterion) {
             });
             let stream = bench::pooled_stream(&memory, 42);
             let data = if pooled { "pooled" } else { "random" };
-            for (prune, compact, name) in [
-                (true, true, "pruned+int8"),
-                (true, false, "pruned"),
-                (false, false, "full"),
+            for (prune, compact, prefix, name) in [
+                (true, true, true, "pruned+prefix+int8"),
+                (true, true, false, "pruned+int8"),
+                (true, false, false, "pruned"),
+                (false, false, false, "full"),
             ] {
-                let mut mon = monitor_tiered(&memory, Mode::Operator, prune, compact);
+                let mut mon = monitor_tiered(&memory, Mode::Operator, prune, compact, prefix);
                 let i = std::cell::Cell::new(0usize);
                 group.bench_function(format!("{data}/{name}/N={n}"), |b| {
                     b.iter_batched(
