@@ -72,7 +72,7 @@ pub struct QueryBound {
 }
 
 /// Rounds a non-negative f64 up to an f32 that is at least as large.
-fn up_f32(x: f64) -> f32 {
+pub(crate) fn up_f32(x: f64) -> f32 {
     let x = x * (1.0 + 1e-12);
     let f = x as f32;
     if (f as f64) < x {

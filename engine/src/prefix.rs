@@ -44,7 +44,7 @@ use bytemuck::{Pod, Zeroable};
 use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
 use rayon::prelude::*;
 
-use crate::compact::{self, CompactIsa, QueryBound};
+use crate::compact::{self, up_f32, CompactIsa, QueryBound};
 use crate::memory::{Memory, ViewRows};
 
 /// Components of the prefix (`P`) when `D` is larger.
@@ -138,17 +138,6 @@ fn gamma64(n: usize) -> f64 {
 /// `gamma_n` of f32.
 fn gamma32(n: usize) -> f64 {
     compact::f32_dot_gamma(n.saturating_sub(1))
-}
-
-/// Rounds a non-negative f64 up to an f32 that is at least as large.
-fn up_f32(x: f64) -> f32 {
-    let x = x * (1.0 + 1e-12);
-    let f = x as f32;
-    if (f as f64) < x {
-        f.next_up()
-    } else {
-        f
-    }
 }
 
 /// Rows `r0..r0 + n` of `rows` (`D` wide), widened to f32 into `out`.
