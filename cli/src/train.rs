@@ -48,6 +48,19 @@ pub struct TrainArgs {
     /// Random image shift in pixels (augmentation; 0 = off).
     #[arg(long, default_value_t = 4)]
     augment_shift: usize,
+    /// Channels of the backbone's first convolution (a multiple of 8; default 16). Not with
+    /// --init, which keeps the package's sizes.
+    #[arg(long, conflicts_with = "init")]
+    backbone_width: Option<usize>,
+    /// Transformer width (a multiple of the 4 heads; default 128). Not with --init.
+    #[arg(long, conflicts_with = "init")]
+    d_model: Option<usize>,
+    /// Transformer feed-forward width (default 512). Not with --init.
+    #[arg(long, conflicts_with = "init")]
+    ff: Option<usize>,
+    /// Transformer blocks per stack (ACT: encoder and decoder each; default 2). Not with --init.
+    #[arg(long, conflicts_with = "init")]
+    layers: Option<usize>,
     /// Leave out idle steps: neither the action nor the joint and gripper positions moved by more
     /// than this (rad, m) since the step before, as in an operator's pause (0 keeps every step).
     #[arg(long, default_value_t = 1e-3)]
@@ -87,6 +100,13 @@ pub fn run(a: TrainArgs) -> Result<()> {
     o.horizon = a.horizon;
     o.embedding_dim = a.embedding_dim;
     o.augment_shift = a.augment_shift;
+    let d = training::NetworkSize::default();
+    o.size = training::NetworkSize {
+        width: a.backbone_width.unwrap_or(d.width),
+        d_model: a.d_model.unwrap_or(d.d_model),
+        ff: a.ff.unwrap_or(d.ff),
+        layers: a.layers.unwrap_or(d.layers),
+    };
     o.idle_tolerance = a.idle_tolerance;
     o.threads = a.threads;
     if let Some(p) = a.python {

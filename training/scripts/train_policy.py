@@ -343,6 +343,10 @@ def main():
         cfg = json.load(f)
     torch.manual_seed(cfg["seed"])
     torch.use_deterministic_algorithms(True)
+    # Deterministic mode also fills every new uninitialised tensor with NaN (a check for code
+    # that reads memory before writing it); at these sizes that fill is a tenth of a step.
+    # Nothing here reads memory it did not write, so the results are the same without it.
+    torch.utils.deterministic.fill_uninitialized_memory = False
     torch.set_num_threads(cfg["threads"])
     gen = torch.Generator().manual_seed(cfg["seed"] + 1)
 
@@ -364,8 +368,10 @@ def main():
     if cfg.get("init"):
         model.load_state_dict(load_file(cfg["init"]), strict=True)
     params = sum(p.numel() for p in model.parameters())
+    # foreach: the multi-tensor update (the default on GPUs), a quarter of the per-tensor
+    # loop's overhead over these networks' many small tensors.
     opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], betas=(0.95, 0.999),
-                            weight_decay=cfg["weight_decay"])
+                            weight_decay=cfg["weight_decay"], foreach=True)
     warmup = cfg["warmup"]
 
     def lr_at(k):
@@ -429,7 +435,7 @@ def main():
                 loss = F.mse_loss(pred, target - noise)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True)
         opt.step()
         value = loss.item()
         if not math.isfinite(value):

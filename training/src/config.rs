@@ -79,6 +79,8 @@ pub struct TrainOptions {
     pub embedding_dim: usize,
     /// Random image shift in pixels (DrQ-style augmentation; 0 = off).
     pub augment_shift: usize,
+    /// The networks' sizes of a run from scratch (`--init` keeps the package's own).
+    pub size: NetworkSize,
     /// Idle steps (neither the action nor the positions moved by more than this since the step
     /// before) are left out of the training set ([`crate::data::idle_steps`]); 0 keeps every
     /// step.
@@ -110,6 +112,7 @@ impl TrainOptions {
             horizon: 40,
             embedding_dim: 64,
             augment_shift: 4,
+            size: NetworkSize::default(),
             idle_tolerance: 1e-3,
             threads: 0,
             python: std::env::var_os("AUTOINTERVENE_PYTHON")
@@ -117,6 +120,34 @@ impl TrainOptions {
                 .unwrap_or_else(|| PathBuf::from("python3")),
             log_every: 10,
             force: false,
+        }
+    }
+}
+
+/// The sizes of the networks a run from scratch builds: the backbone's first width, the
+/// transformer's width, feed-forward width and depth (ACT: encoder and decoder blocks each; the
+/// denoiser / velocity transformer: its blocks, and the observation encoder's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NetworkSize {
+    /// Channels of the backbone's first convolution.
+    pub width: usize,
+    /// Transformer width (a multiple of the 4 heads).
+    pub d_model: usize,
+    /// Feed-forward width.
+    pub ff: usize,
+    /// Transformer blocks of each stack.
+    pub layers: usize,
+}
+
+impl Default for NetworkSize {
+    /// 16 backbone channels; transformers of width 128, feed-forward 512, 2 blocks each
+    /// (979 k parameters for ACT at 48x64 input).
+    fn default() -> NetworkSize {
+        NetworkSize {
+            width: 16,
+            d_model: 128,
+            ff: 512,
+            layers: 2,
         }
     }
 }
@@ -169,13 +200,13 @@ impl Architecture {
             action_dim: crate::ACTION_DIM,
             horizon: opts.horizon,
             embedding_dim: opts.embedding_dim,
-            width: 16,
+            width: opts.size.width,
             keypoints: 32,
-            d_model: 128,
+            d_model: opts.size.d_model,
             heads: 4,
-            ff: 512,
-            enc_layers: 2,
-            dec_layers: 2,
+            ff: opts.size.ff,
+            enc_layers: opts.size.layers,
+            dec_layers: opts.size.layers,
         }
     }
 
@@ -193,6 +224,18 @@ impl Architecture {
         }
         if self.horizon == 0 {
             return Err("horizon must be positive".into());
+        }
+        if self.width == 0 || !self.width.is_multiple_of(8) {
+            return Err(format!(
+                "backbone width {} must be a positive multiple of 8 (GroupNorm groups)",
+                self.width
+            ));
+        }
+        if self.ff == 0 || self.enc_layers == 0 || self.dec_layers == 0 {
+            return Err(format!(
+                "feed-forward {} and blocks {}/{} must be positive",
+                self.ff, self.enc_layers, self.dec_layers
+            ));
         }
         if self.heads == 0
             || !self.d_model.is_multiple_of(self.heads)
