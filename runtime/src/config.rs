@@ -41,6 +41,10 @@ pub enum Capture {
     /// renders at every capture, and rendering is most of a rollout's time there; the rollout
     /// itself is the same either way (a frame is taken from the state of its step).
     OnDemand,
+    /// As `on_demand`, and at every step under operator authority: the recording holds the
+    /// frames of every step of its operator intervals, which is what `segments extract` needs
+    /// from a collection (the steps under the policy are not trained on).
+    OperatorSteps,
 }
 
 /// Who is in control when an episode starts.

@@ -419,6 +419,7 @@ impl Loop {
             for s in first..=step {
                 self.begin_step(parts, &mut ep, s, now);
                 if s < step {
+                    self.capture_operator_step(parts, &mut ep, now);
                     self.record_step(parts.rig, &mut ep, now, &state);
                 }
             }
@@ -426,6 +427,7 @@ impl Loop {
             self.request(parts, &mut ep, now, &state, simulated);
             self.collect(parts.rig, &mut ep, now, &state, simulated);
             if step >= first {
+                self.capture_operator_step(parts, &mut ep, now);
                 self.record_step(parts.rig, &mut ep, now, &state);
             }
             let submitted = self.submit(parts.rig, &mut ep, now);
@@ -684,6 +686,18 @@ impl Loop {
             ep.step_wall.push(ep.wall0.elapsed());
         }
         if self.cfg.runtime.capture == Capture::EveryStep {
+            self.capture(parts, ep, now);
+        }
+    }
+
+    /// With `capture = "operator_steps"`: the frames of a step recorded under operator
+    /// authority, if nothing captured them yet (taken from the state of the step, as at its
+    /// start: nothing has moved since it began).
+    fn capture_operator_step(&mut self, parts: &mut Parts<'_>, ep: &mut Episode, now: Duration) {
+        if self.cfg.runtime.capture == Capture::OperatorSteps
+            && ep.authority == Authority::Operator
+            && ep.captured != ep.step
+        {
             self.capture(parts, ep, now);
         }
     }

@@ -170,13 +170,16 @@ pub fn extract(
             rec.end.outcome
         )));
     }
-    rec.require_frames_every_step("an intervention segment")?;
+    let intervals = intervals(rec)?;
+    for iv in &intervals {
+        rec.require_frames_of(iv.first_step..iv.end_step, "an intervention segment")?;
+    }
     std::fs::create_dir_all(out_dir).map_err(|source| RecordingError::Io {
         path: out_dir.display().to_string(),
         source,
     })?;
     let mut out = Vec::new();
-    for iv in intervals(rec)? {
+    for iv in intervals {
         if iv.end_step - iv.first_step < options.min_steps {
             continue;
         }

@@ -673,41 +673,74 @@ impl Recording {
     /// and `what` needed them: a memory, a training set or a segment built from it would
     /// otherwise pair steps with another step's images.
     pub fn require_frames_every_step(&self, what: &str) -> Result<(), RecordingError> {
-        let mut sets = self.frame_sets.iter().map(|f| f.step);
-        let missing = self.steps.iter().find(|s| sets.next() != Some(s.step));
-        match missing {
-            None if self.frame_sets.len() == self.steps.len() => Ok(()),
-            _ => {
-                // The recorded configuration is `DeployConfig::to_toml`'s text; one that
-                // does not parse (a foreign writer) just gets no hint.
-                let captured_on_demand = toml::from_str::<toml::Table>(&self.start.config)
-                    .ok()
-                    .and_then(|t| {
-                        let capture = t.get("runtime")?.get("capture")?.clone();
-                        capture.try_into::<crate::config::Capture>().ok()
-                    })
-                    == Some(crate::config::Capture::OnDemand);
-                Err(RecordingError::Unfit {
-                    path: self.path.display().to_string(),
-                    reason: format!(
-                        "{what} needs the camera frames of every step, and this recording has \
-                         {} frame sets for {} steps{}{}",
-                        self.frame_sets.len(),
-                        self.steps.len(),
-                        missing.map_or(String::new(), |s| format!(
-                            " (the first step without its own: {})",
-                            s.step
-                        )),
-                        if captured_on_demand {
-                            "; it was captured on demand ([runtime] capture = \"on_demand\"): \
-                             record with capture = \"every_step\""
-                        } else {
-                            ""
-                        }
-                    ),
-                })
+        self.require_frames_of(0..u64::MAX, what)
+    }
+
+    /// [`require_frames_every_step`](Self::require_frames_every_step) for the recorded steps
+    /// in `steps` only (an operator interval of a collection captured with
+    /// `capture = "operator_steps"`).
+    pub fn require_frames_of(&self, steps: Range<u64>, what: &str) -> Result<(), RecordingError> {
+        let mut sets = self
+            .frame_sets
+            .iter()
+            .map(|f| f.step)
+            .filter(|s| steps.contains(s))
+            .peekable();
+        let mut wanted = self.steps.iter().filter(|s| steps.contains(&s.step));
+        let (mut have, mut need) = (0usize, 0usize);
+        let mut missing = None;
+        for s in wanted.by_ref() {
+            need += 1;
+            // Frame sets are in step order, one per captured step.
+            while sets.peek().is_some_and(|f| *f < s.step) {
+                sets.next();
+                have += 1;
+            }
+            if sets.peek() == Some(&s.step) {
+                sets.next();
+                have += 1;
+            } else if missing.is_none() {
+                missing = Some(s.step);
             }
         }
+        have += sets.count();
+        if missing.is_none() && have == need {
+            return Ok(());
+        }
+        // The recorded configuration is `DeployConfig::to_toml`'s text; one that does not
+        // parse (a foreign writer) just gets no hint.
+        let capture = toml::from_str::<toml::Table>(&self.start.config)
+            .ok()
+            .and_then(|t| {
+                let capture = t.get("runtime")?.get("capture")?.clone();
+                capture.try_into::<crate::config::Capture>().ok()
+            });
+        let hint = match capture {
+            Some(crate::config::Capture::OnDemand) => {
+                "; it was captured on demand ([runtime] capture = \"on_demand\"): record with \
+                 capture = \"every_step\""
+            }
+            Some(crate::config::Capture::OperatorSteps) => {
+                "; it was captured at the operator's steps only ([runtime] capture = \
+                 \"operator_steps\"): record with capture = \"every_step\""
+            }
+            _ => "",
+        };
+        Err(RecordingError::Unfit {
+            path: self.path.display().to_string(),
+            reason: format!(
+                "{what} needs the camera frames of every step{}, and this recording has {have} \
+                 frame sets for {need} steps{}{hint}",
+                if steps == (0..u64::MAX) {
+                    String::new()
+                } else {
+                    format!(" in {}..{}", steps.start, steps.end)
+                },
+                missing.map_or(String::new(), |s| format!(
+                    " (the first step without its own: {s})"
+                )),
+            ),
+        })
     }
 
     /// Demonstration, rollout or segment.
