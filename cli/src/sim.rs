@@ -292,6 +292,10 @@ pub struct DemosArgs {
     /// times the number wanted).
     #[arg(long)]
     pub max_attempts: Option<u64>,
+    /// Episodes recorded at once (each worker its own simulator; the kept set is the same as
+    /// with one).
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
     /// The output directory.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -326,6 +330,7 @@ fn demos(a: DemosArgs) -> Result<()> {
     if a.config.is_none() {
         cfg.runtime.time_limit_s = a.scene.task.time_limit_s();
     }
+    let jobs = a.jobs.max(1);
     for (set, wanted, first) in [
         ("train", a.episodes, a.first_episode),
         ("calibration", a.calibration, CALIBRATION_EPISODES),
@@ -334,55 +339,134 @@ fn demos(a: DemosArgs) -> Result<()> {
             continue;
         }
         let dir = a.out.join(set);
-        let sink = McapSink::new(&dir, DEMO_PREFIX, WriterOptions::default())?;
-        let mut lp = Loop::new(cfg.clone(), None, Box::new(sink), true);
         let attempts = a.max_attempts.unwrap_or(3 * wanted);
-        let (mut kept, mut tried) = (0, 0);
-        while kept < wanted {
-            if tried >= attempts {
-                lp.finish()?;
-                bail!(
-                    "{set}: only {kept} of {wanted} demonstrations succeeded in {tried} episodes"
-                );
-            }
-            let index = first + tried;
-            tried += 1;
-            // A fresh rig per episode (see `run_rollouts`).
-            let (mut env, mut rig) =
-                sim::build(&a.scene.config()).context("building the simulated rig")?;
-            let mut expert = env.expert(ExpertMode::Demo);
-            let mut parts = Parts {
-                env: &mut env,
-                rig: &mut rig,
-                operator: &mut expert,
-            };
-            let s = lp.run_episode(&mut parts, index)?;
-            let path = dir.join(format!("{DEMO_PREFIX}-{index:06}.mcap"));
-            if s.end.outcome == Outcome::Success {
-                kept += 1;
-                tracing::info!(
-                    "{set} {kept}/{wanted}: {} ({} steps)",
-                    path.display(),
-                    s.end.steps
-                );
-            } else {
-                std::fs::remove_file(&path).with_context(|| {
-                    format!("removing the failed demonstration {}", path.display())
-                })?;
-                tracing::warn!(
-                    "{set}: episode {index} ended {:?} ({}); not kept",
-                    s.end.outcome,
-                    s.end.judged_by
-                );
-            }
+        let (kept, tried) = record_demos(&a.scene, &cfg, &dir, set, wanted, first, attempts, jobs)?;
+        if kept < wanted {
+            bail!("{set}: only {kept} of {wanted} demonstrations succeeded in {tried} episodes");
         }
-        lp.finish()?;
         println!(
             "{}: {kept} demonstrations ({tried} episodes)",
             dir.display()
         );
     }
     Ok(())
+}
+
+/// Records the demonstrations of one set into `dir` on `jobs` workers: episodes `first`,
+/// `first + 1`, ... (at most `attempts` of them) until `wanted` have succeeded. The kept set is
+/// the first `wanted` successes in episode order, the one a single worker keeps: workers take
+/// the next episode nobody has started while fewer than `wanted` have succeeded, and successes
+/// past the `wanted`-th (finished by a worker that had started before the count was reached)
+/// are deleted with the failures. Returns (kept, episodes counted in that order).
+#[allow(clippy::too_many_arguments)]
+fn record_demos(
+    scene: &SceneArgs,
+    cfg: &DeployConfig,
+    dir: &Path,
+    set: &str,
+    wanted: u64,
+    first: u64,
+    attempts: u64,
+    jobs: usize,
+) -> Result<(u64, u64)> {
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use std::sync::Mutex;
+    let next = AtomicU64::new(0);
+    let stop = AtomicBool::new(false);
+    // (episode offset, success) of every finished episode.
+    let done: Mutex<Vec<(u64, bool)>> = Mutex::new(Vec::new());
+    let successes = AtomicU64::new(0);
+    let worker = || -> Result<()> {
+        let sink = McapSink::new(dir, DEMO_PREFIX, WriterOptions::default())?;
+        let mut lp = Loop::new(cfg.clone(), None, Box::new(sink), true);
+        let r = (|| -> Result<()> {
+            loop {
+                if stop.load(Ordering::SeqCst) || successes.load(Ordering::SeqCst) >= wanted {
+                    return Ok(());
+                }
+                let k = next.fetch_add(1, Ordering::SeqCst);
+                if k >= attempts {
+                    return Ok(());
+                }
+                let index = first + k;
+                // A fresh rig per episode (see `run_rollouts`).
+                let (mut env, mut rig) =
+                    sim::build(&scene.config()).context("building the simulated rig")?;
+                let mut expert = env.expert(ExpertMode::Demo);
+                let mut parts = Parts {
+                    env: &mut env,
+                    rig: &mut rig,
+                    operator: &mut expert,
+                };
+                let s = lp.run_episode(&mut parts, index)?;
+                let ok = s.end.outcome == Outcome::Success;
+                if ok {
+                    let n = successes.fetch_add(1, Ordering::SeqCst) + 1;
+                    tracing::info!(
+                        "{set}: episode {index} succeeded ({} steps; {n} so far)",
+                        s.end.steps
+                    );
+                } else {
+                    tracing::warn!(
+                        "{set}: episode {index} ended {:?} ({}); not kept",
+                        s.end.outcome,
+                        s.end.judged_by
+                    );
+                }
+                done.lock().expect("not poisoned").push((k, ok));
+            }
+        })();
+        if r.is_err() {
+            stop.store(true, Ordering::SeqCst);
+        }
+        let f = lp.finish().map_err(anyhow::Error::from);
+        r.and(f)
+    };
+    let results: Vec<Result<()>> = if jobs == 1 {
+        vec![worker()]
+    } else {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..jobs)
+                .map(|j| {
+                    std::thread::Builder::new()
+                        .name(format!("demos-{j}"))
+                        .spawn_scoped(scope, &worker)
+                })
+                .collect::<std::io::Result<_>>()?;
+            Ok::<_, anyhow::Error>(
+                handles
+                    .into_iter()
+                    .enumerate()
+                    .map(|(j, h)| {
+                        h.join().unwrap_or_else(|_| {
+                            Err(anyhow::anyhow!("demonstration worker {j} panicked"))
+                        })
+                    })
+                    .collect(),
+            )
+        })?
+    };
+    for r in results {
+        r?;
+    }
+    let mut done = done.into_inner().expect("not poisoned");
+    done.sort_unstable();
+    let (mut kept, mut tried) = (0, 0);
+    for (k, ok) in done {
+        let path = dir.join(format!("{DEMO_PREFIX}-{:06}.mcap", first + k));
+        if ok && kept < wanted {
+            kept += 1;
+            tried = k + 1;
+            tracing::info!("{set} {kept}/{wanted}: {}", path.display());
+        } else {
+            if kept < wanted {
+                tried = k + 1;
+            }
+            std::fs::remove_file(&path)
+                .with_context(|| format!("removing the unkept demonstration {}", path.display()))?;
+        }
+    }
+    Ok((kept, tried))
 }
 
 /// A policy under its monitor, ready for the loop, and the expert's role beside it.
