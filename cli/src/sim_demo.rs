@@ -18,7 +18,9 @@
 //!   the memory rebuilt with the new encoder over the demonstrations and every retained
 //!   segment, recalibration on the fixed calibration set, evaluation, and (before the last
 //!   round) the next collection;
-//! * `additional-full-data/` — trained from scratch on the 40 demonstrations;
+//! * `additional-full-data/` — the initial policy fine-tuned on the 40 demonstrations for as
+//!   many steps as the intervention rounds together (`--additional-from-scratch`: trained
+//!   from scratch as Initial);
 //! * `results.json`, `results.md` — the table: success with 95% Wilson intervals and the
 //!   recorded control-data time (demonstrations for Initial and Additional Full Data, the
 //!   cumulative retained operator-control time for the intervention methods).
@@ -72,6 +74,15 @@ pub struct DemoArgs {
     /// Network input size HxW (default 48x64).
     #[arg(long)]
     pub image: Option<String>,
+    /// Transformer width of the networks trained from scratch (`train --d-model`; default 64).
+    #[arg(long)]
+    pub d_model: Option<u64>,
+    /// Their transformer feed-forward width (`train --ff`; default 256).
+    #[arg(long)]
+    pub ff: Option<u64>,
+    /// Their transformer blocks per stack (`train --layers`; default 1).
+    #[arg(long)]
+    pub layers: Option<u64>,
     /// Random image shift of the training augmentation, pixels (default 2).
     #[arg(long)]
     pub augment_shift: Option<u64>,
@@ -84,9 +95,19 @@ pub struct DemoArgs {
     /// Leave out "Additional Full Data".
     #[arg(long)]
     pub no_additional: bool,
+    /// Train "Additional Full Data" from scratch for --steps (as Initial) instead of
+    /// fine-tuning the initial policy on the 40 demonstrations for as many steps as the
+    /// intervention rounds together.
+    #[arg(long)]
+    pub additional_from_scratch: bool,
     /// Episode time limit, seconds (default: the task's, 60 s Transfer, 90 s the others).
     #[arg(long)]
     pub time_limit_s: Option<f64>,
+    /// Time limit of the unassisted evaluations, seconds (default 40: successes of the
+    /// policies trained here take 11-15 s, rarely up to 36 s, and a failure otherwise runs to
+    /// the limit; the collections keep the episode time limit).
+    #[arg(long)]
+    pub eval_time_limit_s: Option<f64>,
     /// A few-minute run of every stage at toy sizes (CI): 3+2 demonstrations, 1 extra, 48x64
     /// cameras, 24x32 network input, 40 training steps, 2 evaluation rollouts, 30 s episodes,
     /// one round.
@@ -115,6 +136,15 @@ pub const DEFAULT_CONFIG: &str = include_str!("../../examples/sim.toml");
 fn old_shift() -> u64 {
     4
 }
+fn old_d_model() -> u64 {
+    128
+}
+fn old_ff() -> u64 {
+    512
+}
+fn old_layers() -> u64 {
+    2
+}
 
 /// Resolved sizes.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -133,6 +163,14 @@ struct Plan {
     /// Training augmentation shift (pixels); plans written before it existed used 4.
     #[serde(default = "old_shift")]
     augment_shift: u64,
+    /// Transformer sizes of the networks trained from scratch; plans written before these
+    /// existed used 128, 512 and 2 blocks.
+    #[serde(default = "old_d_model")]
+    d_model: u64,
+    #[serde(default = "old_ff")]
+    ff: u64,
+    #[serde(default = "old_layers")]
+    layers: u64,
     width: usize,
     height: usize,
     seed: u64,
@@ -140,6 +178,15 @@ struct Plan {
     additional: bool,
     /// Episode time limit, seconds (default: the task's).
     time_limit_s: Option<f64>,
+    /// The unassisted evaluations' time limit (plans written before it existed: the episode's).
+    #[serde(default)]
+    eval_time_limit_s: Option<f64>,
+    /// Additional Full Data fine-tunes the initial policy on the 40 demonstrations for the
+    /// intervention rounds' steps together (`rounds * finetune_steps`), the training budget
+    /// of the last intervention round on top of R0; plans written before it existed trained
+    /// it from scratch for `steps`.
+    #[serde(default)]
+    additional_finetune: bool,
 }
 
 impl Plan {
@@ -164,22 +211,37 @@ impl Plan {
             demos: pick(a.demos, 3, 30),
             calibration: pick(a.calibration, 2, 6),
             extra: pick(a.extra, 1, 10),
-            // The sizes that gave the first nominal successes on 2 cores (BENCHMARKS.md,
-            // training): 128x96 cameras, 48x64 input, 8000 steps, a 2-pixel shift.
-            steps: pick(a.steps, 40, 8000),
-            finetune_steps: pick(a.finetune_steps, 20, 3000),
+            // Sized for the whole default run in 30 minutes on 2 cores (BENCHMARKS.md,
+            // "End-to-end: the default sim demo"): 128x96 cameras, 48x64 input, a 2-pixel
+            // shift (what gave the first nominal successes), and a 160 k-parameter ACT
+            // (width 64, one encoder and one decoder block) for 5000 steps, 600 per round.
+            // The seventh session's 979 k-parameter, 8000 + 3000-step run took 2 h 15 min:
+            // `--d-model 128 --ff 512 --layers 2 --steps 8000 --finetune-steps 3000
+            // --additional-from-scratch --eval-time-limit-s 60`.
+            steps: pick(a.steps, 40, 5000),
+            finetune_steps: pick(a.finetune_steps, 20, 600),
             image: a
                 .image
                 .clone()
                 .unwrap_or_else(|| if q { "24x32" } else { "48x64" }.into()),
             augment_shift: pick(a.augment_shift, 1, 2),
+            d_model: pick(a.d_model, 32, 64),
+            ff: pick(a.ff, 64, 256),
+            layers: pick(a.layers, 1, 1),
             width: w,
             height: h,
             seed: a.seed,
             human: !a.no_human,
             additional: !a.no_additional,
             time_limit_s: a.time_limit_s.or(if q { Some(30.0) } else { None }),
+            eval_time_limit_s: a.eval_time_limit_s.or(if q { None } else { Some(40.0) }),
+            additional_finetune: !a.additional_from_scratch,
         };
+        if let Some(t) = p.eval_time_limit_s {
+            if !(t.is_finite() && t > 0.0) {
+                bail!("--eval-time-limit-s {t}: must be a positive number of seconds");
+            }
+        }
         if p.rounds == 0 {
             bail!("--rounds must be at least 1");
         }
@@ -258,8 +320,12 @@ struct Task<'a> {
     engine: PathBuf,
     /// The engine's tables and [runtime] (demonstrations, collections).
     deploy: PathBuf,
-    /// `deploy` with the cameras captured on demand (the unassisted evaluations).
+    /// `deploy` with the cameras captured on demand and the evaluations' time limit (the
+    /// unassisted evaluations).
     eval: PathBuf,
+    /// `deploy` with the cameras captured at the operator's steps and on demand (the
+    /// collections).
+    collect: PathBuf,
     /// `sim eval --jobs` of the evaluations and collections.
     jobs: usize,
 }
@@ -299,6 +365,8 @@ impl Task<'_> {
             s(&self.deploy),
             "--out".into(),
             s(dir),
+            "--jobs".into(),
+            self.jobs.to_string(),
         ]);
         stage(name, &done, argv)?;
         if !done.exists() {
@@ -307,13 +375,15 @@ impl Task<'_> {
         Ok(())
     }
 
-    /// Train (from scratch or from `init`), memory, calibration, evaluation in `dir`.
+    /// Train (from scratch for `steps`, or from `init` for `finetune_steps`, unless `steps`
+    /// says otherwise), memory, calibration, evaluation in `dir`.
     fn policy(
         &self,
         name: &str,
         dir: &Path,
         manifest: &Path,
         init: Option<&Path>,
+        steps: Option<u64>,
         memory_inputs: &[PathBuf],
     ) -> Result<()> {
         let p = self.plan;
@@ -333,15 +403,24 @@ impl Task<'_> {
             "--augment-shift".into(),
             p.augment_shift.to_string(),
             "--steps".into(),
-            (if init.is_some() {
-                p.finetune_steps
-            } else {
-                p.steps
-            })
-            .to_string(),
+            steps
+                .unwrap_or(if init.is_some() {
+                    p.finetune_steps
+                } else {
+                    p.steps
+                })
+                .to_string(),
         ];
-        if let Some(i) = init {
-            argv.extend(["--init".into(), s(i)]);
+        match init {
+            Some(i) => argv.extend(["--init".into(), s(i)]),
+            None => argv.extend([
+                "--d-model".into(),
+                p.d_model.to_string(),
+                "--ff".into(),
+                p.ff.to_string(),
+                "--layers".into(),
+                p.layers.to_string(),
+            ]),
         }
         stage(&format!("{name} train"), &pkg, argv)?;
         let mem = dir.join("memory.aimem");
@@ -404,9 +483,10 @@ impl Task<'_> {
             "--config".into(),
             // The evaluations count outcomes and keep no frames for anything after them, so
             // their cameras render only for the proposals (the same rollouts, several times
-            // faster); the collections feed segments and training, which need every step's.
+            // faster); the collections feed segments, training and the memory, which need
+            // every frame of the operator's steps (and no others).
             s(if until.is_some() {
-                &self.deploy
+                &self.collect
             } else {
                 &self.eval
             }),
@@ -504,7 +584,7 @@ impl Task<'_> {
                 s(&train),
             ],
         )?;
-        self.policy("R0", &r0, &m0, None, std::slice::from_ref(&train))?;
+        self.policy("R0", &r0, &m0, None, None, std::slice::from_ref(&train))?;
         rows.push(self.row("Initial", "R0", &r0, demo_s)?);
 
         let mut methods = vec![("autointervene", "AutoIntervene")];
@@ -548,7 +628,14 @@ impl Task<'_> {
                     argv.extend(["--segments".into(), s(&segs)]);
                 }
                 stage(&format!("{name} plan"), &m, argv)?;
-                self.policy(&name, &dir, &m, Some(&prev.join("policy")), &memory_inputs)?;
+                self.policy(
+                    &name,
+                    &dir,
+                    &m,
+                    Some(&prev.join("policy")),
+                    None,
+                    &memory_inputs,
+                )?;
                 rows.push(self.row(label, &format!("R{k}"), &dir, recorded_seconds(&segments)?)?);
                 prev = dir;
                 manifest = m;
@@ -576,7 +663,16 @@ impl Task<'_> {
                 ],
             )?;
             let inputs = [train.clone(), extra_train.clone()];
-            self.policy("Additional Full Data", &dir, &m, None, &inputs)?;
+            let r0_policy = r0.join("policy");
+            let (init, steps) = if p.additional_finetune {
+                (
+                    Some(r0_policy.as_path()),
+                    Some(u64::from(p.rounds) * p.finetune_steps),
+                )
+            } else {
+                (None, None)
+            };
+            self.policy("Additional Full Data", &dir, &m, init, steps, &inputs)?;
             rows.push(self.row(
                 "Additional Full Data",
                 "-",
@@ -687,21 +783,29 @@ pub fn run(a: DemoArgs) -> Result<()> {
             crate::stage2::write_atomic(&deploy_cfg, toml::to_string(&table)?.as_bytes())?;
         }
         // Written every time from deploy.toml (an output folder of an earlier version has none).
-        let eval_cfg = dir.join("eval.toml");
-        let mut table: toml::Table = fileio::read_input_to_string(&deploy_cfg)
-            .with_context(|| format!("reading {}", deploy_cfg.display()))?
-            .parse()
-            .with_context(|| format!("{}: not TOML", deploy_cfg.display()))?;
-        match table
-            .entry("runtime")
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-        {
-            toml::Value::Table(rt) => {
-                rt.insert("capture".into(), toml::Value::String("on_demand".into()));
+        let derived = |name: &str, capture: &str, limit: Option<f64>| -> Result<PathBuf> {
+            let path = dir.join(name);
+            let mut table: toml::Table = fileio::read_input_to_string(&deploy_cfg)
+                .with_context(|| format!("reading {}", deploy_cfg.display()))?
+                .parse()
+                .with_context(|| format!("{}: not TOML", deploy_cfg.display()))?;
+            match table
+                .entry("runtime")
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            {
+                toml::Value::Table(rt) => {
+                    rt.insert("capture".into(), toml::Value::String(capture.into()));
+                    if let Some(t) = limit {
+                        rt.insert("time_limit_s".into(), toml::Value::Float(t));
+                    }
+                }
+                _ => bail!("{}: [runtime] must be a table", deploy_cfg.display()),
             }
-            _ => bail!("{}: [runtime] must be a table", deploy_cfg.display()),
-        }
-        crate::stage2::write_atomic(&eval_cfg, toml::to_string(&table)?.as_bytes())?;
+            crate::stage2::write_atomic(&path, toml::to_string(&table)?.as_bytes())?;
+            Ok(path)
+        };
+        let eval_cfg = derived("eval.toml", "on_demand", plan.eval_time_limit_s)?;
+        let collect_cfg = derived("collect.toml", "operator_steps", None)?;
         let t = Task {
             plan: &plan,
             task,
@@ -709,6 +813,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             engine: engine_cfg,
             deploy: deploy_cfg,
             eval: eval_cfg,
+            collect: collect_cfg,
             jobs: a
                 .jobs
                 .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),

@@ -509,6 +509,135 @@ fn capturing_on_demand_renders_only_the_used_frames_and_changes_nothing_else() {
     );
 }
 
+/// `[runtime] capture = "operator_steps"` (what `sim demo`'s collections use) keeps the frames
+/// of every step under operator authority, from which `segments extract` cuts the segments,
+/// and otherwise only those the proposals asked for; the rollout is the one of capturing every
+/// step, and the frames kept are those steps' frames of the every-step recording.
+#[test]
+fn capturing_the_operator_steps_keeps_every_frame_a_segment_needs() {
+    let work = tempfile::tempdir().unwrap();
+    let every = rollout(
+        "autointervene",
+        "time_limit_s = 6.0\n",
+        &work.path().join("every"),
+    );
+    let op = rollout(
+        "autointervene",
+        "time_limit_s = 6.0\ncapture = \"operator_steps\"\n",
+        &work.path().join("op"),
+    );
+    assert!(every.end.stats.cut_ins >= 1, "{:?}", every.end.stats);
+    assert_eq!(every.steps.len(), op.steps.len());
+    for (a, b) in every.steps.iter().zip(&op.steps) {
+        assert_eq!(
+            (a.step, a.authority, &a.state, &a.action, a.proposal),
+            (b.step, b.authority, &b.state, &b.action, b.proposal),
+            "step {}",
+            a.step
+        );
+    }
+    // Frames: exactly the operator's steps and the proposals' steps.
+    let mut want: Vec<u64> = op
+        .steps
+        .iter()
+        .filter(|s| s.authority == Authority::Operator)
+        .map(|s| s.step)
+        .chain(op.proposals.iter().map(|p| p.step))
+        .collect();
+    want.sort_unstable();
+    want.dedup();
+    let kept: Vec<u64> = op.frame_sets.iter().map(|f| f.step).collect();
+    assert_eq!(kept, want);
+    assert!(kept.len() < op.steps.len());
+    let images = |rec: &Recording| -> Vec<(u64, Vec<Vec<u8>>)> {
+        rec.frames(0..u64::MAX)
+            .unwrap()
+            .map(|f| f.unwrap())
+            .filter(|f| kept.contains(&f.step))
+            .map(|f| (f.step, f.frames.iter().map(|x| x.rgb.clone()).collect()))
+            .collect()
+    };
+    assert_eq!(images(&every), images(&op));
+    // Every operator interval has its frames; the whole recording does not.
+    let intervals = runtime::segments::intervals(&op).unwrap();
+    assert!(!intervals.is_empty());
+    for iv in &intervals {
+        op.require_frames_of(iv.first_step..iv.end_step, "a test")
+            .unwrap();
+    }
+    let e = op
+        .require_frames_every_step("a test")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("capture = \"operator_steps\""), "{e}");
+    // A policy step inside a range is named.
+    let gap = (0..op.steps.len() as u64)
+        .find(|s| !kept.contains(s))
+        .unwrap();
+    let e = op
+        .require_frames_of(gap..gap + 1, "a test")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&format!("in {gap}..{}", gap + 1))
+            && e.contains(&format!("the first step without its own: {gap}")),
+        "{e}"
+    );
+}
+
+/// `sim demos --jobs 2` keeps the demonstrations one worker keeps, byte for byte.
+#[test]
+fn parallel_demonstrations_are_the_sequential_ones() {
+    let work = tempfile::tempdir().unwrap();
+    let run = |jobs: &str, out: &Path| {
+        let o = bin()
+            .args([
+                "sim",
+                "demos",
+                "--task",
+                "potato_transfer",
+                "--width",
+                "64",
+                "--height",
+                "48",
+                "--episodes",
+                "3",
+                "--calibration",
+                "1",
+                "--jobs",
+                jobs,
+                "--out",
+            ])
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let (one, two) = (work.path().join("one"), work.path().join("two"));
+    run("1", &one);
+    run("2", &two);
+    for set in ["train", "calibration"] {
+        let list = |d: &Path| -> Vec<String> {
+            let mut v: Vec<String> = std::fs::read_dir(d.join(set))
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            v.sort();
+            v
+        };
+        let names = list(&one);
+        assert_eq!(names.len(), if set == "train" { 3 } else { 1 });
+        assert_eq!(names, list(&two));
+        for n in &names {
+            assert!(
+                std::fs::read(one.join(set).join(n)).unwrap()
+                    == std::fs::read(two.join(set).join(n)).unwrap(),
+                "{set}/{n} differs"
+            );
+        }
+    }
+}
+
 /// `sim eval --jobs 2` runs two workers (each its own simulator, policy and monitor), and
 /// every episode comes out as in a run of one episode at a time: the same outcome, steps,
 /// switches and executed actions (the recordings compared step by step).
