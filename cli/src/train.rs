@@ -68,6 +68,11 @@ pub struct TrainArgs {
     /// Torch threads (0: every core).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// The cores are this run's alone: let torch's threads spin between operations
+    /// (OMP_WAIT_POLICY=ACTIVE) rather than sleep; faster on free cores, far slower on
+    /// shared ones. An OMP_WAIT_POLICY in the environment wins.
+    #[arg(long)]
+    spin_wait: bool,
     /// Python with torch, safetensors and onnx (default: $AUTOINTERVENE_PYTHON, else python3).
     #[arg(long)]
     python: Option<PathBuf>,
@@ -109,6 +114,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     };
     o.idle_tolerance = a.idle_tolerance;
     o.threads = a.threads;
+    o.spin_wait = a.spin_wait;
     if let Some(p) = a.python {
         o.python = p;
     }

@@ -87,6 +87,10 @@ pub struct TrainOptions {
     pub idle_tolerance: f32,
     /// Torch intra-op threads (0: every core).
     pub threads: usize,
+    /// The cores are this run's alone: torch's OpenMP threads spin between operations
+    /// (`OMP_WAIT_POLICY=ACTIVE`) instead of sleeping (`PASSIVE`, the default, which costs
+    /// little on free cores and avoids a ~10x slowdown when the cores are shared).
+    pub spin_wait: bool,
     /// The Python with torch 2.x, safetensors and onnx.
     pub python: PathBuf,
     /// Log the mean loss every this many steps.
@@ -115,6 +119,7 @@ impl TrainOptions {
             size: NetworkSize::default(),
             idle_tolerance: 1e-3,
             threads: 0,
+            spin_wait: false,
             python: std::env::var_os("AUTOINTERVENE_PYTHON")
                 .map(PathBuf::from)
                 .unwrap_or_else(|| PathBuf::from("python3")),

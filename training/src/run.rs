@@ -354,7 +354,10 @@ pub fn train(
     // libgomp's threads spin while they wait; on a shared machine (several trainers, a
     // build) that costs ~10x. Passive waiting costs little when the cores are free.
     if std::env::var_os("OMP_WAIT_POLICY").is_none() {
-        cmd.env("OMP_WAIT_POLICY", "PASSIVE");
+        cmd.env(
+            "OMP_WAIT_POLICY",
+            if opts.spin_wait { "ACTIVE" } else { "PASSIVE" },
+        );
     }
     let mut child = cmd
         .arg("-u")

@@ -367,6 +367,61 @@ fn fine_tuning_starts_from_the_previous_package() {
     assert!(e.contains("act package") && e.contains("diffusion"), "{e}");
 }
 
+/// `size` shapes the networks of a run from scratch: the package's `training/model.json`
+/// records it, and the parameter count is the hand count of ACT at those sizes.
+#[test]
+fn network_sizes_shape_a_run_from_scratch() {
+    let out = fixture().join("act_small");
+    let mut o = common::options(HeadKind::Act, &manifest(), &out, 10);
+    o.size = training::NetworkSize {
+        width: 8,
+        d_model: 32,
+        ff: 64,
+        layers: 1,
+    };
+    let r = train(&o, &|_| {}).unwrap();
+    let arch: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("training/model.json")).unwrap()).unwrap();
+    for (k, v) in [
+        ("width", 8),
+        ("d_model", 32),
+        ("ff", 64),
+        ("enc_layers", 1),
+        ("dec_layers", 1),
+    ] {
+        assert_eq!(arch[k], v, "{k}");
+    }
+    // Backbone 3->8 (5x5), 8->16, 16->16, 16->64 (3x3), each with GroupNorm; the 1x1
+    // projection 64->32; the state token 28->32; 2 camera embeddings and 40 queries of 32; an
+    // encoder block (self-attention: 4 linear 32->32; 2 LayerNorms; feed-forward 32->64->32);
+    // a decoder block (the same and a cross-attention with its LayerNorm); the final
+    // LayerNorm and the head 32->14.
+    let conv = |i: u64, o: u64, k: u64| i * o * k * k + o + 2 * o;
+    let backbone = conv(3, 8, 5) + conv(8, 16, 3) + conv(16, 16, 3) + conv(16, 64, 3);
+    let lin = |i: u64, o: u64| i * o + o;
+    let attn = 4 * lin(32, 32);
+    let enc = attn + 2 * 64 + lin(32, 64) + lin(64, 32);
+    let dec = enc + attn + 64;
+    let want =
+        backbone + lin(64, 32) + lin(28, 32) + 2 * 32 + 40 * 32 + enc + dec + 64 + lin(32, 14);
+    assert_eq!(r.parameters, want);
+    assert!(Policy::load(&out, &LoadOptions::default()).is_ok());
+    // Sizes the networks cannot take are refused before any training.
+    let mut o = common::options(
+        HeadKind::Act,
+        &manifest(),
+        &fixture().join("act_bad_size"),
+        10,
+    );
+    o.size.width = 12;
+    let e = train(&o, &|_| {}).unwrap_err().to_string();
+    assert!(e.contains("backbone width 12"), "{e}");
+    o.size.width = 16;
+    o.size.layers = 0;
+    let e = train(&o, &|_| {}).unwrap_err().to_string();
+    assert!(e.contains("blocks 0/0"), "{e}");
+}
+
 #[test]
 fn bad_inputs_are_refused_with_the_culprit_named() {
     // An existing output without --force.
