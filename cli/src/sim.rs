@@ -430,7 +430,7 @@ fn record_demos(
                 .map(|j| {
                     std::thread::Builder::new()
                         .name(format!("demos-{j}"))
-                        .spawn_scoped(scope, &worker)
+                        .spawn_scoped(scope, worker)
                 })
                 .collect::<std::io::Result<_>>()?;
             Ok::<_, anyhow::Error>(

@@ -103,9 +103,10 @@ pub struct DemoArgs {
     /// Episode time limit, seconds (default: the task's, 60 s Transfer, 90 s the others).
     #[arg(long)]
     pub time_limit_s: Option<f64>,
-    /// Time limit of the unassisted evaluations, seconds (default 40: successes of the
-    /// policies trained here take 11-15 s, rarely up to 36 s, and a failure otherwise runs to
-    /// the limit; the collections keep the episode time limit).
+    /// Time limit of the unassisted evaluations, seconds (default 30: unassisted successes
+    /// of the policies trained here took 11-17 s, 22 of 23 in four earlier evaluation sets,
+    /// one 36 s, and a failure runs to the limit; the collections, where the operator's
+    /// recoveries take longer, keep the episode time limit).
     #[arg(long)]
     pub eval_time_limit_s: Option<f64>,
     /// A few-minute run of every stage at toy sizes (CI): 3+2 demonstrations, 1 extra, 48x64
@@ -214,11 +215,11 @@ impl Plan {
             // Sized for the whole default run in 30 minutes on 2 cores (BENCHMARKS.md,
             // "End-to-end: the default sim demo"): 128x96 cameras, 48x64 input, a 2-pixel
             // shift (what gave the first nominal successes), and a 160 k-parameter ACT
-            // (width 64, one encoder and one decoder block) for 5000 steps, 600 per round.
+            // (width 64, one encoder and one decoder block) for 4000 steps, 600 per round.
             // The seventh session's 979 k-parameter, 8000 + 3000-step run took 2 h 15 min:
             // `--d-model 128 --ff 512 --layers 2 --steps 8000 --finetune-steps 3000
             // --additional-from-scratch --eval-time-limit-s 60`.
-            steps: pick(a.steps, 40, 5000),
+            steps: pick(a.steps, 40, 4000),
             finetune_steps: pick(a.finetune_steps, 20, 600),
             image: a
                 .image
@@ -234,7 +235,7 @@ impl Plan {
             human: !a.no_human,
             additional: !a.no_additional,
             time_limit_s: a.time_limit_s.or(if q { Some(30.0) } else { None }),
-            eval_time_limit_s: a.eval_time_limit_s.or(if q { None } else { Some(40.0) }),
+            eval_time_limit_s: a.eval_time_limit_s.or(if q { None } else { Some(30.0) }),
             additional_finetune: !a.additional_from_scratch,
         };
         if let Some(t) = p.eval_time_limit_s {
@@ -402,6 +403,8 @@ impl Task<'_> {
             p.image.clone(),
             "--augment-shift".into(),
             p.augment_shift.to_string(),
+            // The stages run one at a time, so the cores are the training's alone.
+            "--spin-wait".into(),
             "--steps".into(),
             steps
                 .unwrap_or(if init.is_some() {
