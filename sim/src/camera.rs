@@ -1,12 +1,32 @@
 //! The three RGB cameras (overhead, left wrist, right wrist), rendered offscreen by MuJoCo
 //! (headless through Mesa's EGL) from the physics state at capture time.
+//!
+//! Every OpenGL call of every renderer in the process (building one, rendering and reading
+//! back, dropping one) holds one process-wide lock. Mesa's software rasteriser (llvmpipe,
+//! 22.3 in Debian 12) is not safe with contexts used on several threads at once: mapping a
+//! resource for read-back walks the scenes of *every* context of the screen (all contexts of
+//! a process share the one EGL display and screen) without those contexts' locks, so a read
+//! on one worker while another worker's context resets its scene reads freed memory. That
+//! crashed `sim demo` (a segfault in `swrast_dri.so`, `lp_scene_is_resource_referenced`) about
+//! once in a few hundred parallel rollouts. llvmpipe rasterises each frame on its own threads
+//! (one per core), so serialising the frames costs the parallel rollouts little.
 
 use crate::mjcf;
 use crate::world::World;
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use robot::camera::{CameraError, Frame};
+use std::mem::ManuallyDrop;
+use std::sync::{Mutex, MutexGuard};
 use std::time::Duration;
+
+/// The process-wide lock of every OpenGL call (module docs).
+static GL: Mutex<()> = Mutex::new(());
+
+fn gl_lock() -> MutexGuard<'static, ()> {
+    // The lock guards no data; a panic while holding it leaves nothing inconsistent.
+    GL.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// Camera names in the order the sim delivers them (the policy package's camera order).
 pub const CAMERA_NAMES: [&str; 3] = ["overhead", "left_wrist", "right_wrist"];
@@ -14,7 +34,8 @@ const MODEL_CAMERAS: [&str; 3] = ["overhead", "l_wrist", "r_wrist"];
 
 /// An offscreen renderer of the scene's cameras. Not `Send`: render on the thread that made it.
 pub struct Cameras {
-    renderer: MjRenderer,
+    /// Dropped under the GL lock ([`Drop`]).
+    renderer: ManuallyDrop<MjRenderer>,
     ids: [usize; 3],
     names: Vec<String>,
     width: usize,
@@ -32,14 +53,17 @@ impl Cameras {
                 reason: format!("image size {width}x{height} outside 1x1..{mw}x{mh}"),
             });
         }
-        let renderer = MjRenderer::builder()
-            .width(width as u32)
-            .height(height as u32)
-            .build(&world.model)
-            .map_err(|e| CameraError::Open {
-                camera: "sim".into(),
-                reason: format!("offscreen OpenGL (EGL) renderer: {e}"),
-            })?;
+        let renderer = {
+            let _gl = gl_lock();
+            MjRenderer::builder()
+                .width(width as u32)
+                .height(height as u32)
+                .build(&world.model)
+                .map_err(|e| CameraError::Open {
+                    camera: "sim".into(),
+                    reason: format!("offscreen OpenGL (EGL) renderer: {e}"),
+                })?
+        };
         let mut ids = [0; 3];
         for (i, n) in MODEL_CAMERAS.iter().enumerate() {
             ids[i] = world
@@ -51,7 +75,7 @@ impl Cameras {
                 })?;
         }
         Ok(Cameras {
-            renderer,
+            renderer: ManuallyDrop::new(renderer),
             ids,
             names: CAMERA_NAMES.iter().map(|s| s.to_string()).collect(),
             width,
@@ -102,12 +126,17 @@ impl Cameras {
             reason,
         };
         self.renderer.set_camera(MjvCamera::new_fixed(self.ids[k]));
-        self.renderer
-            .sync_data(&mut world.data)
-            .map_err(|e| dev(format!("scene update: {e}")))?;
-        self.renderer
-            .render()
-            .map_err(|e| dev(format!("render: {e}")))?;
+        {
+            // The scene update can rebuild the model's GL resources (a changed model), so it
+            // takes the lock too.
+            let _gl = gl_lock();
+            self.renderer
+                .sync_data(&mut world.data)
+                .map_err(|e| dev(format!("scene update: {e}")))?;
+            self.renderer
+                .render()
+                .map_err(|e| dev(format!("render: {e}")))?;
+        }
         let rgb = self
             .renderer
             .rgb_flat()
@@ -119,5 +148,13 @@ impl Cameras {
         slot.time = time;
         slot.seq = self.seq;
         slot.check()
+    }
+}
+
+impl Drop for Cameras {
+    fn drop(&mut self) {
+        let _gl = gl_lock();
+        // SAFETY: `renderer` is dropped once, here, and never used after.
+        unsafe { ManuallyDrop::drop(&mut self.renderer) };
     }
 }

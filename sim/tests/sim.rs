@@ -226,6 +226,38 @@ fn cameras_render_the_scene() {
     assert!(l > 20 && l > 5 * r, "bin pixels left {l} right {r}");
 }
 
+/// What each rig of `episodes` renders at its start, built, rendered and dropped in turn.
+fn start_frames(episodes: &[u64]) -> Vec<Vec<Vec<u8>>> {
+    let mut out = Vec::new();
+    for &e in episodes {
+        let (mut env, _rig) = build(&cfg(TaskKind::Transfer, true)).unwrap();
+        env.reset(e).unwrap();
+        let mut frames = vec![Frame::default(); 3];
+        for _ in 0..5 {
+            let now = env.clock().now();
+            env.cameras().capture(now, &mut frames).unwrap();
+        }
+        out.push(frames.into_iter().map(|f| f.rgb).collect());
+    }
+    out
+}
+
+#[test]
+fn rigs_on_two_threads_render_what_one_thread_renders() {
+    // Parallel rollouts build, render and drop their rigs' GL contexts on several threads at
+    // once (camera.rs serialises the GL calls; Mesa's llvmpipe crashes without it).
+    let (a, b) = ([0u64, 2, 4, 6], [1u64, 3, 5, 7]);
+    let (ra, rb) = (start_frames(&a), start_frames(&b));
+    let (pa, pb) = std::thread::scope(|s| {
+        let ta = s.spawn(|| start_frames(&a));
+        let tb = s.spawn(|| start_frames(&b));
+        (ta.join().unwrap(), tb.join().unwrap())
+    });
+    assert!(ra == pa && rb == pb, "frames rendered in parallel differ");
+    // Different episodes are different scenes: the comparison can fail.
+    assert_ne!(ra[0], rb[0]);
+}
+
 fn times(events: &[robot::environment::WorldEvent], kind: &str) -> Vec<Duration> {
     events
         .iter()
