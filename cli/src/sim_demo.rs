@@ -86,6 +86,12 @@ pub struct DemoArgs {
     /// Random image shift of the training augmentation, pixels (default 2).
     #[arg(long)]
     pub augment_shift: Option<u64>,
+    /// Peak learning rate of every training, from scratch and fine-tuning (`train --lr`;
+    /// default 1e-3: the 160 k-parameter ACT at 3e-4, ACT's own default, ended 4000 steps at
+    /// a training loss of 0.111 and succeeded in 4 of 80 nominal episodes; at 1e-3, 0.075 and
+    /// 11 of 80).
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// Camera size WxH of the simulated cameras (default 128x96).
     #[arg(long)]
     pub cameras: Option<String>,
@@ -172,6 +178,10 @@ struct Plan {
     ff: u64,
     #[serde(default = "old_layers")]
     layers: u64,
+    /// Peak learning rate of every training (plans written before it existed: the head's
+    /// default, 3e-4 for ACT).
+    #[serde(default)]
+    lr: Option<f64>,
     width: usize,
     height: usize,
     seed: u64,
@@ -218,7 +228,7 @@ impl Plan {
             // (width 64, one encoder and one decoder block) for 4000 steps, 600 per round.
             // The seventh session's 979 k-parameter, 8000 + 3000-step run took 2 h 15 min:
             // `--d-model 128 --ff 512 --layers 2 --steps 8000 --finetune-steps 3000
-            // --additional-from-scratch --eval-time-limit-s 60`.
+            // --additional-from-scratch --eval-time-limit-s 60 --lr 3e-4`.
             steps: pick(a.steps, 40, 4000),
             finetune_steps: pick(a.finetune_steps, 20, 600),
             image: a
@@ -229,6 +239,7 @@ impl Plan {
             d_model: pick(a.d_model, 32, 64),
             ff: pick(a.ff, 64, 256),
             layers: pick(a.layers, 1, 1),
+            lr: Some(a.lr.unwrap_or(1e-3)),
             width: w,
             height: h,
             seed: a.seed,
@@ -238,6 +249,11 @@ impl Plan {
             eval_time_limit_s: a.eval_time_limit_s.or(if q { None } else { Some(30.0) }),
             additional_finetune: !a.additional_from_scratch,
         };
+        if let Some(lr) = p.lr {
+            if !(lr.is_finite() && lr > 0.0) {
+                bail!("--lr {lr}: must be a positive number");
+            }
+        }
         if let Some(t) = p.eval_time_limit_s {
             if !(t.is_finite() && t > 0.0) {
                 bail!("--eval-time-limit-s {t}: must be a positive number of seconds");
@@ -414,6 +430,9 @@ impl Task<'_> {
                 })
                 .to_string(),
         ];
+        if let Some(lr) = p.lr {
+            argv.extend(["--lr".into(), lr.to_string()]);
+        }
         match init {
             Some(i) => argv.extend(["--init".into(), s(i)]),
             None => argv.extend([

@@ -796,6 +796,12 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         assert_eq!(row["success"]["successes"], ok, "{dir}");
         assert!(task.join(dir).join("policy/policy.toml").is_file());
         assert!(task.join(dir).join("memory.aimem").is_file());
+        // Every training, from scratch or fine-tuning, ran at the demo's learning rate.
+        let summary: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(task.join(dir).join("policy/training/summary.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(summary["report"]["lr"], 1e-3, "{dir}");
     }
     // Each collection (two workers on a 2-core machine) kept what a run of one episode at a
     // time keeps: consecutive episodes up to the first success with operator time (quick:
@@ -866,6 +872,16 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("other settings"));
+    // A learning rate that is not a positive number is refused before anything runs.
+    let fresh = work.path().join("bad-lr");
+    let o = bin()
+        .args(["sim", "demo", "--quick", "--lr", "0", "--out"])
+        .arg(&fresh)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--lr 0: must be a positive number"));
+    assert!(!fresh.join("plan.json").exists());
 }
 
 #[test]
