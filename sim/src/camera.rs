@@ -53,6 +53,17 @@ impl Cameras {
                 reason: format!("image size {width}x{height} outside 1x1..{mw}x{mh}"),
             });
         }
+        let mut ids = [0; 3];
+        for (i, n) in MODEL_CAMERAS.iter().enumerate() {
+            ids[i] = world
+                .model
+                .name_to_id(MjtObjBase::mjOBJ_CAMERA, n)
+                .ok_or_else(|| CameraError::Open {
+                    camera: n.to_string(),
+                    reason: "not in the model".into(),
+                })?;
+        }
+        // Built last: nothing after it can fail and drop it outside the GL lock.
         let renderer = {
             let _gl = gl_lock();
             MjRenderer::builder()
@@ -64,16 +75,6 @@ impl Cameras {
                     reason: format!("offscreen OpenGL (EGL) renderer: {e}"),
                 })?
         };
-        let mut ids = [0; 3];
-        for (i, n) in MODEL_CAMERAS.iter().enumerate() {
-            ids[i] = world
-                .model
-                .name_to_id(MjtObjBase::mjOBJ_CAMERA, n)
-                .ok_or_else(|| CameraError::Open {
-                    camera: n.to_string(),
-                    reason: "not in the model".into(),
-                })?;
-        }
         Ok(Cameras {
             renderer: ManuallyDrop::new(renderer),
             ids,
