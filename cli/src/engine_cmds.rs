@@ -399,6 +399,11 @@ pub(crate) fn encode_recordings(
     let mut policy = policy_adapters::Policy::load(package, &options)
         .with_context(|| format!("cannot load the policy package {}", package.display()))?;
     let cameras = policy.config().cameras.clone();
+    // A frozen encoder embeds a frame alike in every package that shares it: reuse.
+    let cache_key = match keep {
+        Keep::Memory => training::run::encoder_key(package)?,
+        Keep::Proposals => None,
+    };
     let paths = runtime::recording::expand_paths(args)?;
     let progress = bar(paths.len(), "encoding");
     let mut out = Vec::new();
@@ -416,7 +421,10 @@ pub(crate) fn encode_recordings(
                     rec.end.outcome
                 );
             }
-            _ => out.push(runtime::recording::encode::encode(&rec, &mut policy, &cameras, keep)?),
+            _ => out.push(match &cache_key {
+                Some(k) => runtime::recording::encode::encode_cached(&rec, &mut policy, &cameras, k)?,
+                None => runtime::recording::encode::encode(&rec, &mut policy, &cameras, keep)?,
+            }),
         }
         progress.set_position(i as u64 + 1);
     }

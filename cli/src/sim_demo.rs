@@ -71,7 +71,16 @@ pub struct DemoArgs {
     /// Optimiser steps of a round's fine-tuning.
     #[arg(long)]
     pub finetune_steps: Option<u64>,
-    /// Network input size HxW (default 48x64).
+    /// The policies' observation backbone (`train --backbone`): efficientnet-lite0
+    /// (ImageNet-pretrained, frozen, the default) or small-cnn (trained from scratch).
+    #[arg(long)]
+    pub backbone: Option<String>,
+    /// With the pretrained backbone: the stride of the map the policies' tokens come from
+    /// (`train --token-stride`, 16 or 32).
+    #[arg(long)]
+    pub token_stride: Option<u64>,
+    /// Network input size HxW (default 96x128, the cameras' own size; 48x64 with the small
+    /// CNN).
     #[arg(long)]
     pub image: Option<String>,
     /// Transformer width of the networks trained from scratch (`train --d-model`; default 64).
@@ -140,6 +149,9 @@ pub struct DemoArgs {
 /// The paper's monitor, schedule and calibration for the simulated rig.
 pub const DEFAULT_CONFIG: &str = include_str!("../../examples/sim.toml");
 
+fn old_backbone() -> String {
+    "small-cnn".into()
+}
 fn old_shift() -> u64 {
     4
 }
@@ -167,6 +179,12 @@ struct Plan {
     steps: u64,
     finetune_steps: u64,
     image: String,
+    /// The observation backbone (plans written before it existed: the small CNN).
+    #[serde(default = "old_backbone")]
+    backbone: String,
+    /// The pretrained backbone's token stride (`None`: train's default).
+    #[serde(default)]
+    token_stride: Option<u64>,
     /// Training augmentation shift (pixels); plans written before it existed used 4.
     #[serde(default = "old_shift")]
     augment_shift: u64,
@@ -213,6 +231,12 @@ impl Plan {
             .split_once('x')
             .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
             .with_context(|| format!("--cameras {cameras:?}: expected WxH, e.g. 320x240"))?;
+        let backbone = match &a.backbone {
+            Some(b) => training::Backbone::parse(b).with_context(|| {
+                format!("--backbone {b:?}: expected efficientnet-lite0 or small-cnn")
+            })?,
+            None => training::Backbone::EfficientnetLite0,
+        };
         let p = Plan {
             head: a.head.clone(),
             rounds: if q && a.rounds == 2 { 1 } else { a.rounds },
@@ -231,10 +255,17 @@ impl Plan {
             // --additional-from-scratch --eval-time-limit-s 60 --lr 3e-4`.
             steps: pick(a.steps, 40, 4000),
             finetune_steps: pick(a.finetune_steps, 20, 600),
-            image: a
-                .image
-                .clone()
-                .unwrap_or_else(|| if q { "24x32" } else { "48x64" }.into()),
+            image: a.image.clone().unwrap_or_else(|| {
+                match (q, backbone == training::Backbone::SmallCnn) {
+                    (true, true) => "24x32",
+                    (true, false) => "48x64",
+                    (false, true) => "48x64",
+                    (false, false) => "96x128",
+                }
+                .into()
+            }),
+            backbone: backbone.name().into(),
+            token_stride: a.token_stride,
             augment_shift: pick(a.augment_shift, 1, 2),
             d_model: pick(a.d_model, 32, 64),
             ff: pick(a.ff, 64, 256),
@@ -433,9 +464,14 @@ impl Task<'_> {
         if let Some(lr) = p.lr {
             argv.extend(["--lr".into(), lr.to_string()]);
         }
+        if let (None, Some(t)) = (init, p.token_stride) {
+            argv.extend(["--token-stride".into(), t.to_string()]);
+        }
         match init {
             Some(i) => argv.extend(["--init".into(), s(i)]),
             None => argv.extend([
+                "--backbone".into(),
+                p.backbone.clone(),
                 "--d-model".into(),
                 p.d_model.to_string(),
                 "--ff".into(),

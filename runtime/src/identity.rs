@@ -22,6 +22,14 @@ fn hash_file(h: &mut Xxh3, path: &Path, limit: Option<u64>) -> std::io::Result<(
     }
 }
 
+/// A whole file's contents: hex xxh3-128 (the identity of a recording whose re-encoded
+/// trajectory is cached, [`crate::recording::encode::encode_cached`]).
+pub fn file_digest(path: &Path) -> std::io::Result<String> {
+    let mut h = Xxh3::new();
+    hash_file(&mut h, path, None)?;
+    Ok(format!("{:032x}", h.digest128()))
+}
+
 /// A memory file: its 4 KiB header, which holds the checksums of every section.
 pub fn memory(path: &Path) -> std::io::Result<Identity> {
     let mut h = Xxh3::new();

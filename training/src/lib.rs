@@ -21,7 +21,7 @@ pub mod plot;
 pub mod run;
 pub mod sampler;
 
-pub use config::{Architecture, HeadKind, NetworkSize, TrainOptions};
+pub use config::{Architecture, Backbone, HeadKind, NetworkSize, TrainOptions};
 pub use error::TrainError;
 pub use run::{train, Event, Report};
 

@@ -6,11 +6,6 @@ use crate::config::{Architecture, HeadKind};
 use policy_adapters::preprocess::Normalization;
 use toml::{Table, Value};
 
-/// Image mean and standard deviation per channel on the `[0, 1]` scale (inputs on `[-1, 1]`).
-pub const IMAGE_MEAN: [f32; 3] = [0.5; 3];
-/// See [`IMAGE_MEAN`].
-pub const IMAGE_STD: [f32; 3] = [0.5; 3];
-
 /// DDPM training timesteps (Diffusion Policy's 100).
 pub const DIFFUSION_TRAIN_STEPS: usize = 100;
 /// DDIM steps at inference.
@@ -86,8 +81,9 @@ pub fn policy_toml(
     img.insert("width".into(), Value::Integer(arch.image[1] as i64));
     img.insert("resize".into(), "bilinear".into());
     img.insert("channel_order".into(), "rgb".into());
-    img.insert("mean".into(), floats(&IMAGE_MEAN));
-    img.insert("std".into(), floats(&IMAGE_STD));
+    let (mean, std) = arch.backbone.normalization();
+    img.insert("mean".into(), floats(&mean));
+    img.insert("std".into(), floats(&std));
     obs.insert("image".into(), Value::Table(img));
     obs.insert(
         "state_normalization".into(),

@@ -15,7 +15,7 @@
 use crate::config::{Architecture, HeadKind, TrainOptions};
 use crate::data::{mean_std, min_max, normalize_rows, Dataset};
 use crate::error::{io, TrainError};
-use crate::package::{self, IMAGE_MEAN, IMAGE_STD};
+use crate::package;
 use crate::sampler::WeightedSampler;
 use policy_adapters::{LoadOptions, Observation, Pixels, Policy, PolicyAdapter, RuntimeKind};
 use runtime::adapt::{Manifest, Set};
@@ -31,6 +31,35 @@ pub const SCRIPT: &str = include_str!("../scripts/train_policy.py");
 /// Inside a package: the directory of the training run's files.
 pub const TRAINING_DIR: &str = "training";
 
+/// Inside [`TRAINING_DIR`]: the identity of a frozen encoder (backbone name, the SHA-256 of
+/// its exact tensors, input size and normalisation, and `key`, the SHA-256 of all that).
+/// Packages with the same key compute the same embeddings of every frame.
+pub const ENCODER_FILE: &str = "encoder.json";
+
+/// The frozen-encoder key of a package trained here, `None` when its encoder trains (the
+/// small CNN) or the package was not made by `train`. Packages that share a key share
+/// re-encoded memory trajectories ([`runtime::recording::encode::encode_cached`]).
+pub fn encoder_key(package: &Path) -> Result<Option<String>, TrainError> {
+    let path = package.join(TRAINING_DIR).join(ENCODER_FILE);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let bytes = fileio::read_input(&path)
+        .map_err(|e| TrainError::Data(format!("{}: {e}", path.display())))?;
+    let v: serde_json::Value = serde_json::from_slice(&bytes)
+        .map_err(|e| TrainError::Data(format!("{}: {e}", path.display())))?;
+    match (v["frozen"].as_bool(), v["key"].as_str()) {
+        (Some(true), Some(k)) if k.len() >= 16 && k.bytes().all(|b| b.is_ascii_hexdigit()) => {
+            Ok(Some(k.to_string()))
+        }
+        (Some(false), _) => Ok(None),
+        _ => Err(TrainError::Data(format!(
+            "{}: expected \"frozen\": true and a hexadecimal \"key\"",
+            path.display()
+        ))),
+    }
+}
+
 /// What a run reports while it works.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
@@ -41,6 +70,17 @@ pub enum Event {
         /// Of.
         total: usize,
     },
+    /// The frozen backbone's feature maps: rows done (of them read from the cache).
+    Features {
+        /// Rows done.
+        done: usize,
+        /// Of.
+        total: usize,
+        /// Rows whose maps came from the cache.
+        cached: usize,
+    },
+    /// Something the trainer warns about (a stale cache refused).
+    Warning(String),
     /// The networks are built; training starts.
     Started {
         /// Optimiser steps.
@@ -167,6 +207,22 @@ pub fn read_architecture(package: &Path) -> Result<Architecture, TrainError> {
         .map_err(|e| TrainError::Options(format!("{}: {e}", path.display())))
 }
 
+/// Where the frozen backbone's maps of `recording` at `h x w` are cached for `arch`'s tokens:
+/// a `.features` folder beside the recording. The file carries the SHA-256 of the network
+/// inputs it was computed from, so a stale one is refused (`train_policy.py`).
+pub fn feature_cache_path(recording: &Path, arch: &Architecture, h: usize, w: usize) -> PathBuf {
+    let dir = recording.parent().unwrap_or(Path::new("."));
+    let name = recording
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    dir.join(".features").join(format!(
+        "{name}.{}-s{}.{h}x{w}.safetensors",
+        arch.backbone.name(),
+        arch.token_stride.unwrap_or(16)
+    ))
+}
+
 /// Trains one package as `opts` says, reporting progress to `on_event`.
 pub fn train(
     opts: &TrainOptions,
@@ -177,6 +233,12 @@ pub fn train(
         return Err(TrainError::Options(
             "steps, batch and log interval must be positive".into(),
         ));
+    }
+    if !(opts.feature_dropout.is_finite() && (0.0..1.0).contains(&opts.feature_dropout)) {
+        return Err(TrainError::Options(format!(
+            "feature dropout {}: must be in [0, 1)",
+            opts.feature_dropout
+        )));
     }
     if !(opts.idle_tolerance.is_finite() && opts.idle_tolerance >= 0.0) {
         return Err(TrainError::Options(format!(
@@ -316,6 +378,22 @@ pub fn train(
         std::thread::available_parallelism().map_or(1, |n| n.get())
     };
     let weights_path = tdir.join("weights.safetensors");
+    let (image_mean, image_std) = arch.backbone.normalization();
+    // A frozen backbone's maps, once per recording, in a cache file beside it.
+    let feature_cache: Vec<serde_json::Value> = if arch.backbone.frozen() {
+        ds.trajectories
+            .iter()
+            .map(|t| {
+                serde_json::json!({
+                    "rows": [t.rows.start, t.rows.end],
+                    "recording": t.path,
+                    "cache": feature_cache_path(&t.path, &arch, h, w),
+                })
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     let mut cfg = serde_json::to_value(&arch).expect("architecture serialises");
     let extra = serde_json::json!({
         "seed": opts.seed,
@@ -325,8 +403,10 @@ pub fn train(
         "warmup": (opts.steps / 10).clamp(1, 500),
         "log_every": opts.log_every,
         "augment_shift": opts.augment_shift,
-        "image_mean": IMAGE_MEAN,
-        "image_std": IMAGE_STD,
+        "feature_dropout": opts.feature_dropout,
+        "image_mean": image_mean,
+        "image_std": image_std,
+        "feature_cache": feature_cache,
         "data": data_path,
         "out": staging.dir,
         "weights": weights_path,
@@ -413,6 +493,14 @@ pub fn train(
                     on_event(&Event::Exporting);
                 }
             }
+            Some("features") => on_event(&Event::Features {
+                done: ev["done"].as_u64().unwrap_or(0) as usize,
+                total: ev["total"].as_u64().unwrap_or(0) as usize,
+                cached: ev["cached"].as_u64().unwrap_or(0) as usize,
+            }),
+            Some("warning") => on_event(&Event::Warning(
+                ev["message"].as_str().unwrap_or_default().to_string(),
+            )),
             Some("done") => done = Some(ev),
             Some("error") => error = ev["message"].as_str().map(str::to_string),
             _ => {}
@@ -435,6 +523,12 @@ pub fn train(
     let train_seconds = done["train_seconds"].as_f64().unwrap_or(0.0);
     let export_seconds = done["export_seconds"].as_f64().unwrap_or(0.0);
     let cond_dim = done["cond_dim"].as_u64().unwrap_or(0) as usize;
+    if done["encoder"].is_object() {
+        write_file(
+            &tdir.join(ENCODER_FILE),
+            &serde_json::to_vec_pretty(&done["encoder"]).expect("json"),
+        )?;
+    }
     std::fs::remove_dir_all(&work).map_err(io(&work))?;
 
     // The package description and the run's files.
@@ -493,6 +587,7 @@ pub fn train(
         "lambda_mix": manifest.lambda_mix,
         "threads": threads,
         "augment_shift": opts.augment_shift,
+        "feature_dropout": opts.feature_dropout,
         "idle_tolerance": opts.idle_tolerance,
         "idle_dropped": ds.trajectories.iter().map(|t| t.idle_dropped).sum::<usize>(),
         "architecture": arch,

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use training::data::Dataset;
 use training::sampler::WeightedSampler;
-use training::{train, HeadKind, Report, TrainError};
+use training::{train, Backbone, HeadKind, Report, TrainError};
 
 /// One data set for every test (its directory lives as long as the test binary).
 fn fixture() -> &'static Path {
@@ -445,4 +445,171 @@ fn bad_inputs_are_refused_with_the_culprit_named() {
     let e = train(&o, &|_| {}).unwrap_err().to_string();
     assert!(e.contains("/nonexistent/python3"), "{e}");
     assert!(!fixture().join("nopython").exists());
+}
+
+/// The pretrained backbone exactly as `train_policy.py` defines it, with the ImageNet weights
+/// of the wheel and the normalisation the packages declare, classifies scikit-image's bundled
+/// photos as ImageNet labels them (the independent expectation: `chelsea` is a cat, classes
+/// 281-285; `coffee` a cup of espresso, 967).
+#[test]
+fn the_pretrained_backbone_classifies_photos_as_imagenet_labels_them() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("train_policy.py"), training::run::SCRIPT).unwrap();
+    let (mean, std) = Backbone::EfficientnetLite0.normalization();
+    let code = format!(
+        r#"
+import sys, torch, torch.nn.functional as F, skimage.data
+sys.path.insert(0, sys.argv[1])
+import train_policy as tp
+torch.set_num_threads(1)
+m = tp.load_lite0().eval()
+mean = torch.tensor({mean:?}).reshape(3, 1, 1)
+std = torch.tensor({std:?}).reshape(3, 1, 1)
+for name in ["chelsea", "coffee"]:
+    x = torch.tensor(getattr(skimage.data, name)()).permute(2, 0, 1)[None].float() / 255
+    x = F.interpolate(x, size=(224, 224), mode="bilinear", antialias=True, align_corners=False)
+    with torch.no_grad():
+        p = m((x - mean) / std).softmax(-1)[0]
+    print(name, int(p.argmax()), float(p.max()))
+"#
+    );
+    let python = common::options(HeadKind::Act, &manifest(), dir.path(), 1).python;
+    let out = std::process::Command::new(&python)
+        .arg("-c")
+        .arg(&code)
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let top: Vec<(String, u32, f64)> = text
+        .lines()
+        .map(|l| {
+            let v: Vec<&str> = l.split_whitespace().collect();
+            (
+                v[0].to_string(),
+                v[1].parse().unwrap(),
+                v[2].parse().unwrap(),
+            )
+        })
+        .collect();
+    println!("{top:?}");
+    assert_eq!(top.len(), 2);
+    assert!((281..=285).contains(&top[0].1), "chelsea: {:?}", top[0]);
+    assert!(top[0].2 > 0.5, "chelsea: {:?}", top[0]);
+    assert_eq!(top[1].1, 967, "coffee: {:?}", top[1]);
+    assert!(top[1].2 > 0.5, "coffee: {:?}", top[1]);
+}
+
+/// `--backbone efficientnet-lite0`: the backbone is frozen (only the transformer's values are
+/// counted and trained), its maps are computed once per recording into the cache beside it
+/// and read back by the next run, a damaged cache file is refused with its path named and the
+/// maps computed again, the package declares ImageNet's normalisation and 1280-dim embeddings,
+/// every package fine-tuned from it keeps the same frozen-encoder key, and the memory's cached
+/// re-encoding equals the package's own encoding of the recording.
+#[test]
+fn a_frozen_pretrained_backbone_trains_the_head_on_cached_maps() {
+    use std::sync::Mutex;
+    let run = |out: &Path, init: Option<&Path>| {
+        let mut o = common::options(HeadKind::Act, &manifest(), out, 30);
+        o.backbone = Backbone::EfficientnetLite0;
+        o.image = (32, 48);
+        o.size.d_model = 32;
+        o.size.ff = 64;
+        o.size.layers = 1;
+        o.init = init.map(Path::to_path_buf);
+        let events = Mutex::new(Vec::new());
+        let r = train(&o, &|e| events.lock().unwrap().push(e.clone())).unwrap();
+        (r, events.into_inner().unwrap())
+    };
+    let features = |ev: &[training::Event]| {
+        ev.iter()
+            .rev()
+            .find_map(|e| match e {
+                training::Event::Features {
+                    done,
+                    total,
+                    cached,
+                } => Some((*done, *total, *cached)),
+                _ => None,
+            })
+            .expect("a features event")
+    };
+    let first = fixture().join("act_lite0");
+    let (r, ev) = run(&first, None);
+    let (done, total, cached) = features(&ev);
+    assert_eq!((done, total, cached), (r.rows, r.rows, 0), "{ev:?}");
+    // The transformer alone: EfficientNet-Lite0 without its classifier has 3.4 M values.
+    assert!(r.parameters < 200_000, "{} trainable values", r.parameters);
+    let arch: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(first.join("training/model.json")).unwrap()).unwrap();
+    assert_eq!(arch["backbone"], "efficientnet_lite0");
+    assert_eq!(arch["embedding_dim"], 1280);
+    let toml = std::fs::read_to_string(first.join("policy.toml")).unwrap();
+    assert!(toml.contains("0.485") && toml.contains("0.229"), "{toml}");
+    let cache_dir = fixture().join("demos/.features");
+    let caches: Vec<PathBuf> = std::fs::read_dir(&cache_dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(
+        caches.len(),
+        2,
+        "one cache file per demonstration: {caches:?}"
+    );
+
+    // Fine-tuned from it: every map from the cache, and the same encoder.
+    let second = fixture().join("act_lite0_ft");
+    let (r2, ev) = run(&second, Some(&first));
+    assert_eq!(features(&ev), (r2.rows, r2.rows, r2.rows), "{ev:?}");
+    let key = training::run::encoder_key(&first)
+        .unwrap()
+        .expect("a frozen encoder");
+    assert_eq!(
+        training::run::encoder_key(&second).unwrap().as_deref(),
+        Some(&*key)
+    );
+
+    // A damaged cache file is refused, named, and computed again.
+    std::fs::write(&caches[0], b"not a safetensors file").unwrap();
+    let third = fixture().join("act_lite0_damaged");
+    let (r3, ev) = run(&third, Some(&first));
+    let (_, total, cached) = features(&ev);
+    assert!(cached < total, "{ev:?}");
+    let name = caches[0].display().to_string();
+    assert!(
+        ev.iter()
+            .any(|e| matches!(e, training::Event::Warning(m) if m.contains(&name))),
+        "{ev:?}"
+    );
+    assert_eq!(r3.rows, r2.rows);
+
+    // The memory's cached encoding is the package's own, and is read back.
+    let demo = fixture().join("demos/run-000000.mcap");
+    let rec = Recording::open(&demo).unwrap();
+    let mut policy = Policy::load(&first, &LoadOptions::default()).unwrap();
+    let cams = policy.config().cameras.clone();
+    use runtime::recording::encode::{cache_path, encode, encode_cached, Keep};
+    let direct = encode(&rec, &mut policy, &cams, Keep::Memory).unwrap();
+    assert_eq!(direct.dim, 1280);
+    assert!(
+        direct.embeddings.iter().all(|v| (0.0..=6.0).contains(v)),
+        "pooled ReLU6"
+    );
+    let path = cache_path(&rec, &key).unwrap();
+    let _ = std::fs::remove_file(&path);
+    let a = encode_cached(&rec, &mut policy, &cams, &key).unwrap();
+    assert!(path.is_file());
+    let b = encode_cached(&rec, &mut policy, &cams, &key).unwrap();
+    for t in [&a, &b] {
+        assert_eq!(t.embeddings, direct.embeddings);
+        assert_eq!(t.actions, direct.actions);
+        assert_eq!(t.name, direct.name);
+    }
+    // A small CNN package has no frozen encoder.
+    assert_eq!(training::run::encoder_key(&act_package().0).unwrap(), None);
 }

@@ -838,7 +838,11 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
     }
     // Initial's control data is the demonstrations' recorded time (3 demos of 30 Hz steps).
     let mut demo_steps = 0;
-    for f in files(&task.join("demos/train")) {
+    // (Beside them: the pretrained backbone's `.features` and `.embeddings` caches.)
+    for f in files(&task.join("demos/train"))
+        .into_iter()
+        .filter(|f| f.ends_with(".mcap"))
+    {
         demo_steps += Recording::open(&task.join("demos/train").join(f))
             .unwrap()
             .steps

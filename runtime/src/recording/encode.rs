@@ -188,3 +188,61 @@ pub fn encode(
     .map_err(|e| bad(e.to_string()))?;
     Ok(trajectory)
 }
+
+/// [`encode`] for a memory trajectory ([`Keep::Memory`]) through a cache beside the recording,
+/// for a package whose encoder does not change from package to package (a frozen pretrained
+/// backbone: every adaptation round's package embeds every frame alike, so the paper's "rebuild
+/// the memory with the new encoder" re-encodes nothing). `encoder_key` is the package's
+/// frozen-encoder identity (`training::run::encoder_key`).
+///
+/// The cached trajectory is `.embeddings/KEY-DIGEST/STEM.safetensors` beside the recording,
+/// KEY the encoder key's first 16 hex digits and DIGEST the recording file's xxh3-128: another
+/// encoder or a changed recording looks for another file, so a stale entry is never read. It
+/// is a SPEC trajectory file (f32 embeddings), written whole or not at all; one that fails to
+/// load is encoded again and replaced. A cache that cannot be written (a read-only folder) is
+/// skipped with a warning.
+pub fn encode_cached(
+    rec: &Recording,
+    policy: &mut dyn PolicyAdapter,
+    cameras: &[String],
+    encoder_key: &str,
+) -> Result<Trajectory, EncodeError> {
+    use engine::trajectory::Role;
+    let path = cache_path(rec, encoder_key)?;
+    if path.exists() {
+        match Trajectory::load(&path, Role::Memory) {
+            Ok(t) if t.views == cameras.len() => return Ok(t),
+            Ok(_) => tracing::warn!("{}: cached views differ; encoding again", path.display()),
+            Err(e) => tracing::warn!("{e}; encoding again"),
+        }
+    }
+    let t = encode(rec, policy, cameras, Keep::Memory)?;
+    let write = std::fs::create_dir_all(path.parent().expect("cache file has a folder"))
+        .map_err(|e| e.to_string())
+        .and_then(|_| t.save(&path, false).map_err(|e| e.to_string()));
+    if let Err(e) = write {
+        tracing::warn!("{}: embedding cache not written ({e})", path.display());
+    }
+    Ok(t)
+}
+
+/// Where [`encode_cached`] keeps `rec`'s trajectory for `encoder_key`.
+pub fn cache_path(rec: &Recording, encoder_key: &str) -> Result<std::path::PathBuf, EncodeError> {
+    let digest = crate::identity::file_digest(&rec.path).map_err(|e| EncodeError::Mismatch {
+        path: rec.path.display().to_string(),
+        reason: format!("cannot read it to hash it: {e}"),
+    })?;
+    let key: String = encoder_key.chars().take(16).collect();
+    let stem = rec
+        .path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "recording".into());
+    Ok(rec
+        .path
+        .parent()
+        .unwrap_or(std::path::Path::new("."))
+        .join(".embeddings")
+        .join(format!("{key}-{digest}"))
+        .join(format!("{stem}.safetensors")))
+}
