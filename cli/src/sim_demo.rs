@@ -65,7 +65,8 @@ pub struct DemoArgs {
     /// Additional full demonstrations for the "Additional Full Data" baseline.
     #[arg(long)]
     pub extra: Option<u64>,
-    /// Optimiser steps of a policy trained from scratch.
+    /// Optimiser steps of a policy trained from scratch (default 8000; 4000 with the small
+    /// CNN).
     #[arg(long)]
     pub steps: Option<u64>,
     /// Optimiser steps of a round's fine-tuning.
@@ -83,16 +84,18 @@ pub struct DemoArgs {
     /// CNN).
     #[arg(long)]
     pub image: Option<String>,
-    /// Transformer width of the networks trained from scratch (`train --d-model`; default 64).
+    /// Transformer width of the networks trained from scratch (`train --d-model`; default 128,
+    /// 64 with the small CNN).
     #[arg(long)]
     pub d_model: Option<u64>,
-    /// Their transformer feed-forward width (`train --ff`; default 256).
+    /// Their transformer feed-forward width (`train --ff`; default 512, 256 with the small CNN).
     #[arg(long)]
     pub ff: Option<u64>,
     /// Their transformer blocks per stack (`train --layers`; default 1).
     #[arg(long)]
     pub layers: Option<u64>,
-    /// Random image shift of the training augmentation, pixels (default 2).
+    /// Random image shift of the training augmentation, pixels (default 2; the small CNN only:
+    /// the pretrained backbone's maps are cached, so its runs have none).
     #[arg(long)]
     pub augment_shift: Option<u64>,
     /// Peak learning rate of every training, from scratch and fine-tuning (`train --lr`;
@@ -237,6 +240,7 @@ impl Plan {
             })?,
             None => training::Backbone::EfficientnetLite0,
         };
+        let small = backbone == training::Backbone::SmallCnn;
         let p = Plan {
             head: a.head.clone(),
             rounds: if q && a.rounds == 2 { 1 } else { a.rounds },
@@ -246,17 +250,18 @@ impl Plan {
             demos: pick(a.demos, 3, 30),
             calibration: pick(a.calibration, 2, 6),
             extra: pick(a.extra, 1, 10),
-            // Sized for the whole default run in 30 minutes on 2 cores (BENCHMARKS.md,
-            // "End-to-end: the default sim demo"): 128x96 cameras, 48x64 input, a 2-pixel
-            // shift (what gave the first nominal successes), and a 160 k-parameter ACT
-            // (width 64, one encoder and one decoder block) for 4000 steps, 600 per round.
-            // The seventh session's 979 k-parameter, 8000 + 3000-step run took 2 h 15 min:
-            // `--d-model 128 --ff 512 --layers 2 --steps 8000 --finetune-steps 3000
-            // --additional-from-scratch --eval-time-limit-s 60 --lr 3e-4`.
-            steps: pick(a.steps, 40, 4000),
+            // The pretrained backbone's default (2026-12-24, docs/results.md "A pretrained,
+            // frozen encoder"): 96x128 input, tokens from the stride-32 map, an 802 k-value
+            // ACT head (d_model 128, feed-forward 512, one encoder and one decoder block) for
+            // 8000 steps, 600 per round: 9 of 40 nominal successes on the development
+            // episodes, against 2 of 20 for the old 160 k head at 4000 steps and 4 of 40 for it
+            // at 20000; two blocks each gave 13 of 40 at twice the training time. The small
+            // CNN keeps its sizes (48x64, d_model 64, ff 256, 4000 steps): the 30-minute
+            // default until 2026-12-24.
+            steps: pick(a.steps, 40, if small { 4000 } else { 8000 }),
             finetune_steps: pick(a.finetune_steps, 20, 600),
             image: a.image.clone().unwrap_or_else(|| {
-                match (q, backbone == training::Backbone::SmallCnn) {
+                match (q, small) {
                     (true, true) => "24x32",
                     (true, false) => "48x64",
                     (false, true) => "48x64",
@@ -267,8 +272,8 @@ impl Plan {
             backbone: backbone.name().into(),
             token_stride: a.token_stride,
             augment_shift: pick(a.augment_shift, 1, 2),
-            d_model: pick(a.d_model, 32, 64),
-            ff: pick(a.ff, 64, 256),
+            d_model: pick(a.d_model, 32, if small { 64 } else { 128 }),
+            ff: pick(a.ff, 64, if small { 256 } else { 512 }),
             layers: pick(a.layers, 1, 1),
             lr: Some(a.lr.unwrap_or(1e-3)),
             width: w,

@@ -53,8 +53,9 @@ pub struct TrainArgs {
     /// package's.
     #[arg(long, value_parser = parse_backbone, conflicts_with = "init")]
     backbone: Option<Backbone>,
-    /// With the pretrained backbone: the map the policy's tokens come from, 16 (stage 5, 112
-    /// channels, 6x8 cells at 96x128; the default) or 32 (the head, 1280 channels, 3x4).
+    /// With the pretrained backbone: the map the policy's tokens come from, 32 (the head's 1280
+    /// channels, 3x4 cells at 96x128; the default) or 16 (stage 5's 112 channels, 6x8 cells:
+    /// four times the tokens, six times the training time).
     #[arg(long, conflicts_with = "init")]
     token_stride: Option<usize>,
     /// With the pretrained backbone: the probability of dropping each value of its cached

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""usage: support_probe.py [--after S] ROLLOUT_DIR_OR_FILE...
+"""usage: support_probe.py [--after S] [--by-outcome] ROLLOUT_DIR_OR_FILE...
 
 Does the calibrated monitor see a perturbation? Reads unassisted rollouts (`sim eval
 --monitor none`: the monitor scores every evaluation, nobody takes over) with the PyPI `mcap`
@@ -7,7 +7,9 @@ reader alone and counts, per perturbation, the policy-mode evaluations whose vis
 `s` is below the recorded threshold `theta_s^pol` ("support rejects") and those the monitor
 would not accept at all (support or smoothed risk). For perturbed episodes only the
 evaluations from S seconds (default 0.5) after the recorded `/world` perturbation event count;
-for nominal episodes every evaluation. Prints one JSON object."""
+for nominal episodes every evaluation (a perturbation that never fired, such as a box shift
+due after a handover the policy never made, counts as nominal). `--by-outcome` splits every
+group by the episode's outcome. Prints one JSON object."""
 import json
 import os
 import sys
@@ -33,9 +35,12 @@ def rollout(path):
 
 def main():
     args = sys.argv[1:]
-    after = 0.5
-    if args[:1] == ["--after"]:
-        after, args = float(args[1]), args[2:]
+    after, split = 0.5, False
+    while args[:1] in (["--after"], ["--by-outcome"]):
+        if args[0] == "--after":
+            after, args = float(args[1]), args[2:]
+        else:
+            split, args = True, args[1:]
     if not args:
         sys.exit(__doc__)
     paths = []
@@ -48,11 +53,13 @@ def main():
                                "support_rejects": 0, "not_accepted": 0, "supports": []})
     for p in paths:
         kind, t0, success, evals = rollout(p)
+        if split:
+            kind = f"{kind} ({'success' if success else 'failure'})"
         a = acc[kind]
         a["episodes"] += 1
         a["successes"] += bool(success)
         for t, s, th, ok in evals:
-            if t0 is not None and kind != "none" and t < t0 + after:
+            if t0 is not None and t < t0 + after:
                 continue
             a["evaluations"] += 1
             a["support_rejects"] += s < th

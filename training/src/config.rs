@@ -143,7 +143,7 @@ pub struct TrainOptions {
     /// The observation backbone.
     pub backbone: Backbone,
     /// The pretrained backbone's map the policy's tokens come from: 16 (stage 5, 112
-    /// channels) or 32 (the head, 1280 channels); `None`: 16.
+    /// channels) or 32 (the head, 1280 channels); `None`: 32.
     pub token_stride: Option<usize>,
     /// Random image shift in pixels (DrQ-style augmentation; 0 = off). The small CNN only:
     /// a frozen backbone's maps are cached, see `feature_dropout`.
@@ -255,7 +255,7 @@ pub struct Architecture {
     /// The observation backbone (packages made before it existed: the small CNN).
     #[serde(default)]
     pub backbone: Backbone,
-    /// The pretrained backbone's token map stride (16 or 32; `None`: 16, or the small CNN).
+    /// The pretrained backbone's token map stride (16 or 32; `None`: 32, or the small CNN).
     #[serde(default)]
     pub token_stride: Option<usize>,
     /// Channels of the backbone's first convolution.

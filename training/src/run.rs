@@ -219,7 +219,7 @@ pub fn feature_cache_path(recording: &Path, arch: &Architecture, h: usize, w: us
     dir.join(".features").join(format!(
         "{name}.{}-s{}.{h}x{w}.safetensors",
         arch.backbone.name(),
-        arch.token_stride.unwrap_or(16)
+        arch.token_stride.unwrap_or(32)
     ))
 }
 
