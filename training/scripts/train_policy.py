@@ -640,6 +640,7 @@ def cached_features(cfg, backbone, images, mean, std, work):
         done += b - a
         emit(event="features", done=done, total=total, cached=cached,
              elapsed=time.time() - t0)
+    torch.set_num_threads(cfg["threads"])
     return outs
 
 
@@ -654,7 +655,11 @@ def main():
     # that reads memory before writing it); at these sizes that fill is a tenth of a step.
     # Nothing here reads memory it did not write, so the results are the same without it.
     torch.utils.deterministic.fill_uninitialized_memory = False
-    torch.set_num_threads(cfg["threads"])
+    # A frozen backbone's maps are computed first, by ONNX Runtime's own thread pool: torch
+    # keeps one thread until then, or with OMP_WAIT_POLICY=ACTIVE (`--spin-wait`) its idle
+    # OpenMP workers would spin on the cores ONNX Runtime computes on.
+    frozen_backbone = cfg.get("backbone", "small_cnn") == "efficientnet_lite0"
+    torch.set_num_threads(1 if frozen_backbone else cfg["threads"])
     gen = torch.Generator().manual_seed(cfg["seed"] + 1)
 
     data = load_file(cfg["data"])

@@ -161,11 +161,7 @@ pub fn encode(
             "the package proposes {action_dim}-dim actions, the recording executed {a}-dim ones"
         )));
     }
-    let name = rec
-        .path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "recording".into());
+    let name = recording_stem(rec);
     let meta = TrajectoryMeta {
         task: Some(rec.start.setup.task.clone()).filter(|t| !t.is_empty()),
         source: Some(match rec.kind() {
@@ -195,7 +191,7 @@ pub fn encode(
 /// the memory with the new encoder" re-encodes nothing). `encoder_key` is the package's
 /// frozen-encoder identity (`training::run::encoder_key`).
 ///
-/// The cached trajectory is `.embeddings/KEY-DIGEST/STEM.safetensors` beside the recording,
+/// The cached trajectory is `.embeddings/STEM.KEY-DIGEST.safetensors` beside the recording,
 /// KEY the encoder key's first 16 hex digits and DIGEST the recording file's xxh3-128: another
 /// encoder or a changed recording looks for another file, so a stale entry is never read. It
 /// is a SPEC trajectory file (f32 embeddings), written whole or not at all; one that fails to
@@ -211,7 +207,11 @@ pub fn encode_cached(
     let path = cache_path(rec, encoder_key)?;
     if path.exists() {
         match Trajectory::load(&path, Role::Memory) {
-            Ok(t) if t.views == cameras.len() => return Ok(t),
+            Ok(mut t) if t.views == cameras.len() => {
+                // The file's stem carries the key; the trajectory is the recording's.
+                t.name = recording_stem(rec);
+                return Ok(t);
+            }
             Ok(_) => tracing::warn!("{}: cached views differ; encoding again", path.display()),
             Err(e) => tracing::warn!("{e}; encoding again"),
         }
@@ -233,16 +233,20 @@ pub fn cache_path(rec: &Recording, encoder_key: &str) -> Result<std::path::PathB
         reason: format!("cannot read it to hash it: {e}"),
     })?;
     let key: String = encoder_key.chars().take(16).collect();
-    let stem = rec
-        .path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "recording".into());
     Ok(rec
         .path
         .parent()
         .unwrap_or(std::path::Path::new("."))
         .join(".embeddings")
-        .join(format!("{key}-{digest}"))
-        .join(format!("{stem}.safetensors")))
+        .join(format!(
+            "{}.{key}-{digest}.safetensors",
+            recording_stem(rec)
+        )))
+}
+
+fn recording_stem(rec: &Recording) -> String {
+    rec.path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "recording".into())
 }
