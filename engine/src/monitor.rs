@@ -18,7 +18,7 @@ use crate::config::MonitorConfig;
 use crate::memory::Memory;
 use crate::query::{Query, QueryError};
 use crate::retrieval::{
-    candidates_for, exact_top_k, rescore, Hit, Neighbour, RetrievalBackend, RetrievalError, Scope,
+    candidates_for, exact_top_k, Hit, Neighbour, RetrievalBackend, RetrievalError, Scope,
 };
 use crate::scoring::{Scorer, Scores};
 use crate::windows::{TrajectoryMatch, Windows};
@@ -295,7 +295,8 @@ pub trait HandoffMonitor: Send {
     }
 }
 
-/// Candidates kept per trajectory when windows are (re)initialised, for exact rescoring.
+/// Candidates asked per trajectory when windows are (re)initialised: the first pool of each
+/// trajectory's exact best entry (widened where it cannot be shown exact).
 const PER_TRAJECTORY_CANDIDATES: usize = 4;
 
 /// The warm start of consecutive operator-mode (global) retrievals (temporal coherence at
@@ -420,6 +421,7 @@ pub struct Monitor {
     segment_trajectory: Vec<usize>,
     scorer: Scorer,
     hits: Vec<Vec<Hit>>,
+    segment_hits: Vec<Vec<Hit>>,
     neighbours: Vec<Neighbour>,
     matches: Vec<TrajectoryMatch>,
     ranges: Vec<Range<u32>>,
@@ -494,6 +496,7 @@ impl Monitor {
             segment_trajectory: Vec::new(),
             scorer,
             hits: Vec::new(),
+            segment_hits: Vec::new(),
             neighbours: Vec::new(),
             matches: Vec::new(),
             ranges: Vec::new(),
@@ -652,18 +655,30 @@ impl Monitor {
             &mut self.hits,
         )?;
         self.matches.clear();
-        for (s, hits) in self.hits.iter().enumerate() {
-            if hits.is_empty() {
+        for s in 0..self.segments.len() {
+            if self.hits[s].is_empty() {
                 continue;
             }
-            rescore(
-                &self.memory,
+            // Each trajectory's best entry, exactly: the f32 pool is rescored in f64 and
+            // widened within this trajectory's entries until it provably holds the best (many
+            // entries within the scan's rounding of each other: a robot standing still).
+            self.segment_hits.resize_with(1, Vec::new);
+            self.segment_hits[0].clear();
+            self.segment_hits[0].extend_from_slice(&self.hits[s]);
+            let segment = [self.segments[s].clone()];
+            exact_top_k(
+                self.backend.as_mut(),
+                query.embeddings_f32(),
                 query.embeddings_f64(),
-                hits,
+                Scope::Ranges(&segment),
                 1,
+                PER_TRAJECTORY_CANDIDATES,
+                f32::NEG_INFINITY,
+                usize::MAX,
+                &mut self.segment_hits,
                 &mut self.row,
                 &mut self.neighbours,
-            );
+            )?;
             let best = self.neighbours[0];
             let (trajectory, u) = self.memory.locate(best.entry);
             debug_assert_eq!(trajectory, self.segment_trajectory[s]);

@@ -258,7 +258,11 @@ pub fn run_all(factory: &mut Factory<'_>) {
     }
     run_near_ties(factory);
     run_floors(factory);
+    run_policy_near_ties(factory, &NEAR_TIE_SPREADS, 2);
 }
+
+/// The spreads of [`run_policy_near_ties`]'s memories (issue 33).
+pub const NEAR_TIE_SPREADS: [f32; 3] = [1e-5, 1e-6, 1e-7];
 
 /// Runs the standard cases below `max_dim` (the fast ones) against backends made by `factory`.
 pub fn run_small(factory: &mut Factory<'_>, max_dim: usize) {
@@ -270,6 +274,7 @@ pub fn run_small(factory: &mut Factory<'_>, max_dim: usize) {
     }
     run_near_ties(factory);
     run_floors(factory);
+    run_policy_near_ties(factory, &[1e-6], 1);
 }
 
 /// Runs one case: single queries over all entries and over subsets, a batch (small and large
@@ -681,6 +686,384 @@ pub fn run_floors(factory: &mut Factory<'_>) {
                             d,
                             "{} {dtype} step {step} {label}, floor {what}",
                             backend.name()
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One evaluation of [`reference_replay`]: what the SPEC's definitions give in f64.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceEvaluation {
+    /// The evaluated step.
+    pub step: u64,
+    /// References `P_{g*}`, entries in ascending `d_{g*}` (ties by entry order).
+    pub references: Vec<u32>,
+    /// Visual support `s`.
+    pub support: f64,
+    /// Smoothed action risk `r_bar`.
+    pub smoothed_risk: f64,
+    /// Every window at its trajectory's final valid start (`exhausted`: not a calibration sample).
+    pub exhausted: bool,
+}
+
+/// SPEC.md sections 2-7 written out plainly in f64 for a replay with switching disabled, as an
+/// independent reference for the monitor: every entry of the scope scored from the stored
+/// vectors, sorted, windows kept as `(trajectory, u)` pairs, sigma from `demos` (the memory's
+/// trajectories, in order). No backend, no pruning, no shared code with the monitor.
+pub fn reference_replay(
+    memory: &Memory,
+    demos: &[crate::trajectory::Trajectory],
+    trajectory: &crate::trajectory::Trajectory,
+    config: &crate::config::Config,
+    start: crate::monitor::Mode,
+) -> Vec<ReferenceEvaluation> {
+    use crate::monitor::Mode;
+    let mc = &config.monitor;
+    let (c, d, h, a) = (
+        memory.views(),
+        memory.dim(),
+        mc.chunk_steps,
+        trajectory.action_dim,
+    );
+    // Entries (i, u) in order, and sigma over every step of every trajectory.
+    let mut entries: Vec<(usize, usize)> = Vec::new();
+    let mut last = Vec::new();
+    for (i, t) in demos.iter().enumerate() {
+        for u in 0..=(t.steps - h) {
+            entries.push((i, u));
+        }
+        last.push(t.steps - h);
+    }
+    assert_eq!(entries.len(), memory.len(), "reference entries");
+    let mut sigma = vec![0f64; a];
+    for (k, s) in sigma.iter_mut().enumerate() {
+        let xs: Vec<f64> = demos
+            .iter()
+            .flat_map(|t| {
+                let acts = t.actions.as_ref().expect("actions");
+                (0..t.steps).map(move |u| acts[u * a + k] as f64)
+            })
+            .collect();
+        let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64;
+        *s = if var.sqrt() < 1e-6 { 1.0 } else { var.sqrt() };
+    }
+    let mut row = vec![0f64; d];
+    let score = |q: &[f64], e: u32, row: &mut Vec<f64>| -> f64 {
+        (0..c)
+            .map(|v| {
+                memory.embedding_f64(e, v, row);
+                row.iter()
+                    .zip(&q[v * d..(v + 1) * d])
+                    .map(|(x, y)| x * y)
+                    .sum::<f64>()
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let (first, stride) = match start {
+        Mode::Policy => (
+            (config.schedule.warmup_s * config.schedule.policy_action_hz).round_ties_even() as u64,
+            (config.schedule.policy_action_hz / config.schedule.policy_eval_hz).round_ties_even()
+                as u64,
+        ),
+        Mode::Operator => (
+            0,
+            (config.schedule.policy_action_hz / config.schedule.operator_eval_hz).round_ties_even()
+                as u64,
+        ),
+    };
+    let mut windows: Option<(Vec<(usize, usize)>, u64)> = None;
+    let mut history: Vec<f64> = Vec::new();
+    let mut out = Vec::new();
+    let mut t = first;
+    while t < trajectory.steps as u64 {
+        let emb = trajectory.step_embeddings(t as usize);
+        let mut q = vec![0f64; c * d];
+        for v in 0..c {
+            let x = &emb[v * d..(v + 1) * d];
+            let n = x.iter().map(|y| (*y as f64).powi(2)).sum::<f64>().sqrt();
+            for k in 0..d {
+                q[v * d + k] = x[k] as f64 / n;
+            }
+        }
+        let all: Vec<f64> = (0..entries.len() as u32)
+            .map(|e| score(&q, e, &mut row))
+            .collect();
+        // The retrieval set R.
+        let scope: Vec<u32> = match start {
+            Mode::Operator => (0..entries.len() as u32).collect(),
+            Mode::Policy => {
+                if windows.is_none() {
+                    let mut best: Vec<(usize, usize, f64)> = Vec::new();
+                    for (e, &(i, u)) in entries.iter().enumerate() {
+                        match best.last_mut() {
+                            Some(b) if b.0 == i => {
+                                if all[e] > b.2 {
+                                    *b = (i, u, all[e]);
+                                }
+                            }
+                            _ => best.push((i, u, all[e])),
+                        }
+                    }
+                    best.sort_by(|x, y| y.2.total_cmp(&x.2).then(x.0.cmp(&y.0)));
+                    best.truncate(mc.j);
+                    windows = Some((best.iter().map(|b| (b.0, b.1)).collect(), t));
+                }
+                let (w, _) = windows.as_ref().expect("set");
+                (0..entries.len() as u32)
+                    .filter(|&e| {
+                        let (i, u) = entries[e as usize];
+                        w.iter()
+                            .any(|&(wi, wu)| wi == i && u >= wu && u <= wu + mc.b - 1)
+                    })
+                    .collect()
+            }
+        };
+        let mut n: Vec<u32> = scope;
+        n.sort_by(|&x, &y| all[y as usize].total_cmp(&all[x as usize]).then(x.cmp(&y)));
+        n.truncate(mc.k);
+        let prop = trajectory.proposal(t as usize).expect("proposals");
+        // Per group: P_g and mean_g.
+        let mut best_group: Option<(f64, Vec<u32>)> = None;
+        for g in &mc.groups {
+            let mut dist: Vec<(f64, u32)> = n
+                .iter()
+                .map(|&e| {
+                    let (i, u) = entries[e as usize];
+                    let acts = demos[i].actions.as_ref().expect("actions");
+                    let mut sum = 0f64;
+                    for s in 0..h {
+                        for k in g.dims[0]..g.dims[1] {
+                            let x =
+                                (prop[s * a + k] as f64 - acts[(u + s) * a + k] as f64) / sigma[k];
+                            sum += x * x;
+                        }
+                    }
+                    (sum.sqrt(), e)
+                })
+                .collect();
+            dist.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+            dist.truncate(mc.m);
+            let mean = dist.iter().map(|x| x.0).sum::<f64>() / dist.len() as f64;
+            if best_group.as_ref().is_none_or(|b| mean > b.0) {
+                best_group = Some((mean, dist.iter().map(|x| x.1).collect()));
+            }
+        }
+        let (risk, references) = best_group.expect("groups");
+        let support =
+            references.iter().map(|&e| all[e as usize]).sum::<f64>() / references.len() as f64;
+        history.push(risk);
+        let tail = &history[history.len().saturating_sub(mc.w)..];
+        let smoothed_risk = tail.iter().sum::<f64>() / tail.len() as f64;
+        let mut exhausted = false;
+        if let Some((w, since)) = windows.as_mut() {
+            exhausted = w.iter().all(|&(i, u)| u == last[i]);
+            if t - *since >= mc.u_win as u64 {
+                for (wi, wu) in w.iter_mut() {
+                    for &e in &references {
+                        let (i, u) = entries[e as usize];
+                        if i == *wi {
+                            *wu = (*wu).max(u);
+                        }
+                    }
+                }
+                *since = t;
+            }
+        }
+        out.push(ReferenceEvaluation {
+            step: t,
+            references,
+            support,
+            smoothed_risk,
+            exhausted,
+        });
+        t += stride;
+    }
+    out
+}
+
+/// Numpy's default quantile (linear between order statistics, Hyndman-Fan type 7).
+fn quantile_type7(values: &[f64], p: f64) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let h = (v.len() - 1) as f64 * p;
+    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+    v[lo] + (h - lo as f64) * (v[hi] - v[lo])
+}
+
+/// Near-ties in both modes (issue 33): 6 demonstrations of 120 steps whose `3 x 64` view
+/// vectors are one vector plus noise of `spread` (a robot standing still: every entry within
+/// f32 rounding of every other at 1e-6 and 1e-7), 2 calibration trajectories elsewhere in the
+/// space with proposals, the paper's monitor (and `J = 3`, so that the choice of trajectories
+/// matters). Every replayed evaluation's references and scores, in policy and operator mode,
+/// and the calibrated thresholds of both modes must equal [`reference_replay`]'s, in f32 and
+/// f16 storage, for each spread and `seeds` seeds.
+pub fn run_policy_near_ties(factory: &mut Factory<'_>, spreads: &[f32], seeds: u64) {
+    use crate::calibration::calibrate;
+    use crate::config::Config;
+    use crate::monitor::{HandoffMonitor, Mode, Monitor, Reason};
+    use crate::query::Query;
+    use crate::replay::replay;
+    use crate::trajectory::{Trajectory, TrajectoryMeta};
+    let (c, d, a, steps, hp) = (3usize, 64usize, 14usize, 120usize, 40usize);
+    let unit = |v: &mut [f32]| {
+        let n = v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+        v.iter_mut().for_each(|x| *x = (*x as f64 / n) as f32);
+    };
+    for &spread in spreads {
+        for seed in 0..seeds {
+            let mut rng =
+                synthetic::Rng::new(0x0033_0000 + seed * 7919 + (spread.to_bits() as u64));
+            let mut base = vec![0f32; c * d];
+            base.iter_mut().for_each(|x| *x = rng.symmetric());
+            base.chunks_mut(d).for_each(unit);
+            let mut other = vec![0f32; c * d];
+            other.iter_mut().for_each(|x| *x = rng.symmetric());
+            other.chunks_mut(d).for_each(unit);
+            // Actions: a slow random walk per trajectory (the risk differs between entries).
+            let walk = |rng: &mut synthetic::Rng| -> Vec<f32> {
+                let mut x = vec![0f32; a];
+                let mut out = Vec::with_capacity(steps * a);
+                for _ in 0..steps {
+                    x.iter_mut().for_each(|v| *v += 0.05 * rng.symmetric());
+                    out.extend_from_slice(&x);
+                }
+                out
+            };
+            let make = |name: String,
+                        around: &[f32],
+                        noise: f32,
+                        proposals: bool,
+                        rng: &mut synthetic::Rng| {
+                let mut emb = Vec::with_capacity(steps * c * d);
+                for _ in 0..steps {
+                    let mut e: Vec<f32> =
+                        around.iter().map(|x| x + noise * rng.symmetric()).collect();
+                    e.chunks_mut(d).for_each(unit);
+                    emb.extend_from_slice(&e);
+                }
+                let actions = walk(rng);
+                let props = proposals.then(|| {
+                    let mut p = Vec::with_capacity(steps * hp * a);
+                    for t in 0..steps {
+                        for s in 0..hp {
+                            let u = (t + s).min(steps - 1);
+                            p.extend(
+                                actions[u * a..(u + 1) * a]
+                                    .iter()
+                                    .map(|x| x + 0.02 * rng.symmetric()),
+                            );
+                        }
+                    }
+                    (hp, p)
+                });
+                Trajectory::from_parts(
+                    &name,
+                    TrajectoryMeta::default(),
+                    steps,
+                    c,
+                    d,
+                    a,
+                    emb,
+                    Some(actions),
+                    props,
+                )
+                .expect("near-tie trajectory")
+            };
+            let demos: Vec<Trajectory> = (0..6)
+                .map(|i| make(format!("demo-{i}"), &base, spread, false, &mut rng))
+                .collect();
+            let cal: Vec<Trajectory> = (0..2)
+                .map(|i| make(format!("cal-{i}"), &other, 0.05, true, &mut rng))
+                .collect();
+            for dtype in [Dtype::F32, Dtype::F16] {
+                let memory = Arc::new(
+                    Memory::build(
+                        &demos,
+                        BuildOptions {
+                            chunk_steps: hp,
+                            dtype,
+                            shard_entries: Some(128),
+                            compact: dtype == Dtype::F16,
+                        },
+                    )
+                    .expect("near-tie memory"),
+                );
+                for j in [16usize, 3] {
+                    let mut config = Config::default();
+                    config.monitor.j = j;
+                    let label = format!("spread {spread:e}, seed {seed}, {dtype}, J = {j}");
+                    let mut monitor =
+                        Monitor::new(factory(memory.clone()), &config.monitor, None, Mode::Policy)
+                            .expect("monitor");
+                    let name = monitor.backend_name();
+                    monitor.set_switching(false);
+                    let mut query = Query::with_shape(c, d, hp, a);
+                    let mut samples = [(Vec::new(), Vec::new()), (Vec::new(), Vec::new())];
+                    for (slot, mode) in [Mode::Policy, Mode::Operator].into_iter().enumerate() {
+                        for (ci, t) in cal.iter().enumerate() {
+                            let want = reference_replay(&memory, &demos, t, &config, mode);
+                            let mut got = Vec::new();
+                            replay(
+                                &mut monitor,
+                                &memory,
+                                t,
+                                &config.schedule,
+                                mode,
+                                &mut query,
+                                &mut |e| got.push(e.clone()),
+                            )
+                            .expect("replay");
+                            assert_eq!(got.len(), want.len(), "{name} {label}: evaluations");
+                            for (g, w) in got.iter().zip(&want) {
+                                let s = g.scores.as_ref().expect("scored");
+                                let refs: Vec<u32> = s.references.iter().map(|r| r.entry).collect();
+                                let at = format!(
+                                    "{name} {label}: {mode:?} replay of cal-{ci}, step {}",
+                                    w.step
+                                );
+                                assert_eq!(g.step, w.step, "{at}");
+                                assert_eq!(refs, w.references, "{at}: references");
+                                assert!(
+                                    (s.visual_support - w.support).abs() < 1e-12,
+                                    "{at}: support {} vs {}",
+                                    s.visual_support,
+                                    w.support
+                                );
+                                let r = g.smoothed_risk.expect("smoothed");
+                                assert!(
+                                    (r - w.smoothed_risk).abs() < 1e-9,
+                                    "{at}: smoothed risk {r} vs {}",
+                                    w.smoothed_risk
+                                );
+                                assert_eq!(g.reason == Reason::Exhausted, w.exhausted, "{at}");
+                                if !w.exhausted {
+                                    samples[slot].0.push(w.support);
+                                    samples[slot].1.push(w.smoothed_risk);
+                                }
+                            }
+                        }
+                        let _ = monitor.authority();
+                    }
+                    let th =
+                        calibrate(&mut monitor, &config, &cal, &mut |_, _| {}).expect("calibrate");
+                    let cc = &config.calibration;
+                    for (slot, got, alpha_s, alpha_r) in [
+                        (0, th.policy, cc.alpha_s_pol, cc.alpha_r_pol),
+                        (1, th.operator, cc.alpha_s_op, cc.alpha_r_op),
+                    ] {
+                        let want_s = quantile_type7(&samples[slot].0, alpha_s);
+                        let want_r = quantile_type7(&samples[slot].1, 1.0 - alpha_r);
+                        assert!(
+                            (got.visual_support - want_s).abs() < 1e-12
+                                && (got.action_risk - want_r).abs() < 1e-9,
+                            "{name} {label}: thresholds of mode {slot} ({}, {}) vs the f64 \
+                             definition's ({want_s}, {want_r})",
+                            got.visual_support,
+                            got.action_risk
                         );
                     }
                 }

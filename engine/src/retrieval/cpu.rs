@@ -1621,6 +1621,32 @@ mod tests {
         }
     }
 
+    /// Issue 33: near-tied memories in both modes (window initialisation, the choice of
+    /// trajectories, windowed and global top-K, calibration) against the f64 definition, over
+    /// many seeds, for every instruction set.
+    #[test]
+    fn near_ties_in_both_modes_equal_the_f64_definition_over_many_seeds() {
+        for isa in Isa::all_available() {
+            conformance::run_policy_near_ties(
+                &mut |m| {
+                    Box::new(
+                        CpuBackend::new(
+                            m,
+                            CpuOptions {
+                                threads: 1,
+                                isa: Some(isa),
+                                ..CpuOptions::default()
+                            },
+                        )
+                        .unwrap(),
+                    )
+                },
+                &conformance::NEAR_TIE_SPREADS,
+                6,
+            );
+        }
+    }
+
     #[test]
     fn conformance_multi_thread() {
         conformance::run_all(&mut |m| {

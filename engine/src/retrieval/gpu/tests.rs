@@ -73,6 +73,26 @@ fn conformance_full() {
     }
 }
 
+/// Issue 33: near-tied memories in both modes against the f64 definition, 3 more seeds (the
+/// conformance runs above hold one each), with default and tiny chunks (segments spanning
+/// dispatches). Every widening of a near-tied pool is a dispatch and a read-back, which costs
+/// lavapipe milliseconds: over 10 minutes with 2 cores, so not in CI (`cargo test -p engine
+/// --release -- --ignored near_ties_in_both`); a hardware GPU takes seconds.
+#[test]
+#[ignore]
+fn near_ties_in_both_modes_equal_the_f64_definition() {
+    if !have_gpu() {
+        return;
+    }
+    for options in [GpuOptions::default(), tiny(false)] {
+        conformance::run_policy_near_ties(
+            &mut |m| gpu(m, &options),
+            &conformance::NEAR_TIE_SPREADS,
+            3,
+        );
+    }
+}
+
 #[test]
 fn conformance_tiny_chunks_native_f16_subgroups() {
     if !have_gpu() {
