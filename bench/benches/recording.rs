@@ -60,6 +60,7 @@ fn recording(c: &mut Criterion) {
         cameras: cameras.clone(),
         action_hz: 30.0,
         rig_hz: 200.0,
+        switching: None,
     };
     let frames: Arc<Vec<Frame>> = Arc::new(
         (0..3)

@@ -577,7 +577,12 @@ fn prepare_with(a: &PolicyArgs, threads: Option<usize>) -> Result<(DeployConfig,
         &a.policy,
         &a.memory,
     )
-    .with_context(|| format!("reading {} and {}", a.policy.display(), a.memory.display()))?;
+    .with_context(|| format!("reading {} and {}", a.policy.display(), a.memory.display()))?
+    .with_switching(match a.monitor {
+        MonitorKind::Human => runtime::record::Switching::Operator,
+        MonitorKind::None => runtime::record::Switching::Off,
+        _ => runtime::record::Switching::Monitor,
+    });
     Ok((cfg, Prepared { deployed, mode }))
 }
 

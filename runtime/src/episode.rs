@@ -78,9 +78,19 @@ pub struct Deployed {
     pub memory: Identity,
     /// The thresholds in force.
     pub thresholds: Option<Thresholds>,
+    /// Who decides the changes of authority, as recorded in `/episode/start` (the monitor
+    /// unless [`Deployed::with_switching`] says otherwise; the caller that turned the monitor's
+    /// switching off says who decides instead).
+    pub switching: crate::record::Switching,
 }
 
 impl Deployed {
+    /// The same deployment, recorded as switched by `switching`.
+    pub fn with_switching(mut self, switching: crate::record::Switching) -> Self {
+        self.switching = switching;
+        self
+    }
+
     /// A policy under a monitor over `memory` (whose trajectory names the recorded references
     /// use), started on its worker thread, with the identities to record.
     pub fn new(
@@ -102,6 +112,7 @@ impl Deployed {
             policy,
             memory: memory_id,
             thresholds,
+            switching: crate::record::Switching::Monitor,
         }
     }
 
@@ -370,6 +381,7 @@ impl Loop {
                 cameras,
                 action_hz: ep.hz,
                 rig_hz: self.cfg.runtime.rig_hz,
+                switching: Some(d.map_or(crate::record::Switching::Operator, |d| d.switching)),
             })));
         if let Some(d) = &self.deployed {
             if d.worker
@@ -387,12 +399,18 @@ impl Loop {
         }
         if start == Authority::Policy {
             let state = parts.rig.state().clone();
-            self.hand_to_policy(parts.rig, &mut ep, &state, "episode_start", false);
+            // Stamped with the episode's first cycle, as `/episode/start` is (it comes first).
+            self.hand_to_policy(parts.rig, &mut ep, &state, t0, "episode_start", false);
             if ep.authority == Authority::Policy {
                 ep.next_eval = Some(self.cfg.engine.schedule.warmup_steps());
             }
-        } else if self.deployed.is_some() {
-            ep.next_eval = Some(0);
+        } else {
+            // An operator start is recorded too, so that who is in control at any time is the
+            // last `/authority` at or before it.
+            self.record_authority(&mut ep, t0, Authority::Operator, "episode_start");
+            if self.deployed.is_some() {
+                ep.next_eval = Some(0);
+            }
         }
 
         let limit = Duration::from_secs_f64(self.cfg.runtime.time_limit_s);
@@ -442,7 +460,10 @@ impl Loop {
                 }));
             }
             parts.env.take_events(&mut ep.world);
-            for e in ep.world.drain(..) {
+            for mut e in ep.world.drain(..) {
+                // An event of the episode's setup (a perturbation placed while the rig came
+                // up) is recorded at the episode's start: nothing precedes `/episode/start`.
+                e.time = e.time.max(ep.t0);
                 self.recorder.send(Record::World(e));
             }
             if ep.end.is_none() {
@@ -584,15 +605,17 @@ impl Loop {
 
     /// Control to the policy: flush, reset the adapter, hold until a fresh chunk arrives.
     /// `forced`: the monitor did not decide it (the operator did), so it is told.
+    /// `now` is the time of the cycle that decided it (the state may be the previous cycle's:
+    /// the record is stamped with its cause's time, never before it).
     fn hand_to_policy(
         &mut self,
         rig: &mut dyn Rig,
         ep: &mut Episode,
         state: &RigState,
+        now: Duration,
         cause: &str,
         forced: bool,
     ) {
-        let now = state.time;
         let Some(d) = &self.deployed else { return };
         if let Err(e) = rig.set_authority(Authority::Policy) {
             let msg = e.to_string();
@@ -662,7 +685,7 @@ impl Loop {
                 OperatorCommand::HandBack => {
                     if ep.authority == Authority::Operator && self.deployed.is_some() {
                         let state = parts.rig.state().clone();
-                        self.hand_to_policy(parts.rig, ep, &state, "operator", true);
+                        self.hand_to_policy(parts.rig, ep, &state, now, "operator", true);
                     }
                 }
                 OperatorCommand::EStop => {
@@ -957,7 +980,7 @@ impl Loop {
                     }
                     Authority::Policy => {
                         ep.stats.cut_outs += 1;
-                        self.hand_to_policy(rig, ep, state, "monitor", false);
+                        self.hand_to_policy(rig, ep, state, now, "monitor", false);
                         return;
                     }
                 }

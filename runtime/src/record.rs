@@ -42,6 +42,24 @@ pub struct EpisodeStart {
     pub action_hz: f64,
     /// Rig cycle rate.
     pub rig_hz: f64,
+    /// Who decides the changes of authority (`None` in recordings made before it was recorded).
+    #[serde(default)]
+    pub switching: Option<Switching>,
+}
+
+/// Who decides the changes of authority in an episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Switching {
+    /// The monitor's decisions switch authority (the operator may still take over).
+    #[default]
+    Monitor,
+    /// The monitor's switching is off: the operator (or a simulated observer) takes over and
+    /// hands back by command, and the monitor's evaluations are recorded only. Demonstrations
+    /// and the Human baseline.
+    Operator,
+    /// The monitor's switching is off and nobody intervenes: an unassisted evaluation.
+    Off,
 }
 
 /// A file and its content hash.
@@ -248,7 +266,7 @@ pub struct EpisodeStats {
     pub proposals: u64,
     /// Evaluations made.
     pub evaluations: u64,
-    /// Scheduled evaluations skipped because inference was still busy (operator mode).
+    /// Scheduled evaluations skipped because inference was still busy (either mode).
     pub skipped_evaluations: u64,
     /// Steps executed under operator authority.
     pub operator_steps: u64,

@@ -237,7 +237,12 @@ fn write_segment(rec: &Recording, iv: &Interval, path: &Path) -> Result<Extracte
     for r in rec.operator.iter().filter(|r| steps.contains(&r.step)) {
         entries.push((r.time, 0, Entry::Record(Record::Operator(r.clone()))));
     }
-    for r in rec.authority.iter().filter(|r| steps.contains(&r.step)) {
+    // The cut-out's record names the first step the policy executes again (`end_step`).
+    for r in rec
+        .authority
+        .iter()
+        .filter(|r| steps.contains(&r.step) || (r.step == iv.end_step && r.to == Authority::Policy))
+    {
         if r.to == Authority::Operator && r.step == iv.first_step && r.cause == "monitor" {
             stats.cut_ins += 1;
         }
@@ -252,9 +257,15 @@ fn write_segment(rec: &Recording, iv: &Interval, path: &Path) -> Result<Extracte
         entries.push((t, 1, Entry::Frames(set)));
     }
     entries.sort_by_key(|(t, rank, _)| (*t, *rank));
+    // A segment starts under the operator at its cut-in: its `/episode/start` is the
+    // rollout's with `start = operator` and the time of its first message, so that it comes
+    // first in log time (the cut-in's `/authority` is stamped with the cycle that decided it,
+    // which may precede the first step's start).
     let mut start = rec.start.clone();
     start.start = Authority::Operator;
-    start.time = t_first;
+    start.time = entries
+        .first()
+        .map_or(t_first, |(t, _, _)| (*t).min(t_first));
     let info = SegmentInfo {
         source: Source::Intervention,
         recording: rec

@@ -99,7 +99,7 @@ impl StatusDisplay for TerminalStatus {
 
     fn switched(&mut self, to: Authority, cause: &str) {
         let mut err = std::io::stderr().lock();
-        let bell = if to == Authority::Operator && cause != "operator" {
+        let bell = if to == Authority::Operator && cause != "operator" && cause != "episode_start" {
             "\x07"
         } else {
             ""

@@ -857,6 +857,14 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["invalid"], serde_json::json!([]), "schema violations");
+    // The documented contract (issue 32): time order of causes and effects (the cut-out is
+    // stamped with its evaluation's cycle), one `/authority` per change and the start, the
+    // causes, SPEC 5-6's counters and schedule.
+    integration_tests::run_ok(
+        integration_tests::python()
+            .arg(integration_tests::root().join("scripts/analysis/check_recordings.py"))
+            .arg(&path),
+    );
     let count = |t: &str| v["channels"][t]["count"].as_u64().unwrap_or(0);
     assert_eq!(count("/step"), stats.steps);
     assert_eq!(count("/frames"), stats.steps);

@@ -353,6 +353,8 @@ fn a_rollout_runs_a_policy_package_under_the_monitor_and_the_expert_takes_over()
         .steps
         .iter()
         .any(|s| s.authority == Authority::Policy && s.proposal.is_some()));
+    // The recording keeps the documented contract (cut-ins and hand-backs included).
+    check_recordings(&work.path().join("auto"), 1);
 }
 
 /// `[runtime] capture = "on_demand"` renders the cameras only at the steps that request a
@@ -745,6 +747,28 @@ fn the_human_baseline_leaves_switching_to_the_observer() {
         .all(|s| s.authority == Authority::Policy));
 }
 
+/// Runs `scripts/analysis/check_recordings.py` (PyPI `mcap` only: time order of causes and
+/// effects, one `/authority` per change and the start, the documented causes, SPEC 5-6's
+/// counters and schedule) over every recording under `dir`; at least `min_files` of them.
+fn check_recordings(dir: &Path, min_files: usize) {
+    let python = std::env::var_os("AUTOINTERVENE_PYTHON").unwrap_or_else(|| "python3".into());
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/analysis/check_recordings.py");
+    let o = std::process::Command::new(python)
+        .arg(&script)
+        .arg("--min-files")
+        .arg(min_files.to_string())
+        .arg(dir)
+        .output()
+        .expect("running check_recordings.py");
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "check_recordings.py found problems:\n{text}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
 /// The outcomes recorded in a `sim eval` folder's rollouts, read back from the MCAP files.
 fn recorded_successes(dir: &Path) -> (u64, u64) {
     let mut n = (0, 0);
@@ -855,6 +879,9 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         .contains("| potato_transfer | Initial | R0 |"));
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<svg") && html.contains("Additional Full Data"));
+    // Every recording of the run (demonstrations, rollouts, collections, segments) keeps the
+    // documented contract, read by the PyPI `mcap` package alone (issue 32).
+    check_recordings(&task, 40);
 
     // A second run finds every stage done and writes the same table.
     let before = std::fs::read(out.join("results.json")).unwrap();

@@ -29,6 +29,7 @@ fn recording_of(t: &Trajectory, events: &[serde_json::Value], path: &Path) {
         cameras: vec!["a".into(), "b".into(), "c".into()],
         action_hz: 30.0,
         rig_hz: 200.0,
+        switching: None,
     };
     let mut w = RecordingWriter::create(path, &start, WriterOptions::default()).unwrap();
     let (h, _) = t.proposals.as_ref().unwrap();

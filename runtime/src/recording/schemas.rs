@@ -119,6 +119,10 @@ pub fn episode_start() -> Value {
             ("cameras", array(string())),
             ("action_hz", num()),
             ("rig_hz", num()),
+            (
+                "switching",
+                nullable(one_of(&["monitor", "operator", "off"])),
+            ),
         ],
     )
 }

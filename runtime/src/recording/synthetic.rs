@@ -154,6 +154,7 @@ impl SyntheticEpisode {
             cameras: self.cameras.clone(),
             action_hz: 30.0,
             rig_hz: 200.0,
+            switching: None,
         })));
         out.push(Record::Authority(AuthorityRecord {
             time: t0,
