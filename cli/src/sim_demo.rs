@@ -341,14 +341,52 @@ pub struct Results {
     pub rows: Vec<Row>,
 }
 
-/// Runs one stage's command unless `done` exists.
+/// Where the run is: stages started so far, the plan's count, and when the run began.
+static STAGES_SEEN: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static STAGES_PLANNED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static RUN_START: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+
+/// The stages a plan runs per task: demonstrations and their manifest; R0's training, memory,
+/// calibration and evaluation; per round and method a collection, an adaptation plan and the
+/// same four; Additional Full Data's demonstrations, manifest and four. (A round that kept no
+/// segments skips some, so the count is an upper bound.)
+fn planned_stages(p: &Plan) -> usize {
+    let methods = 1 + usize::from(p.human);
+    2 + 4 + methods * p.rounds as usize * 6 + if p.additional { 6 } else { 0 }
+}
+
+fn minutes(d: std::time::Duration) -> String {
+    let s = d.as_secs();
+    format!("{}:{:02}", s / 60, s % 60)
+}
+
+/// Runs one stage's command unless `done` exists, with the run's progress in the log (one line
+/// at its start and one at its end, with its duration).
 fn stage(name: &str, done: &Path, argv: Vec<String>) -> Result<()> {
+    use std::sync::atomic::Ordering;
+    let k = STAGES_SEEN.fetch_add(1, Ordering::Relaxed) + 1;
+    let n = STAGES_PLANNED.load(Ordering::Relaxed).max(k);
+    let start = *RUN_START.get_or_init(std::time::Instant::now);
     if done.exists() {
-        tracing::info!("[{name}] done earlier ({})", done.display());
+        tracing::info!(
+            "stage {k} of {n}: [{name}] done earlier ({})",
+            done.display()
+        );
         return Ok(());
     }
-    tracing::info!("[{name}] autointervene {}", argv.join(" "));
-    crate::dispatch(&argv).with_context(|| format!("stage {name}"))
+    tracing::info!(
+        "stage {k} of {n}: [{name}] (run time {}) autointervene {}",
+        minutes(start.elapsed()),
+        argv.join(" ")
+    );
+    let t = std::time::Instant::now();
+    crate::dispatch(&argv).with_context(|| format!("stage {name}"))?;
+    tracing::info!(
+        "stage {k} of {n}: [{name}] finished in {} (run time {})",
+        minutes(t.elapsed()),
+        minutes(start.elapsed())
+    );
+    Ok(())
 }
 
 fn s(p: &Path) -> String {
@@ -796,6 +834,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
         Ok(_) => tracing::info!("resuming {}", a.out.display()),
         Err(_) => crate::stage2::write_atomic(&plan_path, plan_json.as_bytes())?,
     }
+    STAGES_PLANNED.store(
+        planned_stages(&plan) * tasks.len(),
+        std::sync::atomic::Ordering::Relaxed,
+    );
+    RUN_START.get_or_init(std::time::Instant::now);
     let mut rows = Vec::new();
     for task in tasks {
         let dir = a.out.join(task.name());

@@ -614,7 +614,7 @@ impl ArmDriver {
                 {
                     match FirmwareVersion::from_reply(&self.blob) {
                         Ok(v) => {
-                            tracing::info!(bus = %self.transport.name(), firmware = %v, "firmware");
+                            tracing::debug!(bus = %self.transport.name(), firmware = %v, "firmware");
                             self.firmware = Some(v);
                             self.phase = Phase::QueryLimits;
                             self.query_sent = None;

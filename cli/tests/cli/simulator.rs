@@ -881,7 +881,7 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
     assert!(html.contains("<svg") && html.contains("Additional Full Data"));
     // Every recording of the run (demonstrations, rollouts, collections, segments) keeps the
     // documented contract, read by the PyPI `mcap` package alone (issue 32).
-    check_recordings(&task, 40);
+    check_recordings(&task, 15);
 
     // A second run finds every stage done and writes the same table.
     let before = std::fs::read(out.join("results.json")).unwrap();

@@ -898,7 +898,7 @@ fn quantile_type7(values: &[f64], p: f64) -> f64 {
 /// vectors are one vector plus noise of `spread` (a robot standing still: every entry within
 /// f32 rounding of every other at 1e-6 and 1e-7), 2 calibration trajectories elsewhere in the
 /// space with proposals, the paper's monitor (and `J = 3`, so that the choice of trajectories
-/// matters). Every replayed evaluation's references and scores, in policy and operator mode,
+/// matters; operator-mode evaluations at 10 Hz). Every replayed evaluation's references and scores, in policy and operator mode,
 /// and the calibrated thresholds of both modes must equal [`reference_replay`]'s, in f32 and
 /// f16 storage, for each spread and `seeds` seeds.
 pub fn run_policy_near_ties(factory: &mut Factory<'_>, spreads: &[f32], seeds: u64) {
@@ -995,6 +995,10 @@ pub fn run_policy_near_ties(factory: &mut Factory<'_>, spreads: &[f32], seeds: u
                 for j in [16usize, 3] {
                     let mut config = Config::default();
                     config.monitor.j = j;
+                    // Operator-mode evaluations at 10 Hz (every 3rd step) rather than 30: a
+                    // near-tied global pool widens to the whole memory every time, which on a
+                    // software GPU is several dispatches; a third of them checks as much.
+                    config.schedule.operator_eval_hz = 10.0;
                     let label = format!("spread {spread:e}, seed {seed}, {dtype}, J = {j}");
                     let mut monitor =
                         Monitor::new(factory(memory.clone()), &config.monitor, None, Mode::Policy)

@@ -117,9 +117,9 @@ impl Context {
         let Some(adapter) = adapters.into_iter().next() else {
             return Err(GpuError::NoAdapter {
                 wanted: match (name, allow_software) {
-                    (Some(n), _) => format!("an adapter named like {n:?}"),
-                    (None, false) => "a hardware GPU adapter".into(),
-                    (None, true) => "a GPU adapter".into(),
+                    (Some(n), _) => format!("adapter named like {n:?}"),
+                    (None, false) => "hardware GPU adapter".into(),
+                    (None, true) => "GPU adapter".into(),
                 },
                 found: found.iter().map(|a| a.to_string()).collect(),
             });

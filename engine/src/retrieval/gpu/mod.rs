@@ -67,7 +67,7 @@ const GEMM_TILE: u32 = 64;
 #[derive(Debug, thiserror::Error)]
 pub enum GpuError {
     /// No adapter matched.
-    #[error("no {wanted} found (adapters: {})", if found.is_empty() { "none".to_string() } else { found.join(", ") })]
+    #[error("found no {wanted} (adapters: {}){}", if found.is_empty() { "none".to_string() } else { found.join(", ") }, if found.is_empty() { "; without a GPU, Mesa's software Vulkan driver lavapipe gives one (Debian/Ubuntu package mesa-vulkan-drivers)" } else { "" })]
     NoAdapter {
         /// What was looked for.
         wanted: String,
