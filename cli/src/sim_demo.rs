@@ -873,13 +873,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 // the expert pauses: the chunk there holds still (or ramps the gripper) for
                 // about 10 steps and moves after, so each 6-action prefix ends about where it
                 // began and the next proposal repeats it. ACT at 8000 steps: 0/20 nominal
-                // replaced, 10/20 appended (BENCHMARKS.md, training). ACT runs 30 of its 40:
-                // over the frozen encoder (d_model 128, 2 + 2 blocks, 8000 steps) it succeeded
-                // nominally in 38 of 80 development episodes at 30 against 21 of 80 at 20
-                // (and 16 of 40 at 40; docs/results.md). Diffusion Policy and Flow Matching
-                // keep 20 (not measured at 30).
-                let per_chunk = if plan.head == "act" { 30 } else { 20 };
-                rt.insert("actions_per_chunk".into(), toml::Value::Integer(per_chunk));
+                // replaced, 10/20 appended (BENCHMARKS.md, training).
+                rt.insert("actions_per_chunk".into(), toml::Value::Integer(20));
                 rt.insert("chunk_mode".into(), toml::Value::String("append".into()));
             }
             if let Some(t) = plan.time_limit_s {
