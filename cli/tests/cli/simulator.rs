@@ -357,6 +357,38 @@ fn a_rollout_runs_a_policy_package_under_the_monitor_and_the_expert_takes_over()
     check_recordings(&work.path().join("auto"), 1);
 }
 
+/// `deploy --rig bench` (the loop on simulated PiPER firmware arms, a dry run without hardware)
+/// records what the documentation says: the recording passes `check_recordings.py` (issue 32).
+#[test]
+fn a_bench_deployment_keeps_the_recording_contract() {
+    let work = tempfile::tempdir().unwrap();
+    let (pkg, mem, th) = deployment(work.path());
+    let cfg = write_config(
+        work.path(),
+        "bench.toml",
+        &format!("{ROLLOUT_ENGINE}[runtime]\ntime_limit_s = 4.0\n"),
+    );
+    let out = work.path().join("bench");
+    let o = run_ok(
+        bin()
+            .args(["deploy", "--rig", "bench", "--episodes", "1", "--config"])
+            .arg(&cfg)
+            .arg("--policy")
+            .arg(&pkg)
+            .arg("--memory")
+            .arg(&mem)
+            .arg("--thresholds")
+            .arg(&th)
+            .arg("--out")
+            .arg(&out),
+    );
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(log.contains("episode 0:"), "{log}");
+    // Logs to a pipe carry no colour codes, and the firmware lines are debug chatter.
+    assert!(!log.contains('\x1b') && !log.contains("firmware="), "{log}");
+    check_recordings(&out, 1);
+}
+
 /// `[runtime] capture = "on_demand"` renders the cameras only at the steps that request a
 /// proposal (or an evaluation), and the rollout is the one of capturing every step: the same
 /// executed actions, states, proposals and decisions, and the frames it keeps are those steps'
@@ -785,7 +817,20 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
     let work = tempfile::tempdir().unwrap();
     let out = work.path().join("demo");
     let run = || run_ok(bin().args(["sim", "demo", "--quick", "--out"]).arg(&out));
-    run();
+    let first = run();
+    // Off a terminal the log is plain text, and it names every stage in order with the count
+    // (issue 31).
+    let log = String::from_utf8_lossy(&first.stderr);
+    assert!(!log.contains('\x1b'), "escape codes in a piped log");
+    assert!(!log.contains("firmware="), "firmware chatter at info level");
+    let started: Vec<usize> = log
+        .lines()
+        .filter_map(|l| l.split("stage ").nth(1))
+        .filter(|l| l.contains(") autointervene "))
+        .filter_map(|l| l.split(' ').next()?.parse().ok())
+        .collect();
+    assert!(started.len() >= 10, "stages named: {started:?}\n{log}");
+    assert_eq!(started, (1..=started.len()).collect::<Vec<_>>(), "{log}");
     let results: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     let rows = results["rows"].as_array().unwrap();
@@ -879,6 +924,10 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         .contains("| potato_transfer | Initial | R0 |"));
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<svg") && html.contains("Additional Full Data"));
+    // The report names its run's files relative to its folder (issue 31).
+    let abs = std::path::absolute(&out).unwrap().display().to_string();
+    assert!(!html.contains(&abs), "the report names {abs}");
+    assert!(html.contains("potato_transfer/r0/"));
     // Every recording of the run (demonstrations, rollouts, collections, segments) keeps the
     // documented contract, read by the PyPI `mcap` package alone (issue 32).
     check_recordings(&task, 15);

@@ -817,7 +817,7 @@ pub fn reference_replay(
                     .filter(|&e| {
                         let (i, u) = entries[e as usize];
                         w.iter()
-                            .any(|&(wi, wu)| wi == i && u >= wu && u <= wu + mc.b - 1)
+                            .any(|&(wi, wu)| wi == i && u >= wu && u < wu + mc.b)
                     })
                     .collect()
             }

@@ -499,11 +499,44 @@ pub fn render_html(report: &Report) -> Result<String, ReportError> {
 /// Renders the report and writes it to `path` whole or not at all (temp + rename; only a
 /// regular file is replaced).
 pub fn write_html(report: &Report, path: &Path) -> Result<(), ReportError> {
-    let page = render_html(report)?;
+    let page = relative_to(
+        &render_html(report)?,
+        path.parent().unwrap_or(Path::new("")),
+    );
     fileio::write_atomic(path, page.as_bytes()).map_err(|source| ReportError::Io {
         path: path.display().to_string(),
         source,
     })
+}
+
+/// `page` with the paths under `dir` (the report's folder, as given and absolute) written
+/// relative to it, so that a report names the files of its run the same on every machine:
+/// `DIR/r0/policy` becomes `r0/policy` and `DIR` itself `.`. Other paths are left as they are.
+fn relative_to(page: &str, dir: &Path) -> String {
+    let mut out = page.to_string();
+    let mut forms = Vec::new();
+    if let Ok(abs) = std::path::absolute(dir) {
+        forms.push(abs.display().to_string());
+    }
+    if let Ok(real) = dir.canonicalize() {
+        forms.push(real.display().to_string());
+    }
+    let given = dir.display().to_string();
+    if !given.is_empty() && given != "." {
+        forms.push(given);
+    }
+    // Longest first: an absolute form contains the relative one.
+    forms.sort_by_key(|f| std::cmp::Reverse(f.len()));
+    forms.dedup();
+    for f in forms.iter().filter(|f| f.len() > 1) {
+        let f = esc(f);
+        out = out.replace(&format!("{f}/"), "");
+        // The folder itself, where it ends a path (not a longer name that starts with it).
+        for end in [" ", "<", "\"", "'", ")", ",", "&"] {
+            out = out.replace(&format!("{f}{end}"), &format!(".{end}"));
+        }
+    }
+    out
 }
 
 /// The rollout most worth drawing among `recordings` (files, or directories of `*.mcap`): the

@@ -620,3 +620,27 @@ fn the_chosen_rollout_has_a_whole_monitor_cycle() {
     let empty: [&Path; 0] = [];
     assert_eq!(choose_rollout(&empty).unwrap(), None);
 }
+
+/// A report names the files of its run relative to its own folder (issue 31): the rollout it
+/// draws and the command's `--out` read the same on every machine; a path elsewhere stays.
+#[test]
+fn paths_under_the_reports_folder_are_written_relative_to_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let rollouts = run.join("r0").join("collect");
+    std::fs::create_dir_all(&rollouts).unwrap();
+    let ep = SyntheticEpisode::rollout();
+    let path = recorded(&rollouts, &ep);
+    let mut r = report(vec![RolloutRef { path, label: None }]);
+    r.command = format!(
+        "autointervene sim demo --out {} --config /etc/elsewhere.toml",
+        run.display()
+    );
+    write_html(&r, &run.join("report.html")).unwrap();
+    let page = std::fs::read_to_string(run.join("report.html")).unwrap();
+    let abs = run.display().to_string();
+    assert!(!page.contains(&abs), "the run folder {abs} is still named");
+    let file = format!("r0/collect/run-{:06}.mcap", ep.episode);
+    assert!(page.contains(&file), "{file} not in the page");
+    assert!(page.contains("--out . --config /etc/elsewhere.toml"));
+}
