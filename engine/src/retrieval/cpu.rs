@@ -1573,25 +1573,20 @@ mod tests {
         assert!(worst < 1e-3, "f16 moved a score by {worst}");
     }
 
+    /// A single-threaded backend of instruction set `isa`.
+    fn single_thread(m: Arc<Memory>, isa: Isa) -> Box<dyn RetrievalBackend> {
+        let options = CpuOptions {
+            threads: 1,
+            isa: Some(isa),
+            ..CpuOptions::default()
+        };
+        Box::new(CpuBackend::new(m, options).unwrap())
+    }
+
     #[test]
     fn conformance_every_isa_single_thread() {
         for isa in Isa::all_available() {
-            conformance::run_small(
-                &mut |m| {
-                    Box::new(
-                        CpuBackend::new(
-                            m,
-                            CpuOptions {
-                                threads: 1,
-                                isa: Some(isa),
-                                ..CpuOptions::default()
-                            },
-                        )
-                        .unwrap(),
-                    )
-                },
-                64,
-            );
+            conformance::run_small(&mut |m| single_thread(m, isa), 64);
         }
     }
 
@@ -1628,19 +1623,7 @@ mod tests {
     fn near_ties_in_both_modes_equal_the_f64_definition_over_many_seeds() {
         for isa in Isa::all_available() {
             conformance::run_policy_near_ties(
-                &mut |m| {
-                    Box::new(
-                        CpuBackend::new(
-                            m,
-                            CpuOptions {
-                                threads: 1,
-                                isa: Some(isa),
-                                ..CpuOptions::default()
-                            },
-                        )
-                        .unwrap(),
-                    )
-                },
+                &mut |m| single_thread(m, isa),
                 &conformance::NEAR_TIE_SPREADS,
                 6,
             );
