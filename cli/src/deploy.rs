@@ -2,7 +2,6 @@
 //! `runtime::episode`).
 
 use crate::engine_cmds::RetrievalArgs;
-use crate::policy::RuntimeArgs;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 use engine::memory::Memory;
@@ -74,7 +73,38 @@ pub struct DeployArgs {
     #[command(flatten)]
     pub retrieval: RetrievalArgs,
     #[command(flatten)]
-    pub policy_runtime: RuntimeArgs,
+    pub policy_runtime: DeployRuntimeArgs,
+}
+
+/// The policy runtime overrides of `policy propose|bench`, with the intra-op threads named
+/// `--policy-threads`: `--threads` is the retrieval's here (clap refuses two arguments of one
+/// name, which a debug build checks at start).
+#[derive(Debug, clap::Args)]
+pub struct DeployRuntimeArgs {
+    /// Runtime instead of the package's `runtime.kind`: `ort` or `tch`.
+    #[arg(long, value_parser = crate::policy::parse_runtime)]
+    runtime: Option<policy_adapters::RuntimeKind>,
+    /// Device instead of `runtime.device`: `cpu`, `cuda` or `cuda:N`.
+    #[arg(long, value_parser = crate::policy::parse_device)]
+    device: Option<policy_adapters::Device>,
+    /// The policy runtime's intra-op threads instead of `runtime.threads` (0: its default).
+    #[arg(long)]
+    policy_threads: Option<usize>,
+    /// Noise seed instead of `sampler.seed`.
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+impl DeployRuntimeArgs {
+    fn options(&self) -> policy_adapters::LoadOptions {
+        policy_adapters::LoadOptions {
+            runtime: self.runtime,
+            device: self.device,
+            threads: self.policy_threads,
+            seed: self.seed,
+            spin: false,
+        }
+    }
 }
 
 #[derive(serde::Deserialize)]

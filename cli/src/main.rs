@@ -130,3 +130,14 @@ fn init_logging(level: &str) {
         .with_ansi(ansi)
         .init();
 }
+
+#[cfg(test)]
+mod tests {
+    /// clap's own checks of every command and option (a debug build runs them when a command
+    /// is parsed; two options of one name made `deploy` panic there).
+    #[test]
+    fn every_command_line_is_well_formed() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
+    }
+}

@@ -76,11 +76,11 @@ pub struct BenchArgs {
     runtime: RuntimeArgs,
 }
 
-fn parse_runtime(s: &str) -> Result<RuntimeKind, String> {
+pub(crate) fn parse_runtime(s: &str) -> Result<RuntimeKind, String> {
     RuntimeKind::parse(s).ok_or_else(|| format!("`{s}` is not `ort` or `tch`"))
 }
 
-fn parse_device(s: &str) -> Result<Device, String> {
+pub(crate) fn parse_device(s: &str) -> Result<Device, String> {
     Device::parse(s).ok_or_else(|| format!("`{s}` is not `cpu`, `cuda` or `cuda:N`"))
 }
 
