@@ -919,12 +919,15 @@ fn eval(a: EvalArgs) -> Result<()> {
             bar.inc(1);
             bar.set_message(format!("{ok}/{} succeeded", results.len()));
             tracing::info!(
-                "episode {}: {:?} ({}), {} steps, {} under the operator",
+                "episode {}: {:?} ({}), {} steps, {} under the operator; {} of {} done, {ok} \
+                 succeeded",
                 r.episode,
                 r.outcome,
                 r.judged_by,
                 r.steps,
-                r.operator_steps
+                r.operator_steps,
+                results.len(),
+                wanted.len()
             );
             Ok(if enough(&results) {
                 Flow::Stop

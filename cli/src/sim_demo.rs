@@ -341,18 +341,160 @@ pub struct Results {
     pub rows: Vec<Row>,
 }
 
-/// Where the run is: stages started so far, the plan's count, and when the run began.
+/// Where the run is: stages started so far, the plan's count, when the run began, and the
+/// estimate of the time left.
 static STAGES_SEEN: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 static STAGES_PLANNED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 static RUN_START: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+static PROGRESS: std::sync::Mutex<Progress> = std::sync::Mutex::new(Progress::new());
 
 /// The stages a plan runs per task: demonstrations and their manifest; R0's training, memory,
-/// calibration and evaluation; per round and method a collection, an adaptation plan and the
-/// same four; Additional Full Data's demonstrations, manifest and four. (A round that kept no
-/// segments skips some, so the count is an upper bound.)
+/// calibration and evaluation; per round and method a collection, its segments, an adaptation
+/// plan and the same four; Additional Full Data's demonstrations, manifest and four.
 fn planned_stages(p: &Plan) -> usize {
     let methods = 1 + usize::from(p.human);
-    2 + 4 + methods * p.rounds as usize * 6 + if p.additional { 6 } else { 0 }
+    2 + 4 + methods * p.rounds as usize * 7 + if p.additional { 6 } else { 0 }
+}
+
+/// What a stage costs in the estimate of the time left: training steps, evaluation episodes,
+/// demonstration episodes, or (collections, whose length depends on when they reach enough
+/// successes, and the short stages) one unit per stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Cost {
+    TrainSteps,
+    EvalEpisodes,
+    DemoEpisodes,
+    Collection,
+    Short,
+}
+
+impl Cost {
+    const ALL: [Cost; 5] = [
+        Cost::TrainSteps,
+        Cost::EvalEpisodes,
+        Cost::DemoEpisodes,
+        Cost::Collection,
+        Cost::Short,
+    ];
+
+    /// The kind and size of the stage whose command is `argv`.
+    fn of(argv: &[String]) -> (Cost, f64) {
+        let value = |flag: &str| {
+            argv.iter()
+                .position(|a| a == flag)
+                .and_then(|i| argv.get(i + 1))
+                .and_then(|v| v.parse::<f64>().ok())
+                .unwrap_or(0.0)
+        };
+        match (
+            argv.first().map(String::as_str),
+            argv.get(1).map(String::as_str),
+        ) {
+            (Some("train"), _) => (Cost::TrainSteps, value("--steps")),
+            (Some("sim"), Some("eval")) if argv.iter().any(|a| a == "--until") => {
+                (Cost::Collection, 1.0)
+            }
+            (Some("sim"), Some("eval")) => (Cost::EvalEpisodes, value("--episodes")),
+            (Some("sim"), Some("demos")) => (
+                Cost::DemoEpisodes,
+                value("--episodes") + value("--calibration"),
+            ),
+            _ => (Cost::Short, 1.0),
+        }
+    }
+
+    fn index(self) -> usize {
+        Cost::ALL.iter().position(|c| *c == self).unwrap_or(0)
+    }
+}
+
+/// The run's planned sizes per [`Cost`], what has run (with its seconds) and what was found
+/// done earlier; the time left is each kind's units still to run at the seconds per unit
+/// measured in this run.
+struct Progress {
+    planned: [f64; 5],
+    ran: [f64; 5],
+    seconds: [f64; 5],
+    skipped: [f64; 5],
+}
+
+impl Progress {
+    const fn new() -> Progress {
+        Progress {
+            planned: [0.0; 5],
+            ran: [0.0; 5],
+            seconds: [0.0; 5],
+            skipped: [0.0; 5],
+        }
+    }
+
+    /// The sizes of `tasks` runs of `p`, stage by stage as [`Task::run`] runs them.
+    fn plan(p: &Plan, tasks: usize) -> Progress {
+        let methods = 1 + u64::from(p.human);
+        let rounds = u64::from(p.rounds);
+        let policies = 1 + methods * rounds + u64::from(p.additional);
+        let additional_steps = match (p.additional, p.additional_finetune) {
+            (false, _) => 0,
+            (true, true) => rounds * p.finetune_steps,
+            (true, false) => p.steps,
+        };
+        let train = p.steps + methods * rounds * p.finetune_steps + additional_steps;
+        let demos = p.demos + p.calibration + if p.additional { p.extra } else { 0 };
+        let collections = methods * rounds;
+        let stages = planned_stages(p) as u64;
+        let short = stages - policies * 2 - collections - 1 - u64::from(p.additional);
+        let mut out = Progress::new();
+        for (cost, units) in [
+            (Cost::TrainSteps, train),
+            (Cost::EvalEpisodes, policies * p.episodes),
+            (Cost::DemoEpisodes, demos),
+            (Cost::Collection, collections),
+            (Cost::Short, short),
+        ] {
+            out.planned[cost.index()] = (units * tasks as u64) as f64;
+        }
+        out
+    }
+
+    /// Seconds left, once every kind with units left has been timed in this run.
+    fn left(&self) -> Option<f64> {
+        let mut total = 0.0;
+        for i in 0..5 {
+            let todo = (self.planned[i] - self.ran[i] - self.skipped[i]).max(0.0);
+            if todo == 0.0 {
+                continue;
+            }
+            if self.ran[i] == 0.0 {
+                return None;
+            }
+            total += todo * self.seconds[i] / self.ran[i];
+        }
+        Some(total)
+    }
+
+    /// "ETA m:ss", or what the estimate still waits for.
+    fn eta(&self) -> String {
+        match self.left() {
+            Some(s) => format!("ETA {}", minutes(std::time::Duration::from_secs_f64(s))),
+            None => {
+                let waits: Vec<&str> = Cost::ALL
+                    .iter()
+                    .filter(|c| {
+                        let i = c.index();
+                        self.ran[i] == 0.0 && self.planned[i] - self.skipped[i] > 0.0
+                    })
+                    .map(|c| match c {
+                        Cost::TrainSteps => "a training",
+                        Cost::EvalEpisodes => "an evaluation",
+                        Cost::DemoEpisodes => "the demonstrations",
+                        Cost::Collection => "a collection",
+                        Cost::Short => "a short stage",
+                    })
+                    .collect();
+                format!("ETA once {} has run", waits.join(" and "))
+            }
+        }
+    }
 }
 
 fn minutes(d: std::time::Duration) -> String {
@@ -361,13 +503,20 @@ fn minutes(d: std::time::Duration) -> String {
 }
 
 /// Runs one stage's command unless `done` exists, with the run's progress in the log (one line
-/// at its start and one at its end, with its duration).
+/// at its start and one at its end, with its duration and the estimate of the time left).
 fn stage(name: &str, done: &Path, argv: Vec<String>) -> Result<()> {
     use std::sync::atomic::Ordering;
     let k = STAGES_SEEN.fetch_add(1, Ordering::Relaxed) + 1;
     let n = STAGES_PLANNED.load(Ordering::Relaxed).max(k);
     let start = *RUN_START.get_or_init(std::time::Instant::now);
+    let (cost, units) = Cost::of(&argv);
+    let progress = || {
+        PROGRESS
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    };
     if done.exists() {
+        progress().skipped[cost.index()] += units;
         tracing::info!(
             "stage {k} of {n}: [{name}] done earlier ({})",
             done.display()
@@ -381,8 +530,14 @@ fn stage(name: &str, done: &Path, argv: Vec<String>) -> Result<()> {
     );
     let t = std::time::Instant::now();
     crate::dispatch(&argv).with_context(|| format!("stage {name}"))?;
+    let eta = {
+        let mut p = progress();
+        p.ran[cost.index()] += units;
+        p.seconds[cost.index()] += t.elapsed().as_secs_f64();
+        p.eta()
+    };
     tracing::info!(
-        "stage {k} of {n}: [{name}] finished in {} (run time {})",
+        "stage {k} of {n}: [{name}] finished in {} (run time {}, {eta})",
         minutes(t.elapsed()),
         minutes(start.elapsed())
     );
@@ -838,6 +993,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
         planned_stages(&plan) * tasks.len(),
         std::sync::atomic::Ordering::Relaxed,
     );
+    *PROGRESS
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner) = Progress::plan(&plan, tasks.len());
     RUN_START.get_or_init(std::time::Instant::now);
     let mut rows = Vec::new();
     for task in tasks {
@@ -931,6 +1089,50 @@ pub fn run(a: DemoArgs) -> Result<()> {
     Ok(())
 }
 
+/// The report's collection rows, from the recordings: per task, intervention method and round
+/// `k`, the assisted rollouts of round `k - 1`'s policy whose segments trained round `k`
+/// (`r0/collect-M` for R1, `M-r{k-1}/collect-M` after), with their success and operator time.
+fn collection_rows(
+    out: &Path,
+    plan: &Plan,
+    rows: &[Row],
+) -> Result<Vec<runtime::report::SuccessRow>> {
+    let mut tasks: Vec<&str> = Vec::new();
+    for r in rows {
+        if !tasks.contains(&r.task.as_str()) {
+            tasks.push(&r.task);
+        }
+    }
+    let mut found = Vec::new();
+    for task in tasks {
+        for (monitor, label) in [("autointervene", "AutoIntervene"), ("human", "Human")] {
+            for k in 1..=plan.rounds {
+                let from = if k == 1 {
+                    "r0".to_string()
+                } else {
+                    format!("{monitor}-r{}", k - 1)
+                };
+                let dir = out.join(task).join(from).join(format!("collect-{monitor}"));
+                let have = runtime::recording::expand_paths(std::slice::from_ref(&dir))
+                    .is_ok_and(|v| !v.is_empty());
+                if !have {
+                    continue;
+                }
+                let row = runtime::report::SuccessRow::from_recordings(
+                    label,
+                    &format!("R{k}"),
+                    &plan.head,
+                    runtime::report::Condition::Mixed,
+                    std::slice::from_ref(&dir),
+                )
+                .with_context(|| format!("the collection in {}", dir.display()))?;
+                found.push(row);
+            }
+        }
+    }
+    Ok(found)
+}
+
 fn write_results(a: &DemoArgs, plan: &Plan, rows: &[Row]) -> Result<()> {
     let command = crate::stage2::command_line();
     let results = Results {
@@ -989,6 +1191,7 @@ fn write_results(a: &DemoArgs, plan: &Plan, rows: &[Row]) -> Result<()> {
                 by_perturbation: r.by_perturbation.clone(),
             })
             .collect(),
+        collections: collection_rows(&a.out, plan, rows)?,
         rollouts: rollout
             .map(|path| runtime::report::RolloutRef { path, label: None })
             .into_iter()
@@ -998,4 +1201,90 @@ fn write_results(a: &DemoArgs, plan: &Plan, rows: &[Row]) -> Result<()> {
     runtime::report::write_html(&report, &a.out.join("report.html"))
         .context("writing the report")?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plan() -> Plan {
+        serde_json::from_value(serde_json::json!({
+            "head": "act", "rounds": 2, "episodes": 25, "collect": 2, "max_collect": 12,
+            "demos": 30, "calibration": 6, "extra": 10, "steps": 8000, "finetune_steps": 600,
+            "image": "96x128", "width": 128, "height": 96, "seed": 0, "human": true,
+            "additional": true, "additional_finetune": true
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn the_plan_counts_every_stage_and_its_size() {
+        let p = plan();
+        // Demonstrations + plan; R0's train, memory, calibrate, eval; 2 methods x 2 rounds of
+        // collect, segments, plan and the four; extra demonstrations, plan and the four.
+        assert_eq!(planned_stages(&p), 2 + 4 + 2 * 2 * 7 + 6);
+        let g = Progress::plan(&p, 1);
+        // Training steps: R0's 8000, four fine-tunes of 600, Additional Full Data's 2 x 600.
+        assert_eq!(g.planned[Cost::TrainSteps.index()], 11_600.0);
+        // Six evaluations of 25 episodes; 30 + 6 + 10 demonstrations; four collections.
+        assert_eq!(g.planned[Cost::EvalEpisodes.index()], 150.0);
+        assert_eq!(g.planned[Cost::DemoEpisodes.index()], 46.0);
+        assert_eq!(g.planned[Cost::Collection.index()], 4.0);
+        // The rest: R0's plan, memory, calibrate; per round segments, plan, memory,
+        // calibrate; Additional Full Data's plan, memory, calibrate.
+        assert_eq!(g.planned[Cost::Short.index()], (3 + 4 * 4 + 3) as f64);
+        // Stage by stage: 2 of demonstrations, 6 trainings, 6 evaluations, the collections
+        // and the short ones.
+        let c = g.planned[Cost::Collection.index()] + g.planned[Cost::Short.index()];
+        assert_eq!(2.0 + 6.0 + 6.0 + c, planned_stages(&p) as f64);
+        assert_eq!(
+            Progress::plan(&p, 3).planned[Cost::Collection.index()],
+            12.0
+        );
+    }
+
+    #[test]
+    fn the_time_left_is_each_kind_still_to_run_at_its_measured_rate() {
+        let argv = |s: &str| s.split(' ').map(String::from).collect::<Vec<_>>();
+        assert_eq!(
+            Cost::of(&argv("train --head act --steps 8000 --spin-wait")),
+            (Cost::TrainSteps, 8000.0)
+        );
+        assert_eq!(
+            Cost::of(&argv("sim eval --episodes 12 --until 2 --jobs 2")),
+            (Cost::Collection, 1.0)
+        );
+        assert_eq!(
+            Cost::of(&argv("sim eval --episodes 25 --jobs 2")),
+            (Cost::EvalEpisodes, 25.0)
+        );
+        assert_eq!(
+            Cost::of(&argv("sim demos --episodes 30 --calibration 6")),
+            (Cost::DemoEpisodes, 36.0)
+        );
+        assert_eq!(Cost::of(&argv("memory build --out m")), (Cost::Short, 1.0));
+
+        let mut g = Progress::plan(&plan(), 1);
+        assert_eq!(g.left(), None);
+        let mut ran = |c: Cost, units: f64, seconds: f64| {
+            g.ran[c.index()] += units;
+            g.seconds[c.index()] += seconds;
+        };
+        ran(Cost::DemoEpisodes, 36.0, 72.0);
+        ran(Cost::Short, 1.0, 1.0);
+        ran(Cost::TrainSteps, 8000.0, 800.0);
+        ran(Cost::Short, 2.0, 2.0);
+        ran(Cost::EvalEpisodes, 25.0, 50.0);
+        assert_eq!(g.left(), None);
+        assert_eq!(g.eta(), "ETA once a collection has run");
+        g.ran[Cost::Collection.index()] += 1.0;
+        g.seconds[Cost::Collection.index()] += 100.0;
+        // 3600 steps at 0.1 s, 125 episodes at 2 s, 10 demonstrations at 2 s, 3 collections
+        // at 100 s, 19 short stages at 1 s.
+        assert_eq!(g.left(), Some(360.0 + 250.0 + 20.0 + 300.0 + 19.0));
+        assert_eq!(g.eta(), "ETA 15:49");
+        // What a resumed run finds done is not left to do.
+        g.skipped[Cost::TrainSteps.index()] += 3600.0;
+        assert_eq!(g.left(), Some(589.0));
+    }
 }

@@ -936,6 +936,7 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
         seeds: vec![],
         notes: vec![],
         success: vec![],
+        collections: vec![],
         handoff: None,
         rollouts: vec![runtime::report::RolloutRef {
             path: path.clone(),

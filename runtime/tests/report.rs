@@ -168,6 +168,11 @@ fn the_report_renders_in_headless_chromium() {
             r
         })
         .collect(),
+        // The collections of two rounds: their own table and operator-time plot.
+        collections: vec![
+            row("AutoIntervene", "R1", 8, 0.35),
+            row("AutoIntervene", "R2", 10, 0.2),
+        ],
         handoff: Some(vec![HandoffRow {
             method: "AutoIntervene".into(),
             cut_in_recall: Some(0.9),
@@ -194,13 +199,18 @@ fn the_report_renders_in_headless_chromium() {
         ids::timeline_plot(0),
         ids::references_plot(0),
         ids::control_plot(0),
+        ids::collection_operator_plot(0),
     ] {
         assert!(
             dom.contains(&format!("<svg id=\"{id}\"")),
             "no <svg id={id:?}> in the DOM"
         );
     }
-    for id in [ids::SUCCESS_TABLE, ids::HANDOFF_TABLE] {
+    for id in [
+        ids::SUCCESS_TABLE,
+        ids::COLLECTION_TABLE,
+        ids::HANDOFF_TABLE,
+    ] {
         assert!(dom.contains(&format!("<table id=\"{id}\"")), "{id}");
     }
     for k in 0..3 {
@@ -210,10 +220,11 @@ fn the_report_renders_in_headless_chromium() {
     // The three perturbation events and the synthetic episode's own subtask event (step 30).
     assert_eq!(dom.matches("class=\"world-event\"").count(), 4);
     assert_eq!(dom.matches("<g class=\"switch\">").count(), 3);
-    // 5 success rows: 5 error bars, 5 operator-time bars and 2 control-data bars; 12
-    // evaluations: a point on each panel and 12 references.
+    // 5 success rows: 5 error bars, 5 operator-time bars and 2 control-data bars; 2
+    // collection rows: 2 operator-time bars; 12 evaluations: a point on each panel and 12
+    // references.
     assert_eq!(dom.matches("<g class=\"point\">").count(), 5);
-    assert_eq!(dom.matches("<g class=\"bar\">").count(), 7);
+    assert_eq!(dom.matches("<g class=\"bar\">").count(), 9);
     assert_eq!(dom.matches("class=\"reference\"").count(), 12);
     assert_eq!(dom.matches("<circle class=\"evaluation\"").count(), 2 * 12);
 
@@ -222,7 +233,7 @@ fn the_report_renders_in_headless_chromium() {
         Some(p) => PathBuf::from(p),
         None => dir.path().join("shot.png"),
     };
-    let (w, h) = (1100u32, 2600u32);
+    let (w, h) = (1100u32, 3000u32);
     headless(
         &bin,
         &profile,

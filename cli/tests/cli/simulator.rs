@@ -875,6 +875,7 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
     // Each collection (two workers on a 2-core machine) kept what a run of one episode at a
     // time keeps: consecutive episodes up to the first success with operator time (quick:
     // one wanted), at most 3, and no recording of an episode past it.
+    let mut collected = Vec::new();
     for monitor in ["autointervene", "human"] {
         let dir = task.join("r0").join(format!("collect-{monitor}"));
         let text = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap();
@@ -882,6 +883,8 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
             .lines()
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
+        let wins = rows.iter().filter(|r| r["outcome"] == "success").count();
+        collected.push((monitor, wins, rows.len()));
         rows.sort_by_key(|r| r["episode"].as_u64());
         let first = rows[0]["episode"].as_u64().unwrap();
         let kept = |r: &serde_json::Value| {
@@ -928,6 +931,30 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
     let abs = std::path::absolute(&out).unwrap().display().to_string();
     assert!(!html.contains(&abs), "the report names {abs}");
     assert!(html.contains("potato_transfer/r0/"));
+    // The collections' operator time, per round (issue 31): one row per collection, its
+    // success counted as the collection's own episode list counts it.
+    let table = &html[html
+        .find("id=\"collection-table\"")
+        .expect("no collection table")..];
+    let table = &table[..table.find("</table>").unwrap()];
+    assert_eq!(
+        table.matches("<tr><td>").count(),
+        collected.len(),
+        "{table}"
+    );
+    for (monitor, wins, n) in collected {
+        let label = if monitor == "human" {
+            "Human"
+        } else {
+            "AutoIntervene"
+        };
+        let row = &table[table
+            .find(&format!("<tr><td>{label}</td><td>R1</td>"))
+            .unwrap()..];
+        let row = &row[..row.find("</tr>").unwrap()];
+        assert!(row.contains(&format!(">{wins}/{n}<")), "{monitor}: {row}");
+    }
+    assert!(html.contains("id=\"collection-operator-plot-0\""));
     // Every recording of the run (demonstrations, rollouts, collections, segments) keeps the
     // documented contract, read by the PyPI `mcap` package alone (issue 32).
     check_recordings(&task, 15);

@@ -27,6 +27,7 @@
 //!         control_data_s: None,
 //!         by_perturbation: Default::default(),
 //!     }],
+//!     collections: vec![],
 //!     handoff: None,
 //!     rollouts: vec![RolloutRef { path: "out/rollouts/run-000003.mcap".into(), label: None }],
 //! };
@@ -239,6 +240,12 @@ pub struct Report {
     /// The success table.
     #[serde(default)]
     pub success: Vec<SuccessRow>,
+    /// The collection rounds: per method and round, the assisted rollouts whose operator
+    /// segments trained that round (their success and how long the operator had control).
+    /// Unassisted evaluations have no operator time; this is the operator time that a
+    /// collection costs, plotted per round.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub collections: Vec<SuccessRow>,
     /// The handoff table (`sim handoff`).
     #[serde(default)]
     pub handoff: Option<Vec<HandoffRow>>,
@@ -289,8 +296,15 @@ impl Report {
             }
             Ok(())
         };
-        for (i, row) in self.success.iter().enumerate() {
-            let what = format!("success row {i} ({} {})", row.method, row.round);
+        let tables = [
+            ("success", &self.success),
+            ("collection", &self.collections),
+        ];
+        for (i, (table, row)) in tables
+            .into_iter()
+            .flat_map(|(t, rows)| rows.iter().enumerate().map(move |(i, r)| (i, (t, r))))
+        {
+            let what = format!("{table} row {i} ({} {})", row.method, row.round);
             check_rate(&what, &row.success)?;
             for (kind, r) in &row.by_perturbation {
                 check_rate(&format!("{what}, perturbation {kind:?}"), r)?;
@@ -380,9 +394,15 @@ pub mod ids {
     pub fn success_plot(g: usize) -> String {
         format!("success-plot-{g}")
     }
-    /// Operator-time plot of group `g`.
+    /// Operator-time plot of group `g` (only where a row has operator time).
     pub fn operator_plot(g: usize) -> String {
         format!("operator-plot-{g}")
+    }
+    /// The collections' table.
+    pub const COLLECTION_TABLE: &str = "collection-table";
+    /// Operator-time plot of the collections of group `g` (one group per task and head).
+    pub fn collection_operator_plot(g: usize) -> String {
+        format!("collection-operator-plot-{g}")
     }
     /// Control-data plot of group `g` (only where a row has `control_data_s`).
     pub fn control_plot(g: usize) -> String {
@@ -486,6 +506,9 @@ pub fn render_html(report: &Report) -> Result<String, ReportError> {
         let _ = writeln!(h, "<p class=\"note\">{}</p>", esc(n));
     }
     success_section(&mut h, &report.success);
+    if !report.collections.is_empty() {
+        collections_section(&mut h, &report.collections);
+    }
     if let Some(rows) = &report.handoff {
         handoff_section(&mut h, rows);
     }
@@ -653,13 +676,17 @@ fn success_section(h: &mut String, rows: &[SuccessRow]) {
             &methods,
             &rounds,
         ));
-        h.push_str(&svg::operator_plot(
-            &ids::operator_plot(g),
-            &format!("Operator time: {title}"),
-            &mine,
-            &methods,
-            &rounds,
-        ));
+        // Unassisted evaluations have no operator time: their plot would be empty bars (the
+        // collections' operator time is plotted in their own section).
+        if mine.iter().any(|r| r.operator_time_s > 0.0) {
+            h.push_str(&svg::operator_plot(
+                &ids::operator_plot(g),
+                &format!("Operator time: {title}"),
+                &mine,
+                &methods,
+                &rounds,
+            ));
+        }
         if mine.iter().any(|r| r.control_data_s.is_some()) {
             h.push_str(&svg::control_plot(
                 &ids::control_plot(g),
@@ -669,6 +696,61 @@ fn success_section(h: &mut String, rows: &[SuccessRow]) {
                 &rounds,
             ));
         }
+        h.push_str("</div>\n");
+    }
+}
+
+/// The collection rounds: a table (method, round, task, assisted success, operator time) and,
+/// per task and head, the operator time of each round's collection.
+fn collections_section(h: &mut String, rows: &[SuccessRow]) {
+    let _ = writeln!(
+        h,
+        "<h2>Collections</h2>\n<p>The assisted rollouts whose operator segments trained each round \
+         (round R<i>k</i>: the collection that R<i>k</i> was trained on), with the operator's \
+         share of their time.</p>\n<table id=\"{}\"><tr><th>method</th><th>round</th><th>head</th><th>task</th><th>assisted success</th><th>95 % Wilson</th><th>successes / episodes</th><th>operator time</th><th>operator s per episode</th></tr>",
+        ids::COLLECTION_TABLE
+    );
+    for row in rows {
+        let r = &row.success;
+        let _ = writeln!(
+            h,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{:.2}</td><td class=\"num\">[{:.2}, {:.2}]</td><td class=\"num\">{}/{}</td><td class=\"num\">{:.1} %</td><td class=\"num\">{:.2}</td></tr>",
+            esc(&row.method),
+            esc(&row.round),
+            esc(&row.head),
+            esc(&row.task),
+            r.rate,
+            r.low,
+            r.high,
+            r.successes,
+            r.episodes,
+            row.operator_time_fraction * 100.0,
+            row.operator_time_s
+        );
+    }
+    h.push_str("</table>\n");
+    let methods = ordered(rows.iter().map(|r| r.method.as_str()));
+    let mut groups: Vec<(String, String)> = Vec::new();
+    for row in rows {
+        let key = (row.task.clone(), row.head.clone());
+        if !groups.contains(&key) {
+            groups.push(key);
+        }
+    }
+    for (g, (task, head)) in groups.iter().enumerate() {
+        let mine: Vec<&SuccessRow> = rows
+            .iter()
+            .filter(|r| &r.task == task && &r.head == head)
+            .collect();
+        let rounds = ordered(mine.iter().map(|r| r.round.as_str()));
+        h.push_str("<div class=\"plots\">");
+        h.push_str(&svg::operator_plot(
+            &ids::collection_operator_plot(g),
+            &format!("Operator time of the collections: {task}, {head}"),
+            &mine,
+            &methods,
+            &rounds,
+        ));
         h.push_str("</div>\n");
     }
 }

@@ -52,6 +52,10 @@ fn report(rollouts: Vec<RolloutRef>) -> Report {
             row("AutoIntervene", "R1", 15, 25),
             row("Human", "R0", 12, 25),
         ],
+        collections: vec![
+            row("AutoIntervene", "R1", 7, 12),
+            row("AutoIntervene", "R2", 9, 12),
+        ],
         handoff: Some(vec![HandoffRow {
             method: "LazyDAgger".into(),
             cut_in_recall: Some(0.8),
@@ -333,6 +337,8 @@ fn the_page_is_self_contained_and_holds_every_part() {
         ids::HANDOFF_TABLE.to_string(),
         ids::success_plot(0),
         ids::operator_plot(0),
+        ids::COLLECTION_TABLE.to_string(),
+        ids::collection_operator_plot(0),
         ids::timeline_plot(0),
         ids::references_plot(0),
         ids::switch_frames(0, 0),
@@ -471,6 +477,7 @@ fn control_data_and_the_perturbation_split_are_shown_where_given() {
     b.condition = Condition::Mixed;
     let mut r = report(vec![]);
     r.success = vec![a, b];
+    r.collections.clear();
     r.handoff = None;
     let page = render_html(&r).unwrap();
     assert!(page.contains("<th>control data s</th>") && page.contains("<th>by perturbation</th>"));
@@ -643,4 +650,47 @@ fn paths_under_the_reports_folder_are_written_relative_to_it() {
     let file = format!("r0/collect/run-{:06}.mcap", ep.episode);
     assert!(page.contains(&file), "{file} not in the page");
     assert!(page.contains("--out . --config /etc/elsewhere.toml"));
+}
+
+#[test]
+fn operator_time_is_plotted_for_the_collections_and_not_for_unassisted_rows() {
+    let mut r = report(vec![]);
+    for row in &mut r.success {
+        row.operator_time_fraction = 0.0;
+        row.operator_time_s = 0.0;
+    }
+    r.collections[0].operator_time_s = 12.25;
+    r.collections[0].operator_time_fraction = 0.4;
+    let page = render_html(&r).unwrap();
+    // The unassisted rows' operator plot would be empty bars: not drawn.
+    assert!(!page.contains(&format!("id=\"{}\"", ids::operator_plot(0))));
+    assert!(page.contains(&format!("id=\"{}\"", ids::success_plot(0))));
+    // The collections' table and plot, with the seconds as given.
+    let table = &page[page.find(ids::COLLECTION_TABLE).unwrap()..];
+    let table = &table[..table.find("</table>").unwrap()];
+    assert_eq!(table.matches("<tr><td>").count(), 2, "{table}");
+    assert!(
+        table.contains(
+            "<td class=\"num\">7/12</td><td class=\"num\">40.0 %</td><td class=\"num\">12.25</td>"
+        ),
+        "{table}"
+    );
+    let plot = &page[page.find(&ids::collection_operator_plot(0)).unwrap()..];
+    let plot = &plot[..plot.find("</svg>").unwrap()];
+    assert!(plot.contains("12.2s") && plot.contains("R2"), "{plot}");
+    // A page without collections has no such section.
+    r.collections.clear();
+    let page = render_html(&r).unwrap();
+    assert!(!page.contains(ids::COLLECTION_TABLE) && !page.contains("Collections</h2>"));
+}
+
+#[test]
+fn a_collection_row_out_of_range_is_refused_by_name() {
+    let mut r = report(vec![]);
+    r.collections[1].operator_time_fraction = 1.5;
+    let e = r.check().unwrap_err().to_string();
+    assert!(
+        e.contains("collection row 1 (AutoIntervene R2)") && e.contains("operator_time_fraction"),
+        "{e}"
+    );
 }
