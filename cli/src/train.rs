@@ -63,6 +63,12 @@ pub struct TrainArgs {
     /// which needs the images).
     #[arg(long, default_value_t = 0.0)]
     feature_dropout: f64,
+    /// ACT with the pretrained backbone: K spatial-softmax keypoints per camera over its
+    /// stride-16 map (stage 5, 6x8 cells at 96x128), one more token per view, for where things
+    /// are finer than the 3x4 token cells (0: none). Its maps are cached beside the stride-32
+    /// ones. Not with --init, which keeps the package's.
+    #[arg(long, default_value_t = 0, conflicts_with = "init")]
+    keypoints: usize,
     /// Random image shift in pixels (augmentation; 0 = off).
     #[arg(long, default_value_t = 4)]
     augment_shift: usize,
@@ -131,6 +137,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     }
     o.token_stride = a.token_stride;
     o.feature_dropout = a.feature_dropout;
+    o.act_keypoints = a.keypoints;
     o.augment_shift = a.augment_shift;
     let d = training::NetworkSize::default();
     o.size = training::NetworkSize {

@@ -174,9 +174,10 @@ class PretrainedBackbone(nn.Module):
     the pretrained ones (eval mode whatever the policy's mode), so its feature maps can be
     computed once per recording and cached."""
 
-    def __init__(self, net, token_stride):
+    def __init__(self, net, token_stride, keypoint_map=False):
         super().__init__()
         self.token_stride = token_stride
+        self.keypoint_map = keypoint_map
         self.net = net
         del self.net._fc
         for p in self.net.parameters():
@@ -193,14 +194,29 @@ class PretrainedBackbone(nn.Module):
         [N, 1280, h/32, w/32] at 32; the pooled head features [N, 1280], the view's
         embedding)."""
         mid, head = self.net.features_multi(x)
-        return (mid if self.token_stride == 16 else head), head.mean(dim=(2, 3))
+        out = (mid if self.token_stride == 16 else head), head.mean(dim=(2, 3))
+        # ACT's keypoints (`act_keypoints`) read stage 5's stride-16 map as well.
+        return out + (mid,) if self.keypoint_map else out
+
+
+class AllMaps(nn.Module):
+    """The frozen backbone's every cached output: (stage 5's stride-16 map, the head's
+    stride-32 map, the pooled head features), from one pass (the feature cache's runner)."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x):
+        mid, head = self.net.features_multi(x)
+        return mid, head, head.mean(dim=(2, 3))
 
 
 def make_backbone(cfg):
     """The observation backbone `cfg["backbone"]` names, and whether it is frozen."""
     if cfg.get("backbone", "small_cnn") == "efficientnet_lite0":
         net = EfficientNetLite0() if cfg.get("init") else load_lite0()
-        return PretrainedBackbone(net, token_stride(cfg)), True
+        return PretrainedBackbone(net, token_stride(cfg), act_keypoints(cfg) > 0), True
     return Backbone(cfg["embedding_dim"], cfg["width"]), False
 
 
@@ -209,6 +225,12 @@ def token_stride(cfg):
     if cfg.get("backbone", "small_cnn") == "efficientnet_lite0":
         return cfg.get("token_stride") or 32
     return 8
+
+
+def act_keypoints(cfg):
+    """ACT over the pretrained backbone: spatial-softmax keypoints per view over stage 5's
+    stride-16 map (one more token per view); 0: none."""
+    return cfg.get("act_keypoints", 0) if cfg["head"] == "act" else 0
 
 
 def token_channels(cfg):
@@ -246,18 +268,24 @@ class ViewTokens:
 
     def view_tokens(self, f, b, c):
         """(embeddings [B, C, D], tokens [B, C, P, dm], the map for keypoints)."""
+        extra = None
         if self.pretrained:
-            m, pooled = f
+            m, pooled = f[0], f[1]
+            extra = f[2] if len(f) > 2 else None
             emb = pooled.reshape(b, c, -1)
             if self.training and self.feature_dropout > 0:
                 # Feature-level augmentation (the frozen maps are cached, so the images
                 # cannot be shifted): drop backbone channels at random.
                 m = F.dropout(m, self.feature_dropout)
                 pooled = F.dropout(pooled, self.feature_dropout)
+                if extra is not None:
+                    extra = F.dropout(extra, self.feature_dropout)
         else:
             m = f
             emb = m.mean(dim=(2, 3)).reshape(b, c, -1)
-        key = m
+        # The map keypoints are read from: ACT's stride-16 map where it has one, else the
+        # token map.
+        key = m if extra is None else extra
         if self.pool > 1:
             m = F.avg_pool2d(m, self.pool)
         tok = self.proj(m).flatten(2).transpose(1, 2) + self.pos[None]  # [B*C, P, dm]
@@ -397,6 +425,15 @@ class ActPolicy(nn.Module, ViewTokens):
         self.decoder = nn.ModuleList(Block(dm, heads, ff, True) for _ in range(cfg["dec_layers"]))
         self.norm = nn.LayerNorm(dm)
         self.head = nn.Linear(dm, cfg["action_dim"])
+        k = act_keypoints(cfg)
+        self.keypoints = None
+        if k > 0:
+            # Where in each view things are, finer than the 3x4 token cells: the expected
+            # image coordinates of K learned heat maps over the stride-16 map (6x8 cells at
+            # 96x128), one token per view.
+            kh, kw = feature_size(*cfg["image"], 16)
+            self.keypoints = SpatialSoftmax(LITE0_TOKEN_CHANNELS, k, kh, kw)
+            self.kp = nn.Linear(2 * k, dm)
 
     def forward(self, images, state):
         b, c = images.shape[0], images.shape[1]
@@ -404,9 +441,12 @@ class ActPolicy(nn.Module, ViewTokens):
 
     def from_features(self, f, b, c, state):
         """The same from the backbone's output `f` (cached when frozen)."""
-        emb, tok, _ = self.view_tokens(f, b, c)
+        emb, tok, key = self.view_tokens(f, b, c)
         p, dm = tok.shape[2], tok.shape[3]
-        mem = torch.cat([self.state(state)[:, None], tok.reshape(b, c * p, dm)], dim=1)
+        parts = [self.state(state)[:, None], tok.reshape(b, c * p, dm)]
+        if self.keypoints is not None:
+            parts.insert(1, self.kp(self.keypoints(key)).reshape(b, c, dm) + self.camera[None])
+        mem = torch.cat(parts, dim=1)
         for blk in self.encoder:
             mem = blk(mem)
         x = self.queries[None].expand(b, -1, -1)
@@ -533,19 +573,22 @@ def emit(**event):
 
 
 def backbone_runner(backbone, h, w, threads, work):
-    """A function u8 images [n, 3, h, w] (already normalised to f32) -> feature maps, through
-    ONNX Runtime when it is installed (about 4x eager PyTorch's speed on these depthwise
-    convolutions on 2 cores), else through PyTorch."""
+    """A function u8 images [n, 3, h, w] (already normalised to f32) -> the frozen backbone's
+    maps ([`AllMaps`]: stride 16, stride 32, pooled), through ONNX Runtime when it is installed
+    (about 4x eager PyTorch's speed on these depthwise convolutions on 2 cores), else through
+    PyTorch."""
+    maps = AllMaps(backbone.net).eval()
     try:
         import onnxruntime as ort
     except ImportError:
         ort = None
     if ort is not None:
         path = os.path.join(work, "backbone.onnx")
+        names = ["mid", "head", "pooled"]
         with torch.no_grad():
-            torch.onnx.export(backbone, (torch.zeros(1, 3, h, w),), path, input_names=["x"],
-                              output_names=["tokens", "pooled"],
-                              dynamic_axes={"x": {0: "n"}, "tokens": {0: "n"}, "pooled": {0: "n"}},
+            torch.onnx.export(maps, (torch.zeros(1, 3, h, w),), path, input_names=["x"],
+                              output_names=names,
+                              dynamic_axes={"x": {0: "n"}, **{k: {0: "n"} for k in names}},
                               opset_version=17, dynamo=False)
         so = ort.SessionOptions()
         so.intra_op_num_threads = threads
@@ -554,7 +597,7 @@ def backbone_runner(backbone, h, w, threads, work):
 
     def run(x):
         with torch.inference_mode():
-            return list(backbone(x.contiguous(memory_format=torch.channels_last)))
+            return list(maps(x.contiguous(memory_format=torch.channels_last)))
     return run
 
 
@@ -568,18 +611,23 @@ def file_sha256(path):
 
 
 def cached_features(cfg, backbone, images, mean, std, work):
-    """The frozen backbone's outputs of every row, f16 (`tokens` [N, C, 112, fh, fw], `pooled`
-    [N, C, 1280]), computed once per recording and kept in the cache file the Rust side names for each trajectory (beside its
-    recording). A cache file holds the SHA-256 of exactly the network inputs it was computed
-    from (the trajectory's u8 rows), the backbone, its weights' SHA-256 and the input size; any
-    difference (another recording, other idle steps dropped, other weights) refuses it and the
-    maps are computed again."""
+    """The frozen backbone's outputs of every row, f16 (`tokens` [N, C, ch, fh, fw] at the
+    token stride, `pooled` [N, C, 1280], and with ACT's keypoints stage 5's stride-16 map
+    [N, C, 112, fh16, fw16]), computed once per recording and kept in the cache files the Rust
+    side names for each trajectory (beside its recording; one file per map stride, each with
+    `tokens` and `pooled`, so packages of either token stride share them). A cache file holds
+    the SHA-256 of exactly the network inputs it was computed from (the trajectory's u8 rows),
+    the backbone, its weights' SHA-256 and the input size; any difference (another recording,
+    other idle steps dropped, other weights) refuses it and the maps are computed again."""
     import hashlib
     n, c, _, h, w = images.shape
-    fh, fw = feature_size(h, w, token_stride(cfg))
-    names = ["tokens", "pooled"]
-    outs = [torch.empty((n, c, token_channels(cfg), fh, fw), dtype=torch.float16),
-            torch.empty((n, c, LITE0_CHANNELS), dtype=torch.float16)]
+    s0 = token_stride(cfg)
+    kp = act_keypoints(cfg) > 0
+    strides = [s0] + ([16] if kp and s0 != 16 else [])
+    channels = {16: LITE0_TOKEN_CHANNELS, 32: LITE0_CHANNELS}
+    maps = {st: torch.empty((n, c, channels[st], *feature_size(h, w, st)), dtype=torch.float16)
+            for st in strides}
+    pooled = torch.empty((n, c, LITE0_CHANNELS), dtype=torch.float16)
     weights = file_sha256(lite0_weights_path())
     runner = None
     total = sum(t["rows"][1] - t["rows"][0] for t in cfg["feature_cache"])
@@ -587,49 +635,65 @@ def cached_features(cfg, backbone, images, mean, std, work):
     t0 = time.time()
     for t in cfg["feature_cache"]:
         a, b = t["rows"]
-        key = {
-            "outputs": f"tokens@stride{token_stride(cfg)},pooled",
-            "backbone": cfg["backbone"],
-            "weights_sha256": weights,
-            "image": f"{h}x{w}",
-            "image_mean": json.dumps(cfg["image_mean"]),
-            "image_std": json.dumps(cfg["image_std"]),
-            "pixels_sha256": hashlib.sha256(images[a:b].numpy().tobytes()).hexdigest(),
-            "rows": str(b - a),
-            "recording": t["recording"],
-        }
-        path = t.get("cache")
-        hit = False
-        if path and os.path.exists(path):
-            try:
-                from safetensors import safe_open
-                with safe_open(path, "pt") as f:
-                    meta = f.metadata() or {}
-                    stale = [k for k, v in key.items() if k != "recording" and meta.get(k) != v]
-                    if not stale:
-                        for name, o in zip(names, outs):
-                            o[a:b] = f.get_tensor(name)
-                        hit = True
-                    else:
-                        emit(event="warning", message=f"{path}: stale feature cache refused "
-                             f"({', '.join(stale)} differ); computing the maps again")
-            except Exception as e:  # a damaged cache file is refused, not trusted
-                emit(event="warning", message=f"{path}: unreadable feature cache refused ({e})")
-        if not hit:
+        pixels = hashlib.sha256(images[a:b].numpy().tobytes()).hexdigest()
+
+        def key(st):
+            return {
+                "outputs": f"tokens@stride{st},pooled",
+                "backbone": cfg["backbone"],
+                "weights_sha256": weights,
+                "image": f"{h}x{w}",
+                "image_mean": json.dumps(cfg["image_mean"]),
+                "image_std": json.dumps(cfg["image_std"]),
+                "pixels_sha256": pixels,
+                "rows": str(b - a),
+                "recording": t["recording"],
+            }
+        paths = {s0: t.get("cache")}
+        if 16 in strides and s0 != 16:
+            paths[16] = t.get("keypoint_cache")
+        missing = []
+        for st in strides:
+            path, hit = paths.get(st), False
+            if path and os.path.exists(path):
+                try:
+                    from safetensors import safe_open
+                    with safe_open(path, "pt") as f:
+                        meta = f.metadata() or {}
+                        k = key(st)
+                        stale = [x for x, v in k.items() if x != "recording" and meta.get(x) != v]
+                        if not stale:
+                            maps[st][a:b] = f.get_tensor("tokens")
+                            pooled[a:b] = f.get_tensor("pooled")
+                            hit = True
+                        else:
+                            emit(event="warning", message=f"{path}: stale feature cache refused "
+                                 f"({', '.join(stale)} differ); computing the maps again")
+                except Exception as e:  # a damaged cache file is refused, not trusted
+                    emit(event="warning", message=f"{path}: unreadable feature cache refused ({e})")
+            if not hit:
+                missing.append(st)
+        if missing:
             if runner is None:
                 runner = backbone_runner(backbone, h, w, cfg["threads"], work)
             for r in range(a, b, 8):
                 e = min(b, r + 8)
                 x = images[r:e].flatten(0, 1).to(torch.float32) / 255.0
                 x = (x - mean[0]) / std[0]
-                for o, y in zip(outs, runner(x)):
-                    o[r:e] = y.reshape(e - r, c, *y.shape[1:]).to(torch.float16)
-            if path:
+                mid, head, pool = (y.reshape(e - r, c, *y.shape[1:]).to(torch.float16)
+                                   for y in runner(x))
+                for st in strides:
+                    maps[st][r:e] = mid if st == 16 else head
+                pooled[r:e] = pool
+            for st in missing:
+                path = paths.get(st)
+                if not path:
+                    continue
                 tmp = f"{path}.{os.getpid()}.tmp"
                 try:
                     os.makedirs(os.path.dirname(path), exist_ok=True)
-                    save_file({name: o[a:b].contiguous() for name, o in zip(names, outs)},
-                              tmp, metadata=key)
+                    save_file({"tokens": maps[st][a:b].contiguous(),
+                               "pooled": pooled[a:b].contiguous()}, tmp, metadata=key(st))
                     os.replace(tmp, path)
                 except OSError as e:  # a read-only data folder: train on, uncached
                     emit(event="warning", message=f"{path}: feature cache not written ({e})")
@@ -641,6 +705,9 @@ def cached_features(cfg, backbone, images, mean, std, work):
         emit(event="features", done=done, total=total, cached=cached,
              elapsed=time.time() - t0)
     torch.set_num_threads(cfg["threads"])
+    outs = [maps[s0], pooled]
+    if kp:
+        outs.append(maps[16])
     return outs
 
 

@@ -151,6 +151,9 @@ pub struct TrainOptions {
     /// The pretrained backbone's feature-level augmentation: the probability of dropping each
     /// value of its cached maps while training (0 = off).
     pub feature_dropout: f64,
+    /// ACT over the pretrained backbone: spatial-softmax keypoints per camera over stage 5's
+    /// stride-16 map, one more token per view (0: none, the default).
+    pub act_keypoints: usize,
     /// The networks' sizes of a run from scratch (`--init` keeps the package's own).
     pub size: NetworkSize,
     /// Idle steps (neither the action nor the positions moved by more than this since the step
@@ -191,6 +194,7 @@ impl TrainOptions {
             token_stride: None,
             augment_shift: 4,
             feature_dropout: 0.0,
+            act_keypoints: 0,
             size: NetworkSize::default(),
             idle_tolerance: 1e-3,
             threads: 0,
@@ -262,6 +266,10 @@ pub struct Architecture {
     pub width: usize,
     /// Spatial-softmax keypoints per camera (Diffusion Policy, Flow Matching).
     pub keypoints: usize,
+    /// ACT over the pretrained backbone: spatial-softmax keypoints per camera over stage 5's
+    /// stride-16 map, one more token per view (packages made before it existed: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub act_keypoints: usize,
     /// Transformer width.
     pub d_model: usize,
     /// Attention heads.
@@ -290,6 +298,7 @@ impl Architecture {
             token_stride: opts.token_stride,
             width: opts.size.width,
             keypoints: 32,
+            act_keypoints: opts.act_keypoints,
             d_model: opts.size.d_model,
             heads: 4,
             ff: opts.size.ff,
@@ -315,6 +324,15 @@ impl Architecture {
                 return Err(format!("token stride {t}: 16 or 32"))
             }
             _ => {}
+        }
+        if self.act_keypoints > 0
+            && (self.head != HeadKind::Act || self.backbone != Backbone::EfficientnetLite0)
+        {
+            return Err(format!(
+                "{} ACT keypoints: only ACT over the pretrained backbone (efficientnet-lite0) \
+                 has them",
+                self.act_keypoints
+            ));
         }
         if let Some(d) = self.backbone.fixed_dim() {
             if self.embedding_dim != d {
@@ -362,4 +380,8 @@ impl Architecture {
         }
         Ok(())
     }
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }

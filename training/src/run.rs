@@ -211,15 +211,26 @@ pub fn read_architecture(package: &Path) -> Result<Architecture, TrainError> {
 /// a `.features` folder beside the recording. The file carries the SHA-256 of the network
 /// inputs it was computed from, so a stale one is refused (`train_policy.py`).
 pub fn feature_cache_path(recording: &Path, arch: &Architecture, h: usize, w: usize) -> PathBuf {
+    feature_cache_path_at(recording, arch, arch.token_stride.unwrap_or(32), h, w)
+}
+
+/// [`feature_cache_path`] of the map at `stride` (ACT's keypoints read the stride-16 map
+/// beside the stride-32 tokens: a package of token stride 16 shares that file).
+pub fn feature_cache_path_at(
+    recording: &Path,
+    arch: &Architecture,
+    stride: usize,
+    h: usize,
+    w: usize,
+) -> PathBuf {
     let dir = recording.parent().unwrap_or(Path::new("."));
     let name = recording
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     dir.join(".features").join(format!(
-        "{name}.{}-s{}.{h}x{w}.safetensors",
+        "{name}.{}-s{stride}.{h}x{w}.safetensors",
         arch.backbone.name(),
-        arch.token_stride.unwrap_or(32)
     ))
 }
 
@@ -388,6 +399,8 @@ pub fn train(
                     "rows": [t.rows.start, t.rows.end],
                     "recording": t.path,
                     "cache": feature_cache_path(&t.path, &arch, h, w),
+                    "keypoint_cache": (arch.act_keypoints > 0)
+                        .then(|| feature_cache_path_at(&t.path, &arch, 16, h, w)),
                 })
             })
             .collect()

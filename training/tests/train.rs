@@ -613,3 +613,102 @@ fn a_frozen_pretrained_backbone_trains_the_head_on_cached_maps() {
     // A small CNN package has no frozen encoder.
     assert_eq!(training::run::encoder_key(&act_package().0).unwrap(), None);
 }
+
+/// `--keypoints K` (ACT over the pretrained backbone): K spatial-softmax keypoints per view
+/// over stage 5's stride-16 map, one more token per view. Its trainable values are the
+/// package's without keypoints plus exactly the keypoint layers' (by hand below); the stride-16
+/// maps are cached in their own file per recording beside the stride-32 ones (the tokens'),
+/// with the map's shape and stride in it, and read back by the next run; the package loads and
+/// proposes; the other heads refuse the option.
+#[test]
+fn act_keypoints_read_the_stride_16_map_cached_beside_the_tokens() {
+    use std::sync::Mutex;
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = common::manifest(dir.path());
+    let run = |out: &Path, keypoints: usize| {
+        let mut o = common::options(HeadKind::Act, &manifest, out, 20);
+        o.backbone = Backbone::EfficientnetLite0;
+        o.image = (32, 48);
+        o.size.d_model = 32;
+        o.size.ff = 64;
+        o.size.layers = 1;
+        o.act_keypoints = keypoints;
+        let events = Mutex::new(Vec::new());
+        let r = train(&o, &|e| events.lock().unwrap().push(e.clone())).unwrap();
+        (r, events.into_inner().unwrap())
+    };
+    let cached = |ev: &[training::Event]| {
+        ev.iter()
+            .rev()
+            .find_map(|e| match e {
+                training::Event::Features { total, cached, .. } => Some((*total, *cached)),
+                _ => None,
+            })
+            .expect("a features event")
+    };
+    let (plain, _) = run(&dir.path().join("plain"), 0);
+    let (with, ev) = run(&dir.path().join("kp"), 4);
+    // The stride-32 maps came from the plain run's cache, the stride-16 ones did not exist.
+    assert_eq!(cached(&ev), (with.rows, 0), "{ev:?}");
+    // SpatialSoftmax's 1x1 convolution 112 -> 4 (448 + 4) and the token's linear 8 -> 32
+    // (256 + 32).
+    assert_eq!(with.parameters, plain.parameters + 448 + 4 + 256 + 32);
+    let arch: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("kp/training/model.json")).unwrap())
+            .unwrap();
+    assert_eq!(arch["act_keypoints"], 4);
+    // One stride-16 cache per demonstration beside its stride-32 one: stage 5's 112 channels
+    // at ceil(32/16) x ceil(48/16) cells, for each of the recording's rows and cameras.
+    let features = dir.path().join("demos/.features");
+    let mut names: Vec<String> = std::fs::read_dir(&features)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "run-000000.mcap.efficientnet-lite0-s16.32x48.safetensors",
+            "run-000000.mcap.efficientnet-lite0-s32.32x48.safetensors",
+            "run-000001.mcap.efficientnet-lite0-s16.32x48.safetensors",
+            "run-000001.mcap.efficientnet-lite0-s32.32x48.safetensors",
+        ]
+    );
+    let bytes = std::fs::read(features.join(&names[0])).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = meta.metadata().as_ref().unwrap();
+    assert_eq!(meta["outputs"], "tokens@stride16,pooled");
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let shape = st.tensor("tokens").unwrap().shape().to_vec();
+    // (The synthetic recordings have two cameras.)
+    let c = arch["cameras"].as_u64().unwrap() as usize;
+    assert_eq!(c, 2);
+    assert_eq!(shape[1..], [c, 112, 2, 3]);
+    assert_eq!(st.tensor("pooled").unwrap().shape()[1..], [c, 1280]);
+    // A second run reads every map back.
+    let (again, ev) = run(&dir.path().join("kp2"), 4);
+    assert_eq!(cached(&ev), (again.rows, again.rows), "{ev:?}");
+    // The package loads (its probe runs the exported network, ONNX against TorchScript when
+    // it was written), and its embeddings are the frozen backbone's: the plain package's, to
+    // the value, with the same encoder key.
+    use runtime::recording::encode::{encode, Keep};
+    let rec = Recording::open(&dir.path().join("demos/run-000000.mcap")).unwrap();
+    let mut embed = |pkg: &str| {
+        let mut policy = Policy::load(&dir.path().join(pkg), &LoadOptions::default()).unwrap();
+        let cams = policy.config().cameras.clone();
+        encode(&rec, &mut policy, &cams, Keep::Memory).unwrap()
+    };
+    let (a, b) = (embed("plain"), embed("kp"));
+    assert_eq!((a.dim, b.dim), (1280, 1280));
+    assert_eq!(a.embeddings, b.embeddings);
+    assert_eq!(
+        training::run::encoder_key(&dir.path().join("plain")).unwrap(),
+        training::run::encoder_key(&dir.path().join("kp")).unwrap()
+    );
+    // Keypoints are ACT's over the pretrained backbone only.
+    let mut o = common::options(HeadKind::Diffusion, &manifest, &dir.path().join("dp"), 2);
+    o.backbone = Backbone::EfficientnetLite0;
+    o.act_keypoints = 4;
+    let e = train(&o, &|_| {}).unwrap_err().to_string();
+    assert!(e.contains("ACT keypoints"), "{e}");
+}
