@@ -121,10 +121,12 @@ pub struct DemoArgs {
     /// Episode time limit, seconds (default: the task's, 60 s Transfer, 90 s the others).
     #[arg(long)]
     pub time_limit_s: Option<f64>,
-    /// Time limit of the unassisted evaluations, seconds (default 30: unassisted successes
-    /// of the policies trained here took 11-17 s, 22 of 23 in four earlier evaluation sets,
-    /// one 36 s, and a failure runs to the limit; the collections, where the operator's
-    /// recoveries take longer, keep the episode time limit).
+    /// Time limit of the unassisted evaluations, seconds (default: the task's, 30 s for
+    /// Transfer, whose unassisted successes took 11-17 s, 22 of 23 in four earlier evaluation
+    /// sets, one 36 s, while a failure runs to the limit; 90 s, the episode's, for Plant
+    /// Sorting and Lidded Box Packing, whose expert runs take 40 s and more; never more than
+    /// the episode's limit. The collections, where the operator's recoveries take longer,
+    /// keep the episode time limit).
     #[arg(long)]
     pub eval_time_limit_s: Option<f64>,
     /// A few-minute run of every stage at toy sizes (CI): 3+2 demonstrations, 1 extra, 48x64
@@ -210,7 +212,9 @@ struct Plan {
     additional: bool,
     /// Episode time limit, seconds (default: the task's).
     time_limit_s: Option<f64>,
-    /// The unassisted evaluations' time limit (plans written before it existed: the episode's).
+    /// The unassisted evaluations' time limit as given (`None`: each task's,
+    /// `TaskKind::eval_time_limit_s`, within the episode's limit; until 2026-12-24 the
+    /// default was 30 s for every task, which no Lidded Box Packing run fits in).
     #[serde(default)]
     eval_time_limit_s: Option<f64>,
     /// Additional Full Data fine-tunes the initial policy on the 40 demonstrations for the
@@ -282,7 +286,8 @@ impl Plan {
             human: !a.no_human,
             additional: !a.no_additional,
             time_limit_s: a.time_limit_s.or(if q { Some(30.0) } else { None }),
-            eval_time_limit_s: a.eval_time_limit_s.or(if q { None } else { Some(30.0) }),
+            // None: each task's own (`TaskKind::eval_time_limit_s`, within the episode's).
+            eval_time_limit_s: a.eval_time_limit_s,
             additional_finetune: !a.additional_from_scratch,
         };
         if let Some(lr) = p.lr {
@@ -1068,7 +1073,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             crate::stage2::write_atomic(&path, toml::to_string(&table)?.as_bytes())?;
             Ok(path)
         };
-        let eval_cfg = derived("eval.toml", "on_demand", plan.eval_time_limit_s)?;
+        let eval_cfg = derived("eval.toml", "on_demand", Some(eval_limit(&plan, task)))?;
         let collect_cfg = derived("collect.toml", "operator_steps", None)?;
         let t = Task {
             plan: &plan,
@@ -1131,6 +1136,14 @@ fn collection_rows(
         }
     }
     Ok(found)
+}
+
+/// The time limit of `task`'s unassisted evaluations: the plan's, else the task's own within
+/// the episode's limit.
+fn eval_limit(p: &Plan, task: TaskKind) -> f64 {
+    let episode = p.time_limit_s.unwrap_or_else(|| task.time_limit_s());
+    p.eval_time_limit_s
+        .unwrap_or_else(|| task.eval_time_limit_s().min(episode))
 }
 
 fn write_results(a: &DemoArgs, plan: &Plan, rows: &[Row]) -> Result<()> {
@@ -1241,6 +1254,24 @@ mod tests {
             Progress::plan(&p, 3).planned[Cost::Collection.index()],
             12.0
         );
+    }
+
+    #[test]
+    fn each_task_is_evaluated_within_its_own_time_limit() {
+        let mut p = plan();
+        // The defaults: Transfer's 30 s, Lidded Box Packing's and Plant Sorting's 90 s (their
+        // expert runs take 40-50 s; 30 s, the default for every task until 2026-12-24, fits
+        // none of them).
+        assert_eq!(eval_limit(&p, TaskKind::Transfer), 30.0);
+        assert_eq!(eval_limit(&p, TaskKind::LiddedBox), 90.0);
+        assert_eq!(eval_limit(&p, TaskKind::PlantSorting), 90.0);
+        // Never past the episode's limit (--quick's 30 s episodes).
+        p.time_limit_s = Some(30.0);
+        assert_eq!(eval_limit(&p, TaskKind::LiddedBox), 30.0);
+        // --eval-time-limit-s wins.
+        p.eval_time_limit_s = Some(45.0);
+        assert_eq!(eval_limit(&p, TaskKind::Transfer), 45.0);
+        assert_eq!(eval_limit(&p, TaskKind::LiddedBox), 45.0);
     }
 
     #[test]

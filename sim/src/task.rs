@@ -63,14 +63,25 @@ impl TaskKind {
         }
     }
 
-    /// A time limit for an episode of this task, s: about twice the scripted expert's nominal
-    /// duration (Transfer ~28 s, Plant Sorting ~40 s, Lidded Box Packing ~45 s), so that a
-    /// recovery fits.
+    /// A time limit for an episode of this task, s: room for the scripted expert's nominal
+    /// run and a recovery (the expert's 30 demonstrations of seed 0 at 128x96 took 13.6-22.4 s
+    /// on Transfer, median 15.8, and 39.3-50.3 s on Lidded Box Packing, median 42.5).
     pub fn time_limit_s(self) -> f64 {
         match self {
             TaskKind::Transfer => 60.0,
             TaskKind::PlantSorting => 90.0,
             TaskKind::LiddedBox => 90.0,
+        }
+    }
+
+    /// The time limit of an unassisted evaluation, s: about twice the expert's median run
+    /// (a policy that has not finished by then has stalled; a failure runs to the limit, so
+    /// this is most of an evaluation's cost). Transfer: 30 s (unassisted successes took
+    /// 11-17 s); the others keep the episode's limit, their expert runs taking 40 s and more.
+    pub fn eval_time_limit_s(self) -> f64 {
+        match self {
+            TaskKind::Transfer => 30.0,
+            TaskKind::PlantSorting | TaskKind::LiddedBox => self.time_limit_s(),
         }
     }
 
