@@ -693,7 +693,7 @@ fn act_keypoints_read_the_stride_16_map_cached_beside_the_tokens() {
     // the value, with the same encoder key.
     use runtime::recording::encode::{encode, Keep};
     let rec = Recording::open(&dir.path().join("demos/run-000000.mcap")).unwrap();
-    let mut embed = |pkg: &str| {
+    let embed = |pkg: &str| {
         let mut policy = Policy::load(&dir.path().join(pkg), &LoadOptions::default()).unwrap();
         let cams = policy.config().cameras.clone();
         encode(&rec, &mut policy, &cams, Keep::Memory).unwrap()
