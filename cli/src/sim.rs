@@ -376,6 +376,18 @@ fn record_demos(
     // (episode offset, success) of every finished episode.
     let done: Mutex<Vec<(u64, bool)>> = Mutex::new(Vec::new());
     let successes = AtomicU64::new(0);
+    // On a terminal, a bar of the demonstrations kept so far; elsewhere the log's line per
+    // episode.
+    let bar = indicatif::ProgressBar::new(wanted);
+    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} (ETA {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(format!("{} {set}", scene.task.name()));
     let worker = || -> Result<()> {
         let sink = McapSink::new(dir, DEMO_PREFIX, WriterOptions::default())?;
         let mut lp = Loop::new(cfg.clone(), None, Box::new(sink), true);
@@ -402,6 +414,7 @@ fn record_demos(
                 let ok = s.end.outcome == Outcome::Success;
                 if ok {
                     let n = successes.fetch_add(1, Ordering::SeqCst) + 1;
+                    bar.set_position(n.min(wanted));
                     tracing::info!(
                         "{set}: episode {index} succeeded ({} steps; {n} so far)",
                         s.end.steps
@@ -446,6 +459,7 @@ fn record_demos(
             )
         })?
     };
+    bar.finish_and_clear();
     for r in results {
         r?;
     }
