@@ -408,8 +408,9 @@ impl Cost {
         }
     }
 
+    /// Its slot in [`Progress`]'s arrays (the order of [`Cost::ALL`]).
     fn index(self) -> usize {
-        Cost::ALL.iter().position(|c| *c == self).unwrap_or(0)
+        self as usize
     }
 }
 

@@ -601,6 +601,42 @@ fn ordered<'a>(values: impl Iterator<Item = &'a str>) -> Vec<String> {
     out
 }
 
+/// Distinct keys in order of first appearance (the plot groups).
+fn distinct<K: PartialEq>(keys: impl Iterator<Item = K>) -> Vec<K> {
+    let mut out: Vec<K> = Vec::new();
+    for k in keys {
+        if !out.contains(&k) {
+            out.push(k);
+        }
+    }
+    out
+}
+
+/// A success or collection row's cells: method, round, head, task, (condition,) success, its
+/// interval, successes / episodes, operator time as a share and in seconds.
+fn row_cells(row: &SuccessRow, condition: bool) -> String {
+    let r = &row.success;
+    let condition = if condition {
+        format!("<td>{}</td>", row.condition.as_str())
+    } else {
+        String::new()
+    };
+    format!(
+        "<td>{}</td><td>{}</td><td>{}</td><td>{}</td>{condition}<td class=\"num\">{:.2}</td><td class=\"num\">[{:.2}, {:.2}]</td><td class=\"num\">{}/{}</td><td class=\"num\">{:.1} %</td><td class=\"num\">{:.2}</td>",
+        esc(&row.method),
+        esc(&row.round),
+        esc(&row.head),
+        esc(&row.task),
+        r.rate,
+        r.low,
+        r.high,
+        r.successes,
+        r.episodes,
+        row.operator_time_fraction * 100.0,
+        row.operator_time_s
+    )
+}
+
 fn success_section(h: &mut String, rows: &[SuccessRow]) {
     h.push_str("<h2>Success</h2>\n");
     if rows.is_empty() {
@@ -617,7 +653,6 @@ fn success_section(h: &mut String, rows: &[SuccessRow]) {
         if split { "<th>by perturbation</th>" } else { "" }
     );
     for row in rows {
-        let r = &row.success;
         let mut extra = String::new();
         if control {
             let _ = write!(
@@ -635,32 +670,14 @@ fn success_section(h: &mut String, rows: &[SuccessRow]) {
                 .collect();
             let _ = write!(extra, "<td>{}</td>", parts.join("<br>"));
         }
-        let _ = writeln!(
-            h,
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{:.2}</td><td class=\"num\">[{:.2}, {:.2}]</td><td class=\"num\">{}/{}</td><td class=\"num\">{:.1} %</td><td class=\"num\">{:.2}</td>{extra}</tr>",
-            esc(&row.method),
-            esc(&row.round),
-            esc(&row.head),
-            esc(&row.task),
-            row.condition.as_str(),
-            r.rate,
-            r.low,
-            r.high,
-            r.successes,
-            r.episodes,
-            row.operator_time_fraction * 100.0,
-            row.operator_time_s
-        );
+        let _ = writeln!(h, "<tr>{}{extra}</tr>", row_cells(row, true));
     }
     h.push_str("</table>\n");
     let methods = ordered(rows.iter().map(|r| r.method.as_str()));
-    let mut groups: Vec<(String, String, Condition)> = Vec::new();
-    for row in rows {
-        let key = (row.task.clone(), row.head.clone(), row.condition);
-        if !groups.contains(&key) {
-            groups.push(key);
-        }
-    }
+    let groups = distinct(
+        rows.iter()
+            .map(|r| (r.task.clone(), r.head.clone(), r.condition)),
+    );
     for (g, (task, head, condition)) in groups.iter().enumerate() {
         let mine: Vec<&SuccessRow> = rows
             .iter()
@@ -711,32 +728,11 @@ fn collections_section(h: &mut String, rows: &[SuccessRow]) {
         ids::COLLECTION_TABLE
     );
     for row in rows {
-        let r = &row.success;
-        let _ = writeln!(
-            h,
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{:.2}</td><td class=\"num\">[{:.2}, {:.2}]</td><td class=\"num\">{}/{}</td><td class=\"num\">{:.1} %</td><td class=\"num\">{:.2}</td></tr>",
-            esc(&row.method),
-            esc(&row.round),
-            esc(&row.head),
-            esc(&row.task),
-            r.rate,
-            r.low,
-            r.high,
-            r.successes,
-            r.episodes,
-            row.operator_time_fraction * 100.0,
-            row.operator_time_s
-        );
+        let _ = writeln!(h, "<tr>{}</tr>", row_cells(row, false));
     }
     h.push_str("</table>\n");
     let methods = ordered(rows.iter().map(|r| r.method.as_str()));
-    let mut groups: Vec<(String, String)> = Vec::new();
-    for row in rows {
-        let key = (row.task.clone(), row.head.clone());
-        if !groups.contains(&key) {
-            groups.push(key);
-        }
-    }
+    let groups = distinct(rows.iter().map(|r| (r.task.clone(), r.head.clone())));
     for (g, (task, head)) in groups.iter().enumerate() {
         let mine: Vec<&SuccessRow> = rows
             .iter()
