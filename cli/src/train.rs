@@ -69,6 +69,10 @@ pub struct TrainArgs {
     /// ones. Not with --init, which keeps the package's.
     #[arg(long, default_value_t = 0, conflicts_with = "init")]
     keypoints: usize,
+    /// With --keypoints: each camera its own heat maps and projection instead of one set
+    /// shared by the views.
+    #[arg(long, requires = "keypoints")]
+    keypoints_per_view: bool,
     /// Random image shift in pixels (augmentation; 0 = off).
     #[arg(long, default_value_t = 4)]
     augment_shift: usize,
@@ -138,6 +142,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     o.token_stride = a.token_stride;
     o.feature_dropout = a.feature_dropout;
     o.act_keypoints = a.keypoints;
+    o.act_keypoints_per_view = a.keypoints_per_view;
     o.augment_shift = a.augment_shift;
     let d = training::NetworkSize::default();
     o.size = training::NetworkSize {

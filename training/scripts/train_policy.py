@@ -432,8 +432,17 @@ class ActPolicy(nn.Module, ViewTokens):
             # image coordinates of K learned heat maps over the stride-16 map (6x8 cells at
             # 96x128), one token per view.
             kh, kw = feature_size(*cfg["image"], 16)
-            self.keypoints = SpatialSoftmax(LITE0_TOKEN_CHANNELS, k, kh, kw)
-            self.kp = nn.Linear(2 * k, dm)
+            # Shared by the views (the default), or each camera its own heat maps and
+            # projection (`act_keypoints_per_view`): an overhead and a wrist camera see the
+            # same object at different places and scales.
+            # (The shared layers keep the names of the packages made before the choice.)
+            if cfg.get("act_keypoints_per_view", False):
+                self.keypoints = nn.ModuleList(
+                    SpatialSoftmax(LITE0_TOKEN_CHANNELS, k, kh, kw) for _ in range(c))
+                self.kp = nn.ModuleList(nn.Linear(2 * k, dm) for _ in range(c))
+            else:
+                self.keypoints = SpatialSoftmax(LITE0_TOKEN_CHANNELS, k, kh, kw)
+                self.kp = nn.Linear(2 * k, dm)
 
     def forward(self, images, state):
         b, c = images.shape[0], images.shape[1]
@@ -445,7 +454,13 @@ class ActPolicy(nn.Module, ViewTokens):
         p, dm = tok.shape[2], tok.shape[3]
         parts = [self.state(state)[:, None], tok.reshape(b, c * p, dm)]
         if self.keypoints is not None:
-            parts.insert(1, self.kp(self.keypoints(key)).reshape(b, c, dm) + self.camera[None])
+            if isinstance(self.keypoints, SpatialSoftmax):
+                kp = self.kp(self.keypoints(key)).reshape(b, c, dm)
+            else:
+                key = key.reshape(b, c, *key.shape[1:])
+                kp = torch.stack([lin(ss(key[:, i]))
+                                  for i, (ss, lin) in enumerate(zip(self.keypoints, self.kp))], 1)
+            parts.insert(1, kp + self.camera[None])
         mem = torch.cat(parts, dim=1)
         for blk in self.encoder:
             mem = blk(mem)

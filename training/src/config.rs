@@ -154,6 +154,9 @@ pub struct TrainOptions {
     /// ACT over the pretrained backbone: spatial-softmax keypoints per camera over stage 5's
     /// stride-16 map, one more token per view (0: none, the default).
     pub act_keypoints: usize,
+    /// ACT's keypoints: each camera its own heat maps and projection (`false`: one set shared
+    /// by the views, the default).
+    pub act_keypoints_per_view: bool,
     /// The networks' sizes of a run from scratch (`--init` keeps the package's own).
     pub size: NetworkSize,
     /// Idle steps (neither the action nor the positions moved by more than this since the step
@@ -195,6 +198,7 @@ impl TrainOptions {
             augment_shift: 4,
             feature_dropout: 0.0,
             act_keypoints: 0,
+            act_keypoints_per_view: false,
             size: NetworkSize::default(),
             idle_tolerance: 1e-3,
             threads: 0,
@@ -270,6 +274,10 @@ pub struct Architecture {
     /// stride-16 map, one more token per view (packages made before it existed: none).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub act_keypoints: usize,
+    /// ACT's keypoints: each camera its own heat maps and projection, not one set shared by
+    /// the views (packages made before it existed: shared).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub act_keypoints_per_view: bool,
     /// Transformer width.
     pub d_model: usize,
     /// Attention heads.
@@ -299,6 +307,7 @@ impl Architecture {
             width: opts.size.width,
             keypoints: 32,
             act_keypoints: opts.act_keypoints,
+            act_keypoints_per_view: opts.act_keypoints_per_view,
             d_model: opts.size.d_model,
             heads: 4,
             ff: opts.size.ff,
@@ -333,6 +342,9 @@ impl Architecture {
                  has them",
                 self.act_keypoints
             ));
+        }
+        if self.act_keypoints_per_view && self.act_keypoints == 0 {
+            return Err("keypoints per view: give the number of keypoints (--keypoints K)".into());
         }
         if let Some(d) = self.backbone.fixed_dim() {
             if self.embedding_dim != d {

@@ -619,13 +619,14 @@ fn a_frozen_pretrained_backbone_trains_the_head_on_cached_maps() {
 /// package's without keypoints plus exactly the keypoint layers' (by hand below); the stride-16
 /// maps are cached in their own file per recording beside the stride-32 ones (the tokens'),
 /// with the map's shape and stride in it, and read back by the next run; the package loads and
-/// proposes; the other heads refuse the option.
+/// proposes; the other heads refuse the option. `act_keypoints_per_view` gives each camera
+/// its own keypoint layers (counted by hand too) and reads the same cache.
 #[test]
 fn act_keypoints_read_the_stride_16_map_cached_beside_the_tokens() {
     use std::sync::Mutex;
     let dir = tempfile::tempdir().unwrap();
     let manifest = common::manifest(dir.path());
-    let run = |out: &Path, keypoints: usize| {
+    let run = |out: &Path, keypoints: usize, per_view: bool| {
         let mut o = common::options(HeadKind::Act, &manifest, out, 20);
         o.backbone = Backbone::EfficientnetLite0;
         o.image = (32, 48);
@@ -633,6 +634,7 @@ fn act_keypoints_read_the_stride_16_map_cached_beside_the_tokens() {
         o.size.ff = 64;
         o.size.layers = 1;
         o.act_keypoints = keypoints;
+        o.act_keypoints_per_view = per_view;
         let events = Mutex::new(Vec::new());
         let r = train(&o, &|e| events.lock().unwrap().push(e.clone())).unwrap();
         (r, events.into_inner().unwrap())
@@ -646,8 +648,8 @@ fn act_keypoints_read_the_stride_16_map_cached_beside_the_tokens() {
             })
             .expect("a features event")
     };
-    let (plain, _) = run(&dir.path().join("plain"), 0);
-    let (with, ev) = run(&dir.path().join("kp"), 4);
+    let (plain, _) = run(&dir.path().join("plain"), 0, false);
+    let (with, ev) = run(&dir.path().join("kp"), 4, false);
     // The stride-32 maps came from the plain run's cache, the stride-16 ones did not exist.
     assert_eq!(cached(&ev), (with.rows, 0), "{ev:?}");
     // SpatialSoftmax's 1x1 convolution 112 -> 4 (448 + 4) and the token's linear 8 -> 32
@@ -685,9 +687,18 @@ fn act_keypoints_read_the_stride_16_map_cached_beside_the_tokens() {
     assert_eq!(c, 2);
     assert_eq!(shape[1..], [c, 112, 2, 3]);
     assert_eq!(st.tensor("pooled").unwrap().shape()[1..], [c, 1280]);
-    // A second run reads every map back.
-    let (again, ev) = run(&dir.path().join("kp2"), 4);
+    // A second run, each camera with its own keypoint layers, reads every map back.
+    let (again, ev) = run(&dir.path().join("kp2"), 4, true);
     assert_eq!(cached(&ev), (again.rows, again.rows), "{ev:?}");
+    assert_eq!(
+        again.parameters,
+        plain.parameters + c as u64 * (448 + 4 + 256 + 32)
+    );
+    let arch2: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("kp2/training/model.json")).unwrap())
+            .unwrap();
+    assert_eq!(arch2["act_keypoints_per_view"], true);
+    assert!(arch.get("act_keypoints_per_view").is_none(), "{arch}");
     // The package loads (its probe runs the exported network, ONNX against TorchScript when
     // it was written), and its embeddings are the frozen backbone's: the plain package's, to
     // the value, with the same encoder key.
@@ -701,6 +712,7 @@ fn act_keypoints_read_the_stride_16_map_cached_beside_the_tokens() {
     let (a, b) = (embed("plain"), embed("kp"));
     assert_eq!((a.dim, b.dim), (1280, 1280));
     assert_eq!(a.embeddings, b.embeddings);
+    assert_eq!(a.embeddings, embed("kp2").embeddings);
     assert_eq!(
         training::run::encoder_key(&dir.path().join("plain")).unwrap(),
         training::run::encoder_key(&dir.path().join("kp")).unwrap()
@@ -711,4 +723,10 @@ fn act_keypoints_read_the_stride_16_map_cached_beside_the_tokens() {
     o.act_keypoints = 4;
     let e = train(&o, &|_| {}).unwrap_err().to_string();
     assert!(e.contains("ACT keypoints"), "{e}");
+    // Keypoints per view need keypoints.
+    let mut o = common::options(HeadKind::Act, &manifest, &dir.path().join("pv"), 2);
+    o.backbone = Backbone::EfficientnetLite0;
+    o.act_keypoints_per_view = true;
+    let e = train(&o, &|_| {}).unwrap_err().to_string();
+    assert!(e.contains("keypoints per view"), "{e}");
 }
