@@ -765,7 +765,7 @@ impl Task<'_> {
                 k.to_string(),
                 // Collection layouts differ from the evaluation ones.
                 "--first-episode".into(),
-                (crate::sim::EVAL_EPISODES + 100_000).to_string(),
+                (evaluation::EVAL_EPISODES + 100_000).to_string(),
             ]),
             None => argv.extend(["--episodes".into(), p.episodes.to_string()]),
         }
@@ -807,7 +807,7 @@ impl Task<'_> {
     }
 
     fn row(&self, method: &str, round: &str, dir: &Path, control_data_s: f64) -> Result<Row> {
-        let sum = crate::sim::EvalSummary::load(&dir.join("eval/summary.json"))?;
+        let sum = evaluation::EvalSummary::load(&dir.join("eval/summary.json"))?;
         Ok(Row {
             task: self.task.name().into(),
             method: method.into(),

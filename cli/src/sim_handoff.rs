@@ -121,7 +121,7 @@ pub struct ConditionSuccess {
 }
 
 fn condition_success(dir: &Path, condition: &str) -> Result<ConditionSuccess> {
-    let sum = crate::sim::EvalSummary::load(&dir.join("summary.json"))?;
+    let sum = evaluation::EvalSummary::load(&dir.join("summary.json"))?;
     Ok(ConditionSuccess {
         condition: condition.into(),
         success: sum.success,

@@ -3,8 +3,9 @@
 
 use std::time::Instant;
 
-use crate::adapter::{Observation, PolicyAdapter};
+use crate::adapter::PolicyAdapter;
 use crate::error::Result;
+use crate::observation::Observation;
 
 /// Latency statistics over a run of proposals, in milliseconds.
 #[derive(Clone, Debug, PartialEq)]

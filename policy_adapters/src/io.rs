@@ -7,8 +7,8 @@ use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::adapter::{Observation, Proposal};
 use crate::error::{PolicyError, Result};
+use crate::observation::{Observation, Proposal};
 use crate::preprocess::Pixels;
 use crate::STATE_DIM;
 

@@ -20,14 +20,16 @@ pub mod heads;
 pub mod io;
 pub mod network;
 pub mod noise;
+pub mod observation;
 pub mod package;
 pub mod preprocess;
 pub mod schedule;
 
-pub use adapter::{LoadOptions, Observation, Policy, PolicyAdapter, Proposal};
+pub use adapter::{LoadOptions, Policy, PolicyAdapter};
 pub use error::{PolicyError, Result};
 pub use heads::Head;
 pub use network::{Device, Network, RuntimeKind};
+pub use observation::{Observation, Proposal};
 pub use preprocess::Pixels;
 
 /// Dimension of the robot state: 14 joint-and-gripper positions, then 14 measured torques.

@@ -354,7 +354,6 @@ impl SimEnv {
         &mut self.cameras
     }
 
-    /// The expert operator over this world (see [`crate::expert`]).
     /// The perturbation of the episode laid out by the last `reset` (a `Random` plan's draw),
     /// if any.
     pub fn perturbation(&self) -> Option<PerturbationKind> {
@@ -363,11 +362,6 @@ impl SimEnv {
             .task
             .as_ref()
             .and_then(|t| t.perturbation.as_ref().map(|p| p.kind))
-    }
-
-    /// The scripted expert over this rig (see [`crate::expert`]).
-    pub fn expert(&self, mode: crate::expert::ExpertMode) -> crate::expert::Expert {
-        crate::expert::Expert::new(self.shared.clone(), mode)
     }
 
     fn cycle(&mut self) -> RigState {

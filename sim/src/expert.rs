@@ -23,7 +23,7 @@
 //! Under policy authority the expert lets go of the leaders (the rig keeps them aligned
 //! with the followers).
 
-use crate::env::{Shared, HOME_TCP, HOME_YAW};
+use crate::env::{Shared, SimEnv, HOME_TCP, HOME_YAW};
 use crate::kin::{self, Pose};
 use crate::mjcf;
 use crate::task::{TaskKind, TaskState};
@@ -136,6 +136,14 @@ fn wrap_pi2(a: f64) -> f64 {
 
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+impl SimEnv {
+    /// The scripted expert over this rig (defined here so that the world, `env`, does not
+    /// look up at its operator).
+    pub fn expert(&self, mode: ExpertMode) -> Expert {
+        Expert::new(self.shared(), mode)
+    }
 }
 
 impl Expert {
