@@ -26,6 +26,11 @@ pub enum ChunkMode {
     Replace,
     /// The new chunk waits until the old one has executed `actions_per_chunk` actions.
     Append,
+    /// ACT's temporal ensembling: every step executes the weighted mean of the actions that
+    /// all chunks still running propose for it, the chunk `i`-th oldest among them weighted
+    /// `exp(-ensemble_decay * i)` (older proposals count more, as in ACT). A new chunk joins
+    /// as soon as it arrives.
+    Ensemble,
 }
 
 /// When the cameras are captured.
@@ -68,6 +73,9 @@ pub struct RuntimeConfig {
     pub actions_per_chunk: u64,
     /// How a new chunk meets the current one.
     pub chunk_mode: ChunkMode,
+    /// `chunk_mode = "ensemble"`: the weights' decay per chunk (ACT's `m`, 0.01; 0 weights
+    /// every chunk alike).
+    pub ensemble_decay: f64,
     /// What the rig does between two policy actions.
     pub between_actions: Between,
     /// When the cameras are captured.
@@ -103,6 +111,7 @@ impl Default for RuntimeConfig {
             rig_hz: 200.0,
             actions_per_chunk: 6,
             chunk_mode: ChunkMode::Replace,
+            ensemble_decay: 0.01,
             between_actions: Between::Interpolate,
             capture: Capture::EveryStep,
             start: Start::Policy,
@@ -158,6 +167,13 @@ impl RuntimeConfig {
         }
         if self.actions_per_chunk == 0 {
             return Err(bad("actions_per_chunk", "0".into(), "must be at least 1"));
+        }
+        if !(self.ensemble_decay.is_finite() && self.ensemble_decay >= 0.0) {
+            return Err(bad(
+                "ensemble_decay",
+                self.ensemble_decay.to_string(),
+                "must be finite and >= 0",
+            ));
         }
         if self.recorder_queue == 0 {
             return Err(bad("recorder_queue", "0".into(), "must be at least 1"));

@@ -167,10 +167,30 @@ pub struct Loop {
     next_id: u64,
 }
 
+#[derive(Clone)]
 struct Chunk {
     id: u64,
     step: u64,
     actions: Vec<[f32; ACTION_DIM]>,
+}
+
+/// `chunk_mode = "ensemble"`: the action for `step` of the chunks that cover it (oldest
+/// first), chunk `i` weighted `exp(-decay * i)`; `None` when none covers it.
+fn ensembled(chunks: &[Chunk], step: u64, decay: f64) -> Option<[f32; ACTION_DIM]> {
+    let mut sum = [0.0f64; ACTION_DIM];
+    let mut total = 0.0f64;
+    let covering = chunks
+        .iter()
+        .filter(|c| step >= c.step && step - c.step < c.actions.len() as u64);
+    for (i, c) in covering.enumerate() {
+        let w = (-decay * i as f64).exp();
+        let a = &c.actions[(step - c.step) as usize];
+        for (s, v) in sum.iter_mut().zip(a) {
+            *s += w * f64::from(*v);
+        }
+        total += w;
+    }
+    (total > 0.0).then(|| std::array::from_fn(|i| (sum[i] / total) as f32))
 }
 
 struct InFlight {
@@ -191,6 +211,9 @@ struct Episode {
     epoch: u64,
     chunk: Option<Chunk>,
     pending: Option<Chunk>,
+    /// `chunk_mode = "ensemble"`: the chunks still running, oldest first (`chunk` is the
+    /// newest).
+    ensemble: Vec<Chunk>,
     hold: Option<[f32; ACTION_DIM]>,
     in_flight: Option<InFlight>,
     next_eval: Option<u64>,
@@ -350,6 +373,7 @@ impl Loop {
             epoch: 0,
             chunk: None,
             pending: None,
+            ensemble: Vec::new(),
             hold: None,
             in_flight: None,
             next_eval: None,
@@ -589,6 +613,7 @@ impl Loop {
         }
         ep.chunk = None;
         ep.pending = None;
+        ep.ensemble.clear();
         ep.hold = None;
         if ep.authority != Authority::Operator {
             ep.authority = Authority::Operator;
@@ -632,6 +657,7 @@ impl Loop {
         let _ = d.worker.send(Job::ResetAdapter);
         ep.chunk = None;
         ep.pending = None;
+        ep.ensemble.clear();
         ep.hold = Some(state.positions);
         if forced {
             // As after the monitor's own switch: the next evaluation one stride after the
@@ -787,8 +813,18 @@ impl Loop {
                 }
             }
         }
+        if self.cfg.runtime.chunk_mode == ChunkMode::Ensemble {
+            ep.ensemble
+                .retain(|c| c.step + c.actions.len() as u64 > step);
+        }
+        let ensemble = (self.cfg.runtime.chunk_mode == ChunkMode::Ensemble)
+            .then(|| ensembled(&ep.ensemble, step, self.cfg.runtime.ensemble_decay))
+            .flatten();
         let (action, proposal) = match (ep.authority, &ep.chunk, &ep.hold) {
-            (Authority::Policy, Some(c), _) => (c.actions[(step - c.step) as usize], Some(c.id)),
+            (Authority::Policy, Some(c), _) => (
+                ensemble.unwrap_or(c.actions[(step - c.step) as usize]),
+                Some(c.id),
+            ),
             (Authority::Policy, None, Some(h)) => (*h, None),
             _ => (state.leader_positions, None),
         };
@@ -1001,6 +1037,11 @@ impl Loop {
         }
         match (self.cfg.runtime.chunk_mode, &ep.chunk) {
             (ChunkMode::Append, Some(_)) => ep.pending = Some(c),
+            (ChunkMode::Ensemble, _) => {
+                ep.ensemble.push(c.clone());
+                ep.chunk = Some(c);
+                ep.hold = None;
+            }
             _ => {
                 ep.chunk = Some(c);
                 ep.hold = None;
@@ -1070,15 +1111,21 @@ impl Loop {
                 let x = now.saturating_sub(ep.t0).as_secs_f64() * ep.hz;
                 let s = (x + 1e-9).floor() as u64;
                 let k = (s.saturating_sub(c.step) as usize).min(c.actions.len() - 1);
-                let a = c.actions[k];
-                match self.cfg.runtime.between_actions {
-                    Between::Hold => a,
-                    Between::Interpolate if k + 1 < c.actions.len() => {
+                let (a, next) = if self.cfg.runtime.chunk_mode == ChunkMode::Ensemble {
+                    // The ensemble of this step and of the next (the chunks cover a step
+                    // from the step they were computed at; before that, the newest alone).
+                    let decay = self.cfg.runtime.ensemble_decay;
+                    let a = ensembled(&ep.ensemble, s, decay).unwrap_or(c.actions[k]);
+                    (a, ensembled(&ep.ensemble, s + 1, decay))
+                } else {
+                    (c.actions[k], c.actions.get(k + 1).copied())
+                };
+                match (self.cfg.runtime.between_actions, next) {
+                    (Between::Interpolate, Some(b)) => {
                         let f = ((x - s as f64).clamp(0.0, 1.0)) as f32;
-                        let b = c.actions[k + 1];
                         std::array::from_fn(|i| a[i] + f * (b[i] - a[i]))
                     }
-                    Between::Interpolate => a,
+                    _ => a,
                 }
             }
             (None, Some(h)) => *h,

@@ -334,6 +334,81 @@ chunk_mode = \"append\"\n",
     );
 }
 
+/// `chunk_mode = "ensemble"` (ACT's temporal ensembling): every executed action is the
+/// weighted mean, worked here in f64 from the recorded proposals, of what every chunk
+/// computed so far and still covering the step proposes for it, the `i`-th oldest weighted
+/// `exp(-0.5 i)`. Proposals come every 6 steps (the 5 Hz evaluations) and cover 20 steps, so
+/// most steps mix three or four chunks.
+#[test]
+fn ensemble_mode_executes_the_weighted_mean_of_the_chunks_covering_each_step() {
+    let cfg = config(
+        "[runtime]
+time_limit_s = 4.0
+chunk_mode = \"ensemble\"
+ensemble_decay = 0.5\n",
+    );
+    // A policy whose proposals differ from one to the next: a bias on the first joint that
+    // grows by 0.01 rad every 0.2 s from 1 s on (one step of it per proposal).
+    let knobs = Knobs::default();
+    let at: Vec<(f64, Box<dyn FnMut()>)> = (0..10)
+        .map(|i| {
+            let k = knobs.clone();
+            let f: Box<dyn FnMut()> =
+                Box::new(move || k.set(|s| s.bias[0] = 0.01 * (i + 1) as f32));
+            (1.0 + 0.2 * i as f64, f)
+        })
+        .collect();
+    let mut op = script(at, vec![]);
+    let r = run(cfg, loose(), knobs, &mut op, |_, _| {});
+    let props = proposals(&r);
+    let st = steps(&r);
+    let mut mixed = 0;
+    for s in st.iter().skip(1) {
+        // The chunks there were at this step (computed at or before it), oldest first.
+        let covering: Vec<_> = props
+            .iter()
+            .filter(|p| p.step <= s.step && s.step - p.step < HORIZON as u64)
+            .collect();
+        assert!(!covering.is_empty(), "step {}", s.step);
+        // The step names the newest chunk.
+        assert_eq!(s.proposal, Some(covering.last().unwrap().id));
+        let mut want = [0.0f64; 14];
+        let mut total = 0.0;
+        for (i, p) in covering.iter().enumerate() {
+            let w = (-0.5 * i as f64).exp();
+            let k = (s.step - p.step) as usize;
+            for (d, v) in want.iter_mut().enumerate() {
+                *v += w * f64::from(p.actions[k * 14 + d]);
+            }
+            total += w;
+        }
+        for (d, v) in want.iter().enumerate() {
+            let got = f64::from(s.action[d]);
+            assert!(
+                (got - v / total).abs() < 1e-5,
+                "step {} dim {d}: {got} against {}",
+                s.step,
+                v / total
+            );
+        }
+        // Steps where the chunks disagree, so the mean is not any one of them.
+        let k0 = (s.step - covering[0].step) as usize;
+        let newest = covering.last().unwrap();
+        let kn = (s.step - newest.step) as usize;
+        if covering.len() >= 3
+            && (0..14).any(|d| {
+                (covering[0].actions[k0 * 14 + d] - newest.actions[kn * 14 + d]).abs() > 1e-4
+            })
+        {
+            mixed += 1;
+        }
+    }
+    assert!(
+        mixed > 20,
+        "only {mixed} steps mix three or more differing chunks"
+    );
+}
+
 #[test]
 fn operator_mode_evaluates_background_proposals_every_step() {
     // stride_op = round(30 / 30) = 1, first evaluation at step 0; nothing the policy proposes
