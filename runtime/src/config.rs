@@ -300,5 +300,13 @@ mod tests {
         assert!(e.to_string().contains("monitor.k"), "{e}");
         let e = DeployConfig::parse("[runtime]\nactions_per_chunk = 0\n", "f.toml").unwrap_err();
         assert!(e.to_string().contains("actions_per_chunk"), "{e}");
+        for bad in ["-0.5", "nan", "inf"] {
+            let text = format!("[runtime]\nchunk_mode = \"ensemble\"\nensemble_decay = {bad}\n");
+            let e = DeployConfig::parse(&text, "f.toml").unwrap_err();
+            assert!(e.to_string().contains("runtime.ensemble_decay"), "{e}");
+        }
+        let ok = DeployConfig::parse("[runtime]\nchunk_mode = \"ensemble\"\n", "f.toml").unwrap();
+        assert_eq!(ok.runtime.chunk_mode, ChunkMode::Ensemble);
+        assert_eq!(ok.runtime.ensemble_decay, 0.01);
     }
 }
