@@ -813,13 +813,13 @@ impl Loop {
                 }
             }
         }
+        let mut ensemble = None;
         if self.cfg.runtime.chunk_mode == ChunkMode::Ensemble {
+            // Chunks that ended before this step never cover a later one.
             ep.ensemble
                 .retain(|c| c.step + c.actions.len() as u64 > step);
+            ensemble = ensembled(&ep.ensemble, step, self.cfg.runtime.ensemble_decay);
         }
-        let ensemble = (self.cfg.runtime.chunk_mode == ChunkMode::Ensemble)
-            .then(|| ensembled(&ep.ensemble, step, self.cfg.runtime.ensemble_decay))
-            .flatten();
         let (action, proposal) = match (ep.authority, &ep.chunk, &ep.hold) {
             (Authority::Policy, Some(c), _) => (
                 ensemble.unwrap_or(c.actions[(step - c.step) as usize]),
