@@ -63,6 +63,12 @@ pub struct TrainArgs {
     /// which needs the images).
     #[arg(long, default_value_t = 0.0)]
     feature_dropout: f64,
+    /// Gaussian noise added to the normalised state (joint positions and torques) while
+    /// training, in standard deviations of each dimension (0: none): the policy must then find
+    /// where the object is in the cameras rather than replay the demonstrations' path from the
+    /// joint readings.
+    #[arg(long, default_value_t = 0.0)]
+    state_noise: f64,
     /// ACT with the pretrained backbone: K spatial-softmax keypoints per camera over its
     /// stride-16 map (stage 5, 6x8 cells at 96x128), one more token per view, for where things
     /// are finer than the 3x4 token cells (0: none). Its maps are cached beside the stride-32
@@ -141,6 +147,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     }
     o.token_stride = a.token_stride;
     o.feature_dropout = a.feature_dropout;
+    o.state_noise = a.state_noise;
     o.act_keypoints = a.keypoints;
     o.act_keypoints_per_view = a.keypoints_per_view;
     o.augment_shift = a.augment_shift;

@@ -756,6 +756,8 @@ def main():
     mean = torch.tensor(cfg["image_mean"]).reshape(1, 1, 3, 1, 1)
     std = torch.tensor(cfg["image_std"]).reshape(1, 1, 3, 1, 1)
     shift = cfg["augment_shift"]
+    # Noise on the normalised state (training only; std in units of each dimension's std).
+    state_noise = cfg.get("state_noise", 0.0)
 
     head = cfg["head"]
     model = ActPolicy(cfg) if head == "act" else IterativePolicy(cfg)
@@ -821,6 +823,8 @@ def main():
             def observe(m, st):
                 return m(img_shifted, st)
         st = state[rows]
+        if state_noise > 0:
+            st = st + state_noise * torch.randn(st.shape, generator=gen)
         idx = rows[:, None] + ar
         valid = idx < row_end[rows][:, None]
         idx = torch.minimum(idx, row_end[rows][:, None] - 1)

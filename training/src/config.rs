@@ -151,6 +151,11 @@ pub struct TrainOptions {
     /// The pretrained backbone's feature-level augmentation: the probability of dropping each
     /// value of its cached maps while training (0 = off).
     pub feature_dropout: f64,
+    /// Gaussian noise added to the normalised state input while training, its standard
+    /// deviation in units of each dimension's standard deviation (0 = off): the joint readings
+    /// then say only roughly where the arm is, so where the object is must come from the
+    /// cameras (against a policy that replays the demonstrations' mean path from the joints).
+    pub state_noise: f64,
     /// ACT over the pretrained backbone: spatial-softmax keypoints per camera over stage 5's
     /// stride-16 map, one more token per view (0: none, the default).
     pub act_keypoints: usize,
@@ -197,6 +202,7 @@ impl TrainOptions {
             token_stride: None,
             augment_shift: 4,
             feature_dropout: 0.0,
+            state_noise: 0.0,
             act_keypoints: 0,
             act_keypoints_per_view: false,
             size: NetworkSize::default(),

@@ -251,6 +251,12 @@ pub fn train(
             opts.feature_dropout
         )));
     }
+    if !(opts.state_noise.is_finite() && opts.state_noise >= 0.0) {
+        return Err(TrainError::Options(format!(
+            "state noise {}: must be a finite standard deviation >= 0 (0 = off)",
+            opts.state_noise
+        )));
+    }
     if !(opts.idle_tolerance.is_finite() && opts.idle_tolerance >= 0.0) {
         return Err(TrainError::Options(format!(
             "idle tolerance {}: must be a finite value >= 0 (0 keeps every step)",
@@ -417,6 +423,7 @@ pub fn train(
         "log_every": opts.log_every,
         "augment_shift": opts.augment_shift,
         "feature_dropout": opts.feature_dropout,
+        "state_noise": opts.state_noise,
         "image_mean": image_mean,
         "image_std": image_std,
         "feature_cache": feature_cache,
@@ -601,6 +608,7 @@ pub fn train(
         "threads": threads,
         "augment_shift": opts.augment_shift,
         "feature_dropout": opts.feature_dropout,
+        "state_noise": opts.state_noise,
         "idle_tolerance": opts.idle_tolerance,
         "idle_dropped": ds.trajectories.iter().map(|t| t.idle_dropped).sum::<usize>(),
         "architecture": arch,

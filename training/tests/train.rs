@@ -341,6 +341,41 @@ fn a_seed_reproduces_the_run() {
     assert!(a.1 != c.1, "another seed gave the same weights");
 }
 
+/// `state_noise` reaches the network: two ACT runs of one seed (the same batches and initial
+/// weights; without image shifts nothing else draws from the training's generator) differ in
+/// every logged loss from the first batch on, and the summary records it.
+#[test]
+fn state_noise_perturbs_the_state_the_network_sees() {
+    let run = |name: &str, state_noise: f64| {
+        let out = fixture().join(name);
+        let mut o = common::options(HeadKind::Act, &manifest(), &out, 20);
+        o.log_every = 1;
+        o.augment_shift = 0;
+        o.state_noise = state_noise;
+        train(&o, &|_| {}).unwrap();
+        let log: Vec<f64> = std::fs::read_to_string(out.join("training/log.jsonl"))
+            .unwrap()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|v| v["event"] == "log")
+            .map(|v| v["loss"].as_f64().unwrap())
+            .collect();
+        let summary: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("training/summary.json")).unwrap())
+                .unwrap();
+        (log, summary["state_noise"].as_f64())
+    };
+    let (plain, s0) = run("state_plain", 0.0);
+    let (noisy, s1) = run("state_noisy", 1.0);
+    assert_eq!((s0, s1), (Some(0.0), Some(1.0)));
+    assert_eq!(plain.len(), 20);
+    assert_ne!(
+        plain[0], noisy[0],
+        "the first batch's state was not perturbed"
+    );
+    assert!(plain.iter().zip(&noisy).all(|(a, b)| a != b));
+}
+
 /// `--init` starts from the previous package's weights: its first losses are those of a
 /// trained network (a from-scratch run starts above 0.5).
 #[test]
@@ -439,6 +474,14 @@ fn bad_inputs_are_refused_with_the_culprit_named() {
     let e = train(&o, &|_| {}).unwrap_err();
     assert!(matches!(e, TrainError::Data(_)), "{e:?}");
     assert!(e.to_string().contains("nowhere/run-000001.mcap"), "{e}");
+    // A state noise that is no standard deviation, named before anything runs.
+    for bad in [-0.1, f64::NAN, f64::INFINITY] {
+        let mut o = common::options(HeadKind::Act, &manifest(), &fixture().join("noisy"), 10);
+        o.state_noise = bad;
+        let e = train(&o, &|_| {}).unwrap_err().to_string();
+        assert!(e.contains("state noise"), "{e}");
+        assert!(!fixture().join("noisy").exists());
+    }
     // A Python that does not exist.
     let mut o = common::options(HeadKind::Act, &manifest(), &fixture().join("nopython"), 10);
     o.python = PathBuf::from("/nonexistent/python3");
