@@ -6,21 +6,16 @@
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use engine::retrieval::BackendChoice;
-use evaluation::{
-    read_results, summarize, until_prefix, write_results, EvalIdentity, RolloutResult,
-    CALIBRATION_EPISODES, DEMO_PREFIX, EVAL_EPISODES, ROLLOUT_PREFIX,
-};
+use evaluation::demos::DemoSet;
+use evaluation::rollouts::{run_rollouts, Evaluation, Flow, Worker};
+use evaluation::{EvalIdentity, CALIBRATION_EPISODES, EVAL_EPISODES};
 use policy_adapters::LoadOptions;
 use robot::camera::Frame;
 use robot::environment::Environment as _;
-use robot::operator::Outcome;
 use runtime::config::{DeployConfig, Start};
 use runtime::episode::Deployed;
-use runtime::episode::{Loop, Parts};
-use runtime::recording::{McapSink, WriterOptions};
 use sim::HumanDelays;
 use sim::{ExpertMode, PerturbationKind, PerturbationPlan, SimConfig, TaskKind};
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -182,11 +177,7 @@ pub struct PerturbationArg(pub PerturbationPlan);
 impl PerturbationArg {
     /// The plan's name: `none`, `random` or the perturbation's.
     pub fn name(&self) -> &'static str {
-        match self.0 {
-            PerturbationPlan::None => "none",
-            PerturbationPlan::Random => "random",
-            PerturbationPlan::Always(p) => p.name(),
-        }
+        self.0.name()
     }
 }
 
@@ -337,7 +328,30 @@ fn demos(a: DemosArgs) -> Result<()> {
         }
         let dir = a.out.join(set);
         let attempts = a.max_attempts.unwrap_or(3 * wanted);
-        let (kept, tried) = record_demos(&a.scene, &cfg, &dir, set, wanted, first, attempts, jobs)?;
+        // On a terminal, a bar of the demonstrations kept so far; elsewhere the log's line
+        // per episode.
+        let bar = indicatif::ProgressBar::new(wanted);
+        if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        }
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} (ETA {eta})")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(format!("{} {set}", a.scene.task.name()));
+        let demo_set = DemoSet {
+            name: set,
+            dir: &dir,
+            wanted,
+            first,
+            attempts,
+        };
+        let (kept, tried) =
+            evaluation::demos::record(&a.scene.config(), &cfg, &demo_set, jobs, &|n| {
+                bar.set_position(n)
+            })?;
+        bar.finish_and_clear();
         if kept < wanted {
             bail!("{set}: only {kept} of {wanted} demonstrations succeeded in {tried} episodes");
         }
@@ -349,150 +363,9 @@ fn demos(a: DemosArgs) -> Result<()> {
     Ok(())
 }
 
-/// Records the demonstrations of one set into `dir` on `jobs` workers: episodes `first`,
-/// `first + 1`, ... (at most `attempts` of them) until `wanted` have succeeded. The kept set is
-/// the first `wanted` successes in episode order, the one a single worker keeps: workers take
-/// the next episode nobody has started while fewer than `wanted` have succeeded, and successes
-/// past the `wanted`-th (finished by a worker that had started before the count was reached)
-/// are deleted with the failures. Returns (kept, episodes counted in that order).
-#[allow(clippy::too_many_arguments)]
-fn record_demos(
-    scene: &SceneArgs,
-    cfg: &DeployConfig,
-    dir: &Path,
-    set: &str,
-    wanted: u64,
-    first: u64,
-    attempts: u64,
-    jobs: usize,
-) -> Result<(u64, u64)> {
-    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-    use std::sync::Mutex;
-    let next = AtomicU64::new(0);
-    let stop = AtomicBool::new(false);
-    // (episode offset, success) of every finished episode.
-    let done: Mutex<Vec<(u64, bool)>> = Mutex::new(Vec::new());
-    let successes = AtomicU64::new(0);
-    // On a terminal, a bar of the demonstrations kept so far; elsewhere the log's line per
-    // episode.
-    let bar = indicatif::ProgressBar::new(wanted);
-    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} (ETA {eta})")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    bar.set_prefix(format!("{} {set}", scene.task.name()));
-    let worker = || -> Result<()> {
-        let sink = McapSink::new(dir, DEMO_PREFIX, WriterOptions::default())?;
-        let mut lp = Loop::new(cfg.clone(), None, Box::new(sink), true);
-        let r = (|| -> Result<()> {
-            loop {
-                if stop.load(Ordering::SeqCst) || successes.load(Ordering::SeqCst) >= wanted {
-                    return Ok(());
-                }
-                let k = next.fetch_add(1, Ordering::SeqCst);
-                if k >= attempts {
-                    return Ok(());
-                }
-                let index = first + k;
-                // A fresh rig per episode (see `run_rollouts`).
-                let (mut env, mut rig) =
-                    sim::build(&scene.config()).context("building the simulated rig")?;
-                let mut expert = env.expert(ExpertMode::Demo);
-                let mut parts = Parts {
-                    env: &mut env,
-                    rig: &mut rig,
-                    operator: &mut expert,
-                };
-                let s = lp.run_episode(&mut parts, index)?;
-                let ok = s.end.outcome == Outcome::Success;
-                if ok {
-                    let n = successes.fetch_add(1, Ordering::SeqCst) + 1;
-                    bar.set_position(n.min(wanted));
-                    tracing::info!(
-                        "{set}: episode {index} succeeded ({} steps; {n} so far)",
-                        s.end.steps
-                    );
-                } else {
-                    tracing::warn!(
-                        "{set}: episode {index} ended {:?} ({}); not kept",
-                        s.end.outcome,
-                        s.end.judged_by
-                    );
-                }
-                done.lock().expect("not poisoned").push((k, ok));
-            }
-        })();
-        if r.is_err() {
-            stop.store(true, Ordering::SeqCst);
-        }
-        let f = lp.finish().map_err(anyhow::Error::from);
-        r.and(f)
-    };
-    let results: Vec<Result<()>> = if jobs == 1 {
-        vec![worker()]
-    } else {
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = (0..jobs)
-                .map(|j| {
-                    std::thread::Builder::new()
-                        .name(format!("demos-{j}"))
-                        .spawn_scoped(scope, worker)
-                })
-                .collect::<std::io::Result<_>>()?;
-            Ok::<_, anyhow::Error>(
-                handles
-                    .into_iter()
-                    .enumerate()
-                    .map(|(j, h)| {
-                        h.join().unwrap_or_else(|_| {
-                            Err(anyhow::anyhow!("demonstration worker {j} panicked"))
-                        })
-                    })
-                    .collect(),
-            )
-        })?
-    };
-    bar.finish_and_clear();
-    for r in results {
-        r?;
-    }
-    let mut done = done.into_inner().expect("not poisoned");
-    done.sort_unstable();
-    let (mut kept, mut tried) = (0, 0);
-    for (k, ok) in done {
-        let path = dir.join(format!("{DEMO_PREFIX}-{:06}.mcap", first + k));
-        if ok && kept < wanted {
-            kept += 1;
-            tried = k + 1;
-            tracing::info!("{set} {kept}/{wanted}: {}", path.display());
-        } else {
-            if kept < wanted {
-                tried = k + 1;
-            }
-            std::fs::remove_file(&path)
-                .with_context(|| format!("removing the unkept demonstration {}", path.display()))?;
-        }
-    }
-    Ok((kept, tried))
-}
-
-/// A policy under its monitor, ready for the loop, and the expert's role beside it.
-struct Prepared {
-    deployed: Deployed,
-    mode: Option<ExpertMode>,
-}
-
-fn prepare(a: &PolicyArgs) -> Result<(DeployConfig, Prepared)> {
-    prepare_with(a, None)
-}
-
-/// [`prepare`] with `threads` for the policy's inference and (unless `--retrieval-threads`
-/// says otherwise) the CPU retrieval, for one of several parallel workers.
-fn prepare_with(a: &PolicyArgs, threads: Option<usize>) -> Result<(DeployConfig, Prepared)> {
+/// What `a` deploys on one worker, with `threads` for the policy's inference and (unless
+/// `--retrieval-threads` says otherwise) the CPU retrieval (`None`: a lone worker).
+fn prepare(a: &PolicyArgs, threads: Option<usize>) -> Result<Worker> {
     let cfg = deploy_config(Some(&a.config))?;
     for (name, v) in [
         ("--reaction-s", a.reaction_s),
@@ -594,89 +467,23 @@ fn prepare_with(a: &PolicyArgs, threads: Option<usize>) -> Result<(DeployConfig,
         MonitorKind::None => runtime::record::Switching::Off,
         _ => runtime::record::Switching::Monitor,
     });
-    Ok((cfg, Prepared { deployed, mode }))
+    Ok(Worker {
+        cfg,
+        deployed,
+        mode,
+    })
 }
 
 fn monitor_name(m: MonitorKind) -> String {
     format!("{m:?}").to_lowercase()
 }
 
-/// Runs episodes `episodes` of `scene` with `prep`, recording into `out`; `done` is called
-/// after each with its result. Every episode gets a freshly built rig (physics, simulated
-/// firmware, host rig, clock from zero) and expert: the reset between episodes drives the arms
-/// home only to within its tolerance, so on a reused rig an episode started from where the
-/// previous one left the arms, and its result depended on which episodes ran before it (in a
-/// resumed or parallel evaluation, not the same).
-fn run_rollouts(
-    scene: &SceneArgs,
-    cfg: DeployConfig,
-    prep: Prepared,
-    monitor: MonitorKind,
-    out: &Path,
-    episodes: impl IntoIterator<Item = u64>,
-    mut done: impl FnMut(&RolloutResult) -> Result<Flow>,
-) -> Result<()> {
-    let sink = McapSink::new(out, ROLLOUT_PREFIX, WriterOptions::default())?;
-    let mut silent = robot::operator::SilentOperator;
-    let mut lp = Loop::new(cfg, Some(prep.deployed), Box::new(sink), true);
-    for episode in episodes {
-        let t = std::time::Instant::now();
-        let (mut env, mut rig) =
-            sim::build(&scene.config()).context("building the simulated rig")?;
-        let mut expert = prep.mode.map(|m| env.expert(m));
-        let operator: &mut dyn robot::operator::OperatorInput = match expert.as_mut() {
-            Some(e) => e,
-            None => &mut silent,
-        };
-        let mut parts = Parts {
-            env: &mut env,
-            rig: &mut rig,
-            operator,
-        };
-        let s = lp.run_episode(&mut parts, episode)?;
-        let st = &s.end.stats;
-        let r = RolloutResult {
-            recording: out
-                .join(format!("{ROLLOUT_PREFIX}-{episode:06}.mcap"))
-                .display()
-                .to_string(),
-            task: scene.task.name().to_string(),
-            episode,
-            plan: scene.perturbation.name().to_string(),
-            perturbation: env.perturbation().map(|p| p.name().to_string()),
-            monitor: monitor_name(monitor),
-            outcome: s.end.outcome,
-            judged_by: s.end.judged_by.clone(),
-            steps: s.end.steps,
-            operator_steps: st.operator_steps,
-            cut_ins: st.cut_ins,
-            cut_outs: st.cut_outs,
-            faults: st.faults,
-            wall_s: t.elapsed().as_secs_f64(),
-        };
-        if done(&r)? == Flow::Stop {
-            break;
-        }
-    }
-    lp.finish()?;
-    Ok(())
-}
-
-/// Whether [`run_rollouts`] goes on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Flow {
-    Continue,
-    Stop,
-}
-
 fn rollout(a: RolloutArgs) -> Result<()> {
     a.scene.check()?;
-    let (cfg, prep) = prepare(&a.deploy)?;
     run_rollouts(
-        &a.scene,
-        cfg,
-        prep,
-        a.deploy.monitor,
+        &a.scene.config(),
+        &monitor_name(a.deploy.monitor),
+        prepare(&a.deploy, None)?,
         &a.deploy.out,
         [a.episode],
         |r| {
@@ -691,145 +498,9 @@ fn eval(a: EvalArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    std::fs::create_dir_all(&a.deploy.out)
-        .with_context(|| format!("creating {}", a.deploy.out.display()))?;
-    let list = a.deploy.out.join("episodes.jsonl");
-    let mut results = read_results(&list)?;
-    let wanted: Vec<u64> = (a.first_episode..a.first_episode + a.episodes).collect();
-    for r in &results {
-        if r.task != a.scene.task.name()
-            || r.plan != a.scene.perturbation.name()
-            || r.monitor != monitor_name(a.deploy.monitor)
-        {
-            bail!(
-                "{} holds episodes of another evaluation ({} / {} / {}); use another --out",
-                list.display(),
-                r.task,
-                r.plan,
-                r.monitor
-            );
-        }
-    }
-    results.retain(|r| wanted.contains(&r.episode));
-    // Rewrite the list with only the complete, wanted lines (an interrupted run may have left
-    // half a line).
-    write_results(&list, &results)?;
-    let todo: Vec<u64> = wanted
-        .iter()
-        .copied()
-        .filter(|e| !results.iter().any(|r| r.episode == *e))
-        .collect();
-    // With `--until K`, the episodes that count are the shortest prefix of `wanted`, every one
-    // of them run, that holds K successes with an intervention: what a run of one episode at a
-    // time would keep, whatever order parallel workers finish in.
-    let last_counted = |rs: &[RolloutResult]| until_prefix(&wanted, rs, a.until?);
-    let enough = |rs: &[RolloutResult]| last_counted(rs).is_some();
-    if !todo.is_empty() && !enough(&results) {
-        if !results.is_empty() {
-            tracing::info!(
-                "resuming: {} of {} episodes already in {}",
-                results.len(),
-                wanted.len(),
-                list.display()
-            );
-        }
-        let bar = indicatif::ProgressBar::new(wanted.len() as u64);
-        if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-        }
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{prefix} [{bar:30}] {pos}/{len} {msg} (ETA {eta})",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        bar.set_prefix(format!(
-            "{} {}",
-            a.scene.task.name(),
-            a.scene.perturbation.name()
-        ));
-        bar.set_position(results.len() as u64);
-        let mut file = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&list)
-            .with_context(|| format!("opening {}", list.display()))?;
-        let mut record = |r: &RolloutResult| -> Result<Flow> {
-            writeln!(file, "{}", serde_json::to_string(r)?)?;
-            file.sync_data()?;
-            results.push(r.clone());
-            let ok = results
-                .iter()
-                .filter(|r| r.outcome == Outcome::Success)
-                .count();
-            bar.inc(1);
-            bar.set_message(format!("{ok}/{} succeeded", results.len()));
-            tracing::info!(
-                "episode {}: {:?} ({}), {} steps, {} under the operator; {} of {} done, {ok} \
-                 succeeded",
-                r.episode,
-                r.outcome,
-                r.judged_by,
-                r.steps,
-                r.operator_steps,
-                results.len(),
-                wanted.len()
-            );
-            Ok(if enough(&results) {
-                Flow::Stop
-            } else {
-                Flow::Continue
-            })
-        };
-        let jobs = a.jobs.clamp(1, todo.len());
-        if jobs == 1 {
-            let (cfg, prep) = prepare(&a.deploy)?;
-            run_rollouts(
-                &a.scene,
-                cfg,
-                prep,
-                a.deploy.monitor,
-                &a.deploy.out,
-                todo,
-                &mut record,
-            )?;
-        } else {
-            run_parallel(&a, &todo, jobs, &mut record)?;
-        }
-        bar.finish_and_clear();
-    }
-    if let Some(last) = last_counted(&results) {
-        // Parallel workers may have run episodes past the K-th success; a run of one at a
-        // time would not have, so they are dropped with their recordings (the segments are
-        // cut from every recording in the folder).
-        let beyond: Vec<RolloutResult> = results
-            .iter()
-            .filter(|r| r.episode > last)
-            .cloned()
-            .collect();
-        if !beyond.is_empty() {
-            results.retain(|r| r.episode <= last);
-            write_results(&list, &results)?;
-            for r in &beyond {
-                match std::fs::remove_file(&r.recording) {
-                    Ok(()) => {}
-                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-                    Err(e) => {
-                        return Err(e).with_context(|| format!("removing {}", r.recording));
-                    }
-                }
-            }
-            tracing::info!(
-                "--until {}: reached at episode {last}; dropped {} later episodes a parallel \
-                 worker had run",
-                a.until.unwrap_or(0),
-                beyond.len()
-            );
-        }
-    }
-    results.sort_by_key(|r| r.episode);
-    let summary = summarize(
-        &EvalIdentity {
+    let ev = Evaluation {
+        scene: a.scene.config(),
+        identity: EvalIdentity {
             task: a.scene.task.name().to_string(),
             plan: a.scene.perturbation.name().to_string(),
             monitor: monitor_name(a.deploy.monitor),
@@ -837,12 +508,36 @@ fn eval(a: EvalArgs) -> Result<()> {
             seed: a.scene.seed,
             first_episode: a.first_episode,
         },
-        &results,
+        out: a.deploy.out.clone(),
+        episodes: a.episodes,
+        until: a.until,
+        jobs: a.jobs,
+    };
+    let bar = indicatif::ProgressBar::new(a.episodes);
+    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} {msg} (ETA {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
-    write_atomic(
-        &a.deploy.out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    bar.set_prefix(format!(
+        "{} {}",
+        a.scene.task.name(),
+        a.scene.perturbation.name()
+    ));
+    let summary = evaluation::rollouts::evaluate(
+        &ev,
+        &|threads| prepare(&a.deploy, threads),
+        &mut |_, done, ok| {
+            bar.set_position(done as u64);
+            bar.set_message(format!("{ok}/{done} succeeded"));
+        },
     )?;
+    bar.finish_and_clear();
     println!("{}", serde_json::to_string(&summary)?);
     eprintln!(
         "{} {} ({}): success {}, operator time {:.1}% ({:.1} s per episode)",
@@ -854,91 +549,6 @@ fn eval(a: EvalArgs) -> Result<()> {
         summary.operator_s
     );
     Ok(())
-}
-
-/// Runs `todo` on `jobs` workers (each takes the next episode nobody has started), each with its own
-/// simulator, policy and monitor and `cores / jobs` inference and retrieval threads; `record`
-/// sees every result on the calling thread, in completion order. A failing worker stops the
-/// others after their current episode, and its error is returned.
-fn run_parallel(
-    a: &EvalArgs,
-    todo: &[u64],
-    jobs: usize,
-    record: &mut dyn FnMut(&RolloutResult) -> Result<Flow>,
-) -> Result<()> {
-    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = (cores / jobs).max(1);
-    tracing::info!("{jobs} workers, {threads} inference and retrieval threads each");
-    let (tx, rx) = std::sync::mpsc::channel::<RolloutResult>();
-    let stop = AtomicBool::new(false);
-    let next = AtomicUsize::new(0);
-    std::thread::scope(|scope| {
-        let workers: Vec<_> = (0..jobs)
-            .map(|j| {
-                let (tx, stop, next) = (tx.clone(), &stop, &next);
-                // The next episode nobody has started, until `stop`.
-                let mine = std::iter::from_fn(move || {
-                    if stop.load(Ordering::Relaxed) {
-                        return None;
-                    }
-                    todo.get(next.fetch_add(1, Ordering::Relaxed)).copied()
-                });
-                std::thread::Builder::new()
-                    .name(format!("rollouts-{j}"))
-                    .spawn_scoped(scope, move || -> Result<()> {
-                        let run = || -> Result<()> {
-                            let (cfg, prep) = prepare_with(&a.deploy, Some(threads))?;
-                            run_rollouts(
-                                &a.scene,
-                                cfg,
-                                prep,
-                                a.deploy.monitor,
-                                &a.deploy.out,
-                                mine,
-                                |r| {
-                                    let gone = tx.send(r.clone()).is_err();
-                                    Ok(if gone || stop.load(Ordering::Relaxed) {
-                                        Flow::Stop
-                                    } else {
-                                        Flow::Continue
-                                    })
-                                },
-                            )
-                        };
-                        let r = run();
-                        if r.is_err() {
-                            stop.store(true, Ordering::Relaxed);
-                        }
-                        r
-                    })
-            })
-            .collect::<std::io::Result<_>>()?;
-        drop(tx);
-        let mut error = None;
-        for r in rx {
-            if error.is_some() {
-                continue;
-            }
-            match record(&r) {
-                Ok(Flow::Continue) => {}
-                Ok(Flow::Stop) => stop.store(true, Ordering::Relaxed),
-                Err(e) => {
-                    stop.store(true, Ordering::Relaxed);
-                    error = Some(e);
-                }
-            }
-        }
-        for (j, w) in workers.into_iter().enumerate() {
-            let r = w
-                .join()
-                .unwrap_or_else(|_| Err(anyhow::anyhow!("rollout worker {j} panicked")));
-            if let Err(e) = r {
-                error.get_or_insert(e.context(format!("rollout worker {j}")));
-            }
-        }
-        error.map_or(Ok(()), Err)
-    })
 }
 
 /// Writes `bytes` to `path` whole or not at all (`fileio`: a temporary beside it, then a

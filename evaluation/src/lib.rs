@@ -1,10 +1,15 @@
 //! The experiment layer: what an evaluation over simulated episodes produces and reads back.
 //!
-//! Today it holds the results of rollouts and their summary (`sim eval`'s `results.jsonl`
-//! and `summary.json`), with the episode ranges and file names the experiments share; the
-//! commands of `autointervene sim` and the Python package read and write them through here.
+//! It holds the results of rollouts and their summary (`sim eval`'s `episodes.jsonl` and
+//! `summary.json`), with the episode ranges and file names the experiments share, and
+//! ([`rollouts`]) the rollouts on the simulated rig and the resumable, parallel evaluation
+//! over episodes that `sim eval` runs; the commands of `autointervene sim` and the Python
+//! package read and write them through here.
 
 use std::path::Path;
+
+pub mod demos;
+pub mod rollouts;
 
 use anyhow::{bail, Context as _, Result};
 use robot::operator::Outcome;

@@ -52,6 +52,18 @@ pub enum PerturbationPlan {
     Random,
 }
 
+impl PerturbationPlan {
+    /// The plan's name, as the command line and the results name it: `none`, `random` or the
+    /// perturbation's.
+    pub fn name(&self) -> &'static str {
+        match self {
+            PerturbationPlan::None => "none",
+            PerturbationPlan::Random => "random",
+            PerturbationPlan::Always(p) => p.name(),
+        }
+    }
+}
+
 /// How the simulated rig is set up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SimConfig {
