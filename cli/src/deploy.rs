@@ -4,10 +4,6 @@
 use crate::engine_cmds::RetrievalArgs;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
-use engine::memory::Memory;
-use engine::monitor::{Mode, Monitor, Thresholds};
-use engine::retrieval::{open_backend, CpuOptions};
-use policy_adapters::{Policy, PolicyAdapter as _};
 use robot::clock::{Clock, MonotonicClock};
 use robot::environment::{Environment, Hardware};
 use robot::operator::{OperatorInput, SilentOperator};
@@ -114,74 +110,13 @@ struct CameraList {
     camera: Vec<robot::camera::v4l2::V4l2Config>,
 }
 
-/// A policy package and the monitor over a memory, opened and checked against each other.
-pub(crate) struct Opened {
-    pub policy: Policy,
-    pub monitor: Monitor,
-    pub memory: Arc<Memory>,
-    pub thresholds: Thresholds,
-}
-
-/// Opens the memory, the thresholds, the monitor (backend, optional task restriction) and the
-/// policy package, and checks that the policy's cameras are the memory's views (shared by
-/// `deploy` and `sim rollout`).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn open_policy_under_monitor(
-    cfg: &DeployConfig,
-    memory: &std::path::Path,
-    thresholds: &std::path::Path,
-    backend: engine::retrieval::BackendChoice,
-    threads: usize,
-    task: Option<&str>,
-    package: &std::path::Path,
-    options: &policy_adapters::LoadOptions,
-) -> Result<Opened> {
-    let thresholds = Thresholds::load(thresholds)?;
-    let memory = Arc::new(Memory::open(memory)?);
-    cfg.engine.check_action_dim(memory.action_dim(), "config")?;
-    let selected = open_backend(
-        backend,
-        memory.clone(),
-        CpuOptions {
-            threads,
-            ..CpuOptions::default()
-        },
-    )?;
-    tracing::info!("retrieval: {}", selected.reason);
-    let mut monitor = Monitor::new(
-        selected.backend,
-        &cfg.engine.monitor,
-        Some(thresholds),
-        Mode::Policy,
-    )?;
-    if let Some(task) = task {
-        monitor.restrict_to_task(task)?;
-    }
-    let mut policy = Policy::load(package, options)
-        .with_context(|| format!("loading the policy package {}", package.display()))?;
-    policy.reset();
-    let cameras = policy.config().cameras.len();
-    if cameras != memory.views() {
-        bail!(
-            "the policy sees {cameras} cameras, the memory holds {} views",
-            memory.views()
-        );
-    }
-    Ok(Opened {
-        policy,
-        monitor,
-        memory,
-        thresholds,
-    })
-}
-
 /// Runs `deploy`.
 pub fn run(args: DeployArgs) -> Result<()> {
     let mut cfg = DeployConfig::load(&args.config)?;
     if let Some(n) = args.episodes {
         cfg.runtime.episodes = n;
     }
-    let opened = open_policy_under_monitor(
+    let opened = evaluation::open::open_policy_under_monitor(
         &cfg,
         &args.memory,
         &args.thresholds,

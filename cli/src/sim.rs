@@ -7,14 +7,12 @@ use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use engine::retrieval::BackendChoice;
 use evaluation::demos::DemoSet;
-use evaluation::rollouts::{run_rollouts, Evaluation, Flow, Worker};
+use evaluation::open::{open_worker, WorkerSpec};
+use evaluation::rollouts::{run_rollouts, Evaluation, Flow};
 use evaluation::{EvalIdentity, CALIBRATION_EPISODES, EVAL_EPISODES};
-use policy_adapters::LoadOptions;
 use robot::camera::Frame;
 use robot::environment::Environment as _;
 use runtime::config::{DeployConfig, Start};
-use runtime::episode::Deployed;
-use sim::HumanDelays;
 use sim::{ExpertMode, PerturbationKind, PerturbationPlan, SimConfig, TaskKind};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -363,119 +361,41 @@ fn demos(a: DemosArgs) -> Result<()> {
     Ok(())
 }
 
-/// What `a` deploys on one worker, with `threads` for the policy's inference and (unless
-/// `--retrieval-threads` says otherwise) the CPU retrieval (`None`: a lone worker).
-fn prepare(a: &PolicyArgs, threads: Option<usize>) -> Result<Worker> {
-    let cfg = deploy_config(Some(&a.config))?;
-    for (name, v) in [
-        ("--reaction-s", a.reaction_s),
-        ("--handback-s", a.handback_s),
-    ] {
-        if !(v.is_finite() && v >= 0.0) {
-            bail!("{name} {v}: must be a number of seconds >= 0");
+impl PolicyArgs {
+    /// What a worker of this rollout or evaluation deploys.
+    fn spec(&self) -> WorkerSpec {
+        WorkerSpec {
+            policy: self.policy.clone(),
+            memory: self.memory.clone(),
+            thresholds: self.thresholds.clone(),
+            config: self.config.clone(),
+            monitor: self.monitor.into(),
+            ablation: self.ablation.clone(),
+            baseline: self.baseline.clone(),
+            dwell: self.dwell,
+            reaction_s: self.reaction_s,
+            handback_s: self.handback_s,
+            backend: self.backend,
+            retrieval_threads: self.retrieval_threads,
         }
     }
-    let opened = crate::deploy::open_policy_under_monitor(
-        &cfg,
-        &a.memory,
-        &a.thresholds,
-        a.backend,
-        match (a.retrieval_threads, threads) {
-            (0, Some(t)) => t,
-            (n, _) => n,
-        },
-        None,
-        &a.policy,
-        &LoadOptions {
-            threads,
-            ..LoadOptions::default()
-        },
-    )?;
-    let (policy, mut monitor, memory, mut thresholds) = (
-        opened.policy,
-        opened.monitor,
-        opened.memory,
-        opened.thresholds,
-    );
-    let ablation = engine::monitor::Ablation::parse(&a.ablation)
-        .map_err(|e| anyhow::anyhow!("--ablation: {e}"))?;
-    if ablation != engine::monitor::Ablation::default() && a.monitor != MonitorKind::Autointervene {
-        bail!("--ablation applies to --monitor autointervene only");
+}
+
+impl From<MonitorKind> for evaluation::open::MonitorKind {
+    fn from(m: MonitorKind) -> Self {
+        use evaluation::open::MonitorKind as M;
+        match m {
+            MonitorKind::None => M::None,
+            MonitorKind::Autointervene => M::Autointervene,
+            MonitorKind::Lazydagger => M::Lazydagger,
+            MonitorKind::Rnd => M::Rnd,
+            MonitorKind::Human => M::Human,
+        }
     }
-    monitor.set_ablation(ablation);
-    let baseline_kind = match a.monitor {
-        MonitorKind::Lazydagger => Some(engine::baselines::BaselineKind::LazyDagger),
-        MonitorKind::Rnd => Some(engine::baselines::BaselineKind::Rnd),
-        _ => None,
-    };
-    if baseline_kind.is_none() && (a.baseline.is_some() || a.dwell.is_some()) {
-        bail!("--baseline and --dwell apply to --monitor lazydagger or rnd only");
-    }
-    let (mode, monitor): (Option<ExpertMode>, Box<dyn engine::monitor::HandoffMonitor>) =
-        match a.monitor {
-            MonitorKind::Autointervene => (Some(ExpertMode::Operator), Box::new(monitor)),
-            MonitorKind::Human => {
-                monitor.set_switching(false);
-                let delays = HumanDelays {
-                    reaction: Duration::from_secs_f64(a.reaction_s),
-                    handback: Duration::from_secs_f64(a.handback_s),
-                };
-                (Some(ExpertMode::Human(delays)), Box::new(monitor))
-            }
-            MonitorKind::None => {
-                monitor.set_switching(false);
-                (None, Box::new(monitor))
-            }
-            MonitorKind::Lazydagger | MonitorKind::Rnd => {
-                let kind = baseline_kind.expect("a baseline kind");
-                let path = a
-                    .baseline
-                    .as_deref()
-                    .with_context(|| format!("--monitor {kind} needs --baseline FILE"))?;
-                let options = engine::baselines::OpenOptions {
-                    dwell: a.dwell,
-                    ..engine::baselines::OpenOptions::default()
-                };
-                let b = engine::baselines::open_baseline(kind, path, &options)
-                    .with_context(|| format!("opening the baseline {}", path.display()))?;
-                // The recorded thresholds are the baseline's, in its reading.
-                thresholds = b.thresholds();
-                (Some(ExpertMode::Operator), b.into_monitor(options.start))
-            }
-        };
-    let cameras = policy.config().cameras.clone();
-    let sim_cameras = sim::camera::CAMERA_NAMES;
-    if cameras.len() != sim_cameras.len() {
-        bail!(
-            "the policy sees {} cameras {cameras:?}; the simulated rig has {} ({})",
-            cameras.len(),
-            sim_cameras.len(),
-            sim_cameras.join(", ")
-        );
-    }
-    let deployed = Deployed::from_files(
-        Box::new(policy),
-        monitor,
-        &memory,
-        Some(thresholds),
-        &a.policy,
-        &a.memory,
-    )
-    .with_context(|| format!("reading {} and {}", a.policy.display(), a.memory.display()))?
-    .with_switching(match a.monitor {
-        MonitorKind::Human => runtime::record::Switching::Operator,
-        MonitorKind::None => runtime::record::Switching::Off,
-        _ => runtime::record::Switching::Monitor,
-    });
-    Ok(Worker {
-        cfg,
-        deployed,
-        mode,
-    })
 }
 
 fn monitor_name(m: MonitorKind) -> String {
-    format!("{m:?}").to_lowercase()
+    evaluation::open::MonitorKind::from(m).name().to_string()
 }
 
 fn rollout(a: RolloutArgs) -> Result<()> {
@@ -483,7 +403,7 @@ fn rollout(a: RolloutArgs) -> Result<()> {
     run_rollouts(
         &a.scene.config(),
         &monitor_name(a.deploy.monitor),
-        prepare(&a.deploy, None)?,
+        open_worker(&a.deploy.spec(), None)?,
         &a.deploy.out,
         [a.episode],
         |r| {
@@ -529,9 +449,10 @@ fn eval(a: EvalArgs) -> Result<()> {
         a.scene.task.name(),
         a.scene.perturbation.name()
     ));
+    let spec = a.deploy.spec();
     let summary = evaluation::rollouts::evaluate(
         &ev,
-        &|threads| prepare(&a.deploy, threads),
+        &|threads| open_worker(&spec, threads),
         &mut |_, done, ok| {
             bar.set_position(done as u64);
             bar.set_message(format!("{ok}/{done} succeeded"));

@@ -9,6 +9,7 @@
 use std::path::Path;
 
 pub mod demos;
+pub mod open;
 pub mod rollouts;
 
 use anyhow::{bail, Context as _, Result};

@@ -731,6 +731,83 @@ fn parallel_evaluation_gives_every_episode_its_sequential_result() {
     let b = eval("2", &two);
     assert_eq!(a.len(), 4);
     assert_eq!(b.len(), 4);
+    // The library's evaluation, run in this process (no command line), writes what the
+    // command wrote: the same results and summary but for the wall-clock times and the
+    // recordings' folder.
+    let three = work.path().join("three");
+    let ev = evaluation::rollouts::Evaluation {
+        scene: {
+            let mut c = sim::SimConfig::new(sim::TaskKind::Transfer);
+            c.seed = 5;
+            c.perturbation = sim::PerturbationPlan::Random;
+            c.width = 48;
+            c.height = 36;
+            c
+        },
+        identity: evaluation::EvalIdentity {
+            task: "potato_transfer".into(),
+            plan: "random".into(),
+            monitor: "autointervene".into(),
+            policy: pkg.display().to_string(),
+            seed: 5,
+            first_episode: evaluation::EVAL_EPISODES,
+        },
+        out: three.clone(),
+        episodes: 4,
+        until: None,
+        jobs: 2,
+    };
+    let spec = evaluation::open::WorkerSpec {
+        policy: pkg.clone(),
+        memory: mem.clone(),
+        thresholds: th.clone(),
+        config: cfg.clone(),
+        monitor: evaluation::open::MonitorKind::Autointervene,
+        ablation: "full".into(),
+        baseline: None,
+        dwell: None,
+        reaction_s: 0.8,
+        handback_s: 1.5,
+        backend: "cpu".parse().unwrap(),
+        retrieval_threads: 0,
+    };
+    let mut seen = 0;
+    let summary = evaluation::rollouts::evaluate(
+        &ev,
+        &|threads| evaluation::open::open_worker(&spec, threads),
+        &mut |_, done, _| seen = done,
+    )
+    .unwrap();
+    assert_eq!(seen, 4);
+    let comparable = |dir: &Path, file: &str| -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(dir.join(file)).unwrap();
+        let mut rows: Vec<serde_json::Value> = if file.ends_with(".jsonl") {
+            text.lines()
+                .map(|l| serde_json::from_str(l).unwrap())
+                .collect()
+        } else {
+            vec![serde_json::from_str(&text).unwrap()]
+        };
+        rows.sort_by_key(|r| r["episode"].as_u64());
+        for r in &mut rows {
+            let r = r.as_object_mut().unwrap();
+            r.remove("wall_s");
+            if let Some(path) = r.get_mut("recording") {
+                let name = Path::new(path.as_str().unwrap()).file_name().unwrap();
+                *path = name.to_string_lossy().into_owned().into();
+            }
+        }
+        rows
+    };
+    assert_eq!(
+        comparable(&three, "episodes.jsonl"),
+        comparable(&two, "episodes.jsonl")
+    );
+    assert_eq!(
+        comparable(&three, "summary.json"),
+        comparable(&two, "summary.json")
+    );
+    assert_eq!(summary.success.episodes, 4);
     let mut switched = 0;
     for (x, y) in a.iter().zip(&b) {
         for field in [
