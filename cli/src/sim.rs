@@ -4,10 +4,10 @@
 //! and the recordings are `runtime`.
 
 use anyhow::{bail, Context as _, Result};
-use clap::{Args, Subcommand, ValueEnum};
+use clap::{Args, Subcommand};
 use engine::retrieval::BackendChoice;
 use evaluation::demos::DemoSet;
-use evaluation::open::{open_worker, WorkerSpec};
+use evaluation::open::{open_worker, MonitorKind, WorkerSpec};
 use evaluation::rollouts::{run_rollouts, Evaluation, Flow};
 use evaluation::{EvalIdentity, CALIBRATION_EPISODES, EVAL_EPISODES};
 use robot::camera::Frame;
@@ -49,23 +49,6 @@ pub enum SimCmd {
     /// and nominal episodes; cut-in and cut-out recall and precision and the false-trigger rate
     /// from the simulator's ground truth (handoff.json, handoff.md, report.html).
     Handoff(Box<crate::sim_handoff::HandoffArgs>),
-}
-
-/// Who decides the handoffs in a rollout.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum MonitorKind {
-    /// The policy alone (unassisted success): the monitor only scores and nobody takes over;
-    /// a fault holds the arms until the time limit.
-    None,
-    /// The AutoIntervene monitor (support and risk against the calibrated thresholds; see
-    /// --ablation).
-    Autointervene,
-    /// LazyDAgger (a fitted `baseline fit --kind lazydagger` file in --baseline).
-    Lazydagger,
-    /// RND-DAgger (a fitted `baseline fit --kind rnd` file in --baseline; --dwell sets W_rec).
-    Rnd,
-    /// The paper's "Human" baseline: the monitor only scores; the observing expert switches.
-    Human,
 }
 
 /// `sim rollout`
@@ -128,8 +111,14 @@ pub struct PolicyArgs {
     /// Directory for the recordings (`rollout-EPISODE.mcap`).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Who decides the handoffs.
-    #[arg(long, value_enum, default_value = "autointervene")]
+    /// Who decides the handoffs: `none` (the policy alone, for unassisted success: the
+    /// monitor only scores and nobody takes over; a fault holds the arms until the time
+    /// limit), `autointervene` (support and risk against the calibrated thresholds; see
+    /// --ablation), `lazydagger` (a fitted `baseline fit --kind lazydagger` file in
+    /// --baseline), `rnd` (RND-DAgger: a fitted `baseline fit --kind rnd` file in --baseline;
+    /// --dwell sets W_rec) or `human` (the paper's "Human" baseline: the monitor only scores;
+    /// the observing expert switches).
+    #[arg(long, default_value = "autointervene", value_parser = parse_monitor)]
     pub monitor: MonitorKind,
     /// AutoIntervene without one of its parts: full, no_visual_support, no_action_risk,
     /// no_window_updates (the paper's ablations).
@@ -369,7 +358,7 @@ impl PolicyArgs {
             memory: self.memory.clone(),
             thresholds: self.thresholds.clone(),
             config: self.config.clone(),
-            monitor: self.monitor.into(),
+            monitor: self.monitor,
             ablation: self.ablation.clone(),
             baseline: self.baseline.clone(),
             dwell: self.dwell,
@@ -381,21 +370,14 @@ impl PolicyArgs {
     }
 }
 
-impl From<MonitorKind> for evaluation::open::MonitorKind {
-    fn from(m: MonitorKind) -> Self {
-        use evaluation::open::MonitorKind as M;
-        match m {
-            MonitorKind::None => M::None,
-            MonitorKind::Autointervene => M::Autointervene,
-            MonitorKind::Lazydagger => M::Lazydagger,
-            MonitorKind::Rnd => M::Rnd,
-            MonitorKind::Human => M::Human,
-        }
-    }
+fn monitor_name(m: MonitorKind) -> String {
+    m.name().to_string()
 }
 
-fn monitor_name(m: MonitorKind) -> String {
-    evaluation::open::MonitorKind::from(m).name().to_string()
+fn parse_monitor(s: &str) -> Result<MonitorKind, String> {
+    MonitorKind::from_name(s).ok_or_else(|| {
+        format!("unknown monitor {s:?} (none, autointervene, lazydagger, rnd, human)")
+    })
 }
 
 fn rollout(a: RolloutArgs) -> Result<()> {

@@ -34,6 +34,20 @@ pub enum MonitorKind {
 }
 
 impl MonitorKind {
+    /// Every kind, in the order above.
+    pub const ALL: [MonitorKind; 5] = [
+        MonitorKind::None,
+        MonitorKind::Autointervene,
+        MonitorKind::Lazydagger,
+        MonitorKind::Rnd,
+        MonitorKind::Human,
+    ];
+
+    /// The kind of a [`MonitorKind::name`].
+    pub fn from_name(name: &str) -> Option<MonitorKind> {
+        MonitorKind::ALL.into_iter().find(|m| m.name() == name)
+    }
+
     /// The name the results carry (and the command line takes).
     pub fn name(self) -> &'static str {
         match self {
@@ -253,4 +267,22 @@ pub fn open_worker(a: &WorkerSpec, threads: Option<usize>) -> Result<Worker> {
         deployed,
         mode,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn monitor_names_are_the_command_lines_and_read_back() {
+        let names: Vec<&str> = MonitorKind::ALL.iter().map(|m| m.name()).collect();
+        assert_eq!(
+            names,
+            ["none", "autointervene", "lazydagger", "rnd", "human"]
+        );
+        for m in MonitorKind::ALL {
+            assert_eq!(MonitorKind::from_name(m.name()), Some(m));
+        }
+        assert_eq!(MonitorKind::from_name("Human"), None);
+    }
 }

@@ -310,6 +310,17 @@ fn the_sampler_draws_the_manifest_mix() {
     );
 }
 
+/// The losses a package's training logged, in order.
+fn logged_losses(package: &Path) -> Vec<f64> {
+    std::fs::read_to_string(package.join("training/log.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["event"] == "log")
+        .map(|v| v["loss"].as_f64().unwrap())
+        .collect()
+}
+
 /// A seed reproduces the run bit for bit (weights, losses); another seed does not.
 #[test]
 fn a_seed_reproduces_the_run() {
@@ -320,13 +331,7 @@ fn a_seed_reproduces_the_run() {
         o.augment_shift = 2;
         let r = train(&o, &|_| {}).unwrap();
         let w = std::fs::read(out.join("training/weights.safetensors")).unwrap();
-        let log: Vec<f64> = std::fs::read_to_string(out.join("training/log.jsonl"))
-            .unwrap()
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter(|v| v["event"] == "log")
-            .map(|v| v["loss"].as_f64().unwrap())
-            .collect();
+        let log = logged_losses(&out);
         let onnx = std::fs::read(out.join("denoiser.onnx")).unwrap();
         (r, w, log, onnx)
     };
@@ -353,13 +358,7 @@ fn state_noise_perturbs_the_state_the_network_sees() {
         o.augment_shift = 0;
         o.state_noise = state_noise;
         train(&o, &|_| {}).unwrap();
-        let log: Vec<f64> = std::fs::read_to_string(out.join("training/log.jsonl"))
-            .unwrap()
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter(|v| v["event"] == "log")
-            .map(|v| v["loss"].as_f64().unwrap())
-            .collect();
+        let log = logged_losses(&out);
         let summary: serde_json::Value =
             serde_json::from_slice(&std::fs::read(out.join("training/summary.json")).unwrap())
                 .unwrap();
