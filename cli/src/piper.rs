@@ -7,7 +7,7 @@ use robot::clock::{Clock, MonotonicClock};
 use robot::driver::{ArmDriver, DriverConfig};
 use robot::jsonl;
 use robot::protocol::{FirmwareVersion, MitFormat};
-use robot::transport::candump::{CandumpReader, CandumpWriter};
+use robot::transport::candump::CandumpWriter;
 use robot::transport::CanTransport;
 use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::PathBuf;
@@ -117,7 +117,7 @@ fn decode(log: PathBuf, mit: MitFormat, iface: Option<String>) -> anyhow::Result
     };
     let out = std::io::stdout();
     let mut out = BufWriter::new(out.lock());
-    let (ok, bad) = decode_to(
+    let (ok, bad) = jsonl::decode_log(
         reader,
         &log.display().to_string(),
         mit,
@@ -127,36 +127,6 @@ fn decode(log: PathBuf, mit: MitFormat, iface: Option<String>) -> anyhow::Result
     out.flush()?;
     tracing::info!("{ok} frames decoded, {bad} errors");
     Ok(())
-}
-
-/// Decode every record of `reader` to one JSON line each on `out`; returns (decoded, errors).
-/// A read error (not a bad line) ends the command with that error.
-fn decode_to(
-    reader: impl BufRead,
-    name: &str,
-    mit: MitFormat,
-    iface: Option<&str>,
-    out: &mut impl Write,
-) -> anyhow::Result<(usize, usize)> {
-    let (mut ok, mut bad) = (0usize, 0usize);
-    for (i, rec) in CandumpReader::new(reader, name).enumerate() {
-        let v = match rec {
-            Ok(r) if iface.is_some_and(|f| f != r.iface) => continue,
-            Ok(r) => jsonl::decode_record(i + 1, &r, mit),
-            Err(e @ robot::transport::candump::CandumpError::Io { .. }) => {
-                out.flush()?;
-                return Err(e.into());
-            }
-            Err(e) => jsonl::log_error(&e),
-        };
-        if v.get("error").is_some() {
-            bad += 1;
-        } else {
-            ok += 1;
-        }
-        writeln!(out, "{v}")?;
-    }
-    Ok((ok, bad))
 }
 
 fn encode(
@@ -263,7 +233,7 @@ mod tests {
         );
         let f = BufReader::new(std::fs::File::open(path).unwrap());
         let mut out = Vec::new();
-        let (ok, bad) = decode_to(f, path, MitFormat::Legacy, None, &mut out).unwrap();
+        let (ok, bad) = jsonl::decode_log(f, path, MitFormat::Legacy, None, &mut out).unwrap();
         // The fixture's script put 378 frames in it, 5 of them bad (see its expectation file).
         assert_eq!((ok, bad), (373, 5));
         let text = String::from_utf8(out).unwrap();
@@ -276,7 +246,7 @@ mod tests {
         let mut right = Vec::new();
         let f = BufReader::new(std::fs::File::open(path).unwrap());
         assert_eq!(
-            decode_to(f, path, MitFormat::Legacy, Some("can_right"), &mut right).unwrap(),
+            jsonl::decode_log(f, path, MitFormat::Legacy, Some("can_right"), &mut right).unwrap(),
             (1, 0)
         );
     }

@@ -151,6 +151,42 @@ pub fn encode_line(
     Ok(LogRecord { time, iface, frame })
 }
 
+/// Decodes every record of a `candump -L` log (`name` in errors) to one JSON line each on
+/// `out`, skipping records of interfaces other than `iface` when one is given; returns
+/// (decoded, errors). A bad line is an `error` line; a read error ends the decoding with that
+/// error, after what was decoded is flushed.
+pub fn decode_log(
+    reader: impl std::io::BufRead,
+    name: &str,
+    mit: MitFormat,
+    iface: Option<&str>,
+    out: &mut impl std::io::Write,
+) -> Result<(usize, usize), CandumpError> {
+    let write_error = |cause| CandumpError::Io {
+        file: "the output".into(),
+        cause,
+    };
+    let (mut ok, mut bad) = (0usize, 0usize);
+    for (i, rec) in crate::transport::candump::CandumpReader::new(reader, name).enumerate() {
+        let v = match rec {
+            Ok(r) if iface.is_some_and(|f| f != r.iface) => continue,
+            Ok(r) => decode_record(i + 1, &r, mit),
+            Err(e @ CandumpError::Io { .. }) => {
+                out.flush().map_err(write_error)?;
+                return Err(e);
+            }
+            Err(e) => log_error(&e),
+        };
+        if v.get("error").is_some() {
+            bad += 1;
+        } else {
+            ok += 1;
+        }
+        writeln!(out, "{v}").map_err(write_error)?;
+    }
+    Ok((ok, bad))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
