@@ -130,7 +130,18 @@ fn fit(a: FitArgs) -> Result<()> {
                 BaselineKind::LazyDagger => Keep::Proposals,
                 BaselineKind::Rnd => Keep::Memory,
             };
-            crate::engine_cmds::encode_recordings(package, &a.trajectories, keep)?
+            let progress = bar(0, "encoding");
+            let t = evaluation::stages::encode_recordings(
+                package,
+                &a.trajectories,
+                keep,
+                &mut |done, total| {
+                    progress.set_length(total as u64);
+                    progress.set_position(done as u64);
+                },
+            )?;
+            progress.finish_and_clear();
+            t
         }
         None => {
             let paths = expand_paths(&a.trajectories)?;

@@ -10,11 +10,10 @@ use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
 use engine::memory::{BuildOptions, Dtype, Memory};
 use engine::monitor::{HandoffMonitor as _, Mode, Monitor, Thresholds};
-use engine::retrieval::{open_backend, BackendChoice, CpuOptions};
+use engine::retrieval::BackendChoice;
 use engine::trajectory::{expand_paths, Role, Trajectory};
 use engine::Config;
 use indicatif::{ProgressBar, ProgressStyle};
-use runtime::recording::encode::Keep;
 
 /// `autointervene memory ...`
 #[derive(Debug, Subcommand)]
@@ -204,37 +203,23 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             policy: Some(package),
             trajectories,
         } => {
-            let config = Config::load(&config)?;
-            let encoded = encode_recordings(&package, &trajectories, Keep::Memory)?;
-            if let Some(t) = encoded.first() {
-                if t.views != config.monitor.views {
-                    bail!(
-                        "{}: the package gives C = {} views but monitor.views = {}; nothing written",
-                        package.display(),
-                        t.views,
-                        config.monitor.views
-                    );
-                }
-            }
-            let memory = Memory::build(
-                &encoded,
-                BuildOptions {
-                    chunk_steps: config.monitor.chunk_steps,
+            let progress = bar(0, "encoding");
+            evaluation::stages::build_policy_memory(
+                &evaluation::stages::PolicyMemory {
+                    config,
+                    package,
+                    inputs: trajectories,
                     dtype,
                     shard_entries,
                     compact: compact_tier,
+                    out,
+                },
+                &mut |done, total| {
+                    progress.set_length(total as u64);
+                    progress.set_position(done as u64);
                 },
             )?;
-            memory.save(&out)?;
-            let s = memory.summary();
-            tracing::info!(
-                "wrote {}: {} entries from {} recordings re-encoded by {} ({} bytes)",
-                out.display(),
-                s.entries,
-                encoded.len(),
-                package.display(),
-                s.bytes
-            );
+            progress.finish_and_clear();
             Ok(())
         }
         MemoryCmd::Build {
@@ -350,7 +335,16 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
     }
 }
 
-/// Loads the config and memory and builds the monitor the retrieving commands share.
+impl RetrievalArgs {
+    fn retrieval(&self) -> evaluation::stages::Retrieval {
+        evaluation::stages::Retrieval {
+            backend: self.backend,
+            threads: self.threads,
+            task: self.task.clone(),
+        }
+    }
+}
+
 fn open_monitor(
     config: &Path,
     memory: &Path,
@@ -358,146 +352,26 @@ fn open_monitor(
     thresholds: Option<Thresholds>,
     start: Mode,
 ) -> Result<(Config, Arc<Memory>, Monitor)> {
-    let (config_path, memory_path) = (config, memory);
-    let config = Config::load(config_path)?;
-    let memory = Arc::new(Memory::open(memory_path)?);
-    config.check_memory(
-        &config_path.display().to_string(),
-        memory_path,
-        memory.views(),
-        memory.chunk_steps(),
-        memory.action_dim(),
-    )?;
-    let selected = open_backend(
-        retrieval.backend,
-        memory.clone(),
-        CpuOptions {
-            threads: retrieval.threads,
-            ..CpuOptions::default()
-        },
-    )?;
-    tracing::info!("retrieval: {}", selected.reason);
-    let mut monitor = Monitor::new(selected.backend, &config.monitor, thresholds, start)?;
-    if let Some(task) = &retrieval.task {
-        monitor.restrict_to_task(task)?;
-    }
-    Ok((config, memory, monitor))
-}
-
-/// Re-encodes recordings with a policy package (`memory build --policy`, `calibrate
-/// --policy`): demonstrations and intervention segments only, successful ones only.
-pub(crate) fn encode_recordings(
-    package: &Path,
-    args: &[PathBuf],
-    keep: Keep,
-) -> Result<Vec<Trajectory>> {
-    // Batch work, frame after frame: the runtime's workers may spin between frames.
-    let options = policy_adapters::LoadOptions {
-        spin: true,
-        ..Default::default()
-    };
-    let mut policy = policy_adapters::Policy::load(package, &options)
-        .with_context(|| format!("cannot load the policy package {}", package.display()))?;
-    let cameras = policy.config().cameras.clone();
-    // A frozen encoder embeds a frame alike in every package that shares it: reuse.
-    let cache_key = match keep {
-        Keep::Memory => training::run::encoder_key(package)?,
-        Keep::Proposals => None,
-    };
-    let paths = runtime::recording::expand_paths(args)?;
-    let progress = bar(paths.len(), "encoding");
-    let mut out = Vec::new();
-    for (i, p) in paths.iter().enumerate() {
-        let rec = runtime::recording::Recording::open(p)?;
-        match rec.kind() {
-            runtime::recording::Kind::Rollout => bail!(
-                "{}: a rollout; only demonstrations and intervention segments (autointervene segments extract) are encoded",
-                p.display()
-            ),
-            _ if !rec.end.outcome.is_success() => {
-                tracing::warn!(
-                    "{}: ended {:?}, not in success: left out",
-                    p.display(),
-                    rec.end.outcome
-                );
-            }
-            _ => out.push(match &cache_key {
-                Some(k) => runtime::recording::encode::encode_cached(&rec, &mut policy, &cameras, k)?,
-                None => runtime::recording::encode::encode(&rec, &mut policy, &cameras, keep)?,
-            }),
-        }
-        progress.set_position(i as u64 + 1);
-    }
-    progress.finish_and_clear();
-    if out.is_empty() {
-        bail!("no successful recording to encode");
-    }
-    Ok(out)
-}
-
-fn load_queries(paths: &[PathBuf], memory: &Memory) -> Result<Vec<Trajectory>> {
-    let role = Role::Query {
-        chunk_steps: memory.chunk_steps(),
-    };
-    let mut out = Vec::with_capacity(paths.len());
-    for p in paths {
-        let t = Trajectory::load(p, role)?;
-        engine::replay::check_trajectory(&t, memory)?;
-        out.push(t);
-    }
-    Ok(out)
+    evaluation::stages::open_monitor(config, memory, &retrieval.retrieval(), thresholds, start)
 }
 
 pub fn calibrate(args: CalibrateArgs) -> Result<()> {
-    let (config, memory, mut monitor) = open_monitor(
-        &args.config,
-        &args.memory,
-        &args.retrieval,
-        None,
-        Mode::Policy,
-    )?;
-    let trajectories = match &args.policy {
-        Some(package) => {
-            let ts = encode_recordings(package, &args.trajectories, Keep::Proposals)?;
-            for t in &ts {
-                engine::replay::check_trajectory(t, &memory)?;
-            }
-            ts
-        }
-        None => load_queries(&expand_paths(&args.trajectories)?, &memory)?,
-    };
-    for t in &trajectories {
-        if memory.trajectories().iter().any(|m| m.name == t.name) {
-            tracing::warn!(
-                "calibration trajectory {:?} has the name of a memory trajectory; calibration data must not be part of the memory",
-                t.name
-            );
-        }
-    }
-    let progress = bar(2 * trajectories.len(), "calibrating");
-    let n = trajectories.len();
-    let thresholds =
-        engine::calibration::calibrate(&mut monitor, &config, &trajectories, &mut |mode, i| {
-            let done = match mode {
-                Mode::Policy => i,
-                Mode::Operator => n + i,
-            };
+    let progress = bar(0, "calibrating");
+    evaluation::stages::calibrate(
+        &evaluation::stages::Calibration {
+            config: args.config,
+            memory: args.memory,
+            retrieval: args.retrieval.retrieval(),
+            policy: args.policy,
+            inputs: args.trajectories,
+            out: args.out,
+        },
+        &mut |done, total| {
+            progress.set_length(total as u64);
             progress.set_position(done as u64);
-        })?;
+        },
+    )?;
     progress.finish_and_clear();
-    let mut json = serde_json::to_vec_pretty(&thresholds)?;
-    json.push(b'\n');
-    write_atomic(&args.out, &json)?;
-    tracing::info!(
-        "wrote {}: policy s >= {:.6}, r <= {:.6} ({} samples); operator s >= {:.6}, r <= {:.6} ({} samples)",
-        args.out.display(),
-        thresholds.policy.visual_support,
-        thresholds.policy.action_risk,
-        thresholds.policy.samples,
-        thresholds.operator.visual_support,
-        thresholds.operator.action_risk,
-        thresholds.operator.samples
-    );
     Ok(())
 }
 
@@ -575,7 +449,9 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
         start,
     )?;
     monitor.set_switching(!args.forced);
-    let trajectory = load_queries(std::slice::from_ref(&args.trajectory), &memory)?.remove(0);
+    let trajectory =
+        evaluation::stages::load_queries(std::slice::from_ref(&args.trajectory), &memory)?
+            .remove(0);
     let mut query = monitor.new_query();
     let stdout = std::io::stdout().lock();
     let mut out = std::io::BufWriter::new(stdout);

@@ -88,16 +88,6 @@ fn main() -> std::process::ExitCode {
     }
 }
 
-/// Parses `argv` (without the program name) as a command line and runs it in this process:
-/// the stages of `sim demo` are the command line's own commands.
-pub(crate) fn dispatch(argv: &[String]) -> anyhow::Result<()> {
-    let cli = Cli::try_parse_from(
-        std::iter::once("autointervene".to_string()).chain(argv.iter().cloned()),
-    )
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
-    execute(cli.command)
-}
-
 fn execute(command: Command) -> anyhow::Result<()> {
     match command {
         Command::Memory(cmd) => engine_cmds::memory(cmd),

@@ -6,15 +6,13 @@
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
 use engine::retrieval::BackendChoice;
-use evaluation::demos::DemoSet;
 use evaluation::open::{open_worker, MonitorKind, WorkerSpec};
 use evaluation::rollouts::{run_rollouts, Evaluation, Flow};
-use evaluation::{EvalIdentity, CALIBRATION_EPISODES, EVAL_EPISODES};
+use evaluation::{EvalIdentity, EVAL_EPISODES};
 use robot::camera::Frame;
 use robot::environment::Environment as _;
-use runtime::config::{DeployConfig, Start};
 use sim::{ExpertMode, PerturbationKind, PerturbationPlan, SimConfig, TaskKind};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 /// `autointervene sim ...`
@@ -132,11 +130,11 @@ pub struct PolicyArgs {
     #[arg(long)]
     pub dwell: Option<usize>,
     /// Human baseline: seconds from a failure becoming visible to the take-over.
-    #[arg(long, default_value_t = 0.8)]
+    #[arg(long, default_value_t = evaluation::open::HUMAN_REACTION_S)]
     pub reaction_s: f64,
     /// Human baseline: seconds from the recovery (and the end of the expert's current skill)
     /// to the hand-back.
-    #[arg(long, default_value_t = 1.5)]
+    #[arg(long, default_value_t = evaluation::open::HUMAN_HANDBACK_S)]
     pub handback_s: f64,
     /// Retrieval backend: `auto`, `gpu` or `cpu`.
     #[arg(long, default_value = "cpu", value_parser = parse_backend)]
@@ -291,60 +289,35 @@ pub fn run(cmd: SimCmd) -> Result<()> {
     }
 }
 
-fn deploy_config(path: Option<&Path>) -> Result<DeployConfig> {
-    Ok(match path {
-        Some(p) => DeployConfig::load(p)?,
-        None => DeployConfig::parse("", "defaults")?,
-    })
-}
-
 fn demos(a: DemosArgs) -> Result<()> {
-    a.scene.check()?;
-    let mut cfg = deploy_config(a.config.as_deref())?;
-    cfg.runtime.start = Start::Operator;
-    if a.config.is_none() {
-        cfg.runtime.time_limit_s = a.scene.task.time_limit_s();
-    }
-    let jobs = a.jobs.max(1);
-    for (set, wanted, first) in [
-        ("train", a.episodes, a.first_episode),
-        ("calibration", a.calibration, CALIBRATION_EPISODES),
-    ] {
-        if wanted == 0 {
-            continue;
-        }
-        let dir = a.out.join(set);
-        let attempts = a.max_attempts.unwrap_or(3 * wanted);
-        // On a terminal, a bar of the demonstrations kept so far; elsewhere the log's line
-        // per episode.
-        let bar = indicatif::ProgressBar::new(wanted);
-        if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-        }
-        bar.set_style(
-            indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} (ETA {eta})")
-                .expect("valid template")
-                .progress_chars("=> "),
-        );
-        bar.set_prefix(format!("{} {set}", a.scene.task.name()));
-        let demo_set = DemoSet {
-            name: set,
-            dir: &dir,
-            wanted,
-            first,
-            attempts,
-        };
-        let (kept, tried) =
-            evaluation::demos::record(&a.scene.config(), &cfg, &demo_set, jobs, &|n| {
-                bar.set_position(n)
-            })?;
-        bar.finish_and_clear();
-        if kept < wanted {
-            bail!("{set}: only {kept} of {wanted} demonstrations succeeded in {tried} episodes");
-        }
+    // On a terminal, a bar of the demonstrations kept so far; elsewhere the log's line per
+    // episode.
+    let bar = evaluation::progress::bar(0, "{prefix} [{bar:30}] {pos}/{len} (ETA {eta})");
+    let task = a.scene.task.name();
+    let sets = evaluation::stages::record_demonstrations(
+        &evaluation::stages::Demonstrations {
+            scene: a.scene.config(),
+            config: a.config,
+            train: a.episodes,
+            first_episode: a.first_episode,
+            calibration: a.calibration,
+            max_attempts: a.max_attempts,
+            jobs: a.jobs,
+            out: a.out,
+        },
+        &|set, kept, wanted| {
+            bar.set_prefix(format!("{task} {set}"));
+            bar.set_length(wanted);
+            bar.set_position(kept);
+        },
+    )?;
+    bar.finish_and_clear();
+    for s in sets {
         println!(
-            "{}: {kept} demonstrations ({tried} episodes)",
-            dir.display()
+            "{}: {} demonstrations ({} episodes)",
+            s.dir.display(),
+            s.kept,
+            s.tried
         );
     }
     Ok(())
@@ -415,42 +388,8 @@ fn eval(a: EvalArgs) -> Result<()> {
         until: a.until,
         jobs: a.jobs,
     };
-    let bar = indicatif::ProgressBar::new(a.episodes);
-    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{prefix} [{bar:30}] {pos}/{len} {msg} (ETA {eta})",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    );
-    bar.set_prefix(format!(
-        "{} {}",
-        a.scene.task.name(),
-        a.scene.perturbation.name()
-    ));
-    let spec = a.deploy.spec();
-    let summary = evaluation::rollouts::evaluate(
-        &ev,
-        &|threads| open_worker(&spec, threads),
-        &mut |_, done, ok| {
-            bar.set_position(done as u64);
-            bar.set_message(format!("{ok}/{done} succeeded"));
-        },
-    )?;
-    bar.finish_and_clear();
+    let summary = evaluation::progress::evaluate_shown(&ev, &a.deploy.spec())?;
     println!("{}", serde_json::to_string(&summary)?);
-    eprintln!(
-        "{} {} ({}): success {}, operator time {:.1}% ({:.1} s per episode)",
-        summary.task,
-        summary.plan,
-        summary.monitor,
-        summary.success,
-        100.0 * summary.operator_fraction,
-        summary.operator_s
-    );
     Ok(())
 }
 

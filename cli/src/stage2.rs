@@ -6,17 +6,10 @@
 use std::io::Write as _;
 use std::path::PathBuf;
 
-use anyhow::{bail, Context as _, Result};
+use anyhow::{Context as _, Result};
 use clap::Subcommand;
-use runtime::adapt::{Examples, Item, Manifest};
-use runtime::recording::{expand_paths, Recording};
-use runtime::segments::{ExtractOptions, Extraction};
-
-/// Writes `bytes` to `path` whole or not at all (`fileio`: a temporary beside it, then a
-/// rename; only a regular file is replaced).
-pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
-    fileio::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
-}
+use runtime::adapt::{Examples, Manifest};
+use runtime::recording::expand_paths;
 
 /// This process's command line as a reader would retype it, for the reports' "Command:" lines:
 /// the program's file name rather than the path it was started by (a build directory), then
@@ -208,44 +201,17 @@ pub fn adapt(cmd: AdaptCmd) -> Result<()> {
             lambda_mix,
             full_windows,
         } => {
-            let (round, mut old) = match &previous {
-                Some(p) => {
-                    let m = Manifest::load(p)?;
-                    (m.round + 1, m.items())
-                }
-                None => (1, Vec::new()),
-            };
-            if previous.is_none() && base.is_empty() {
-                bail!("D(k) is empty: give --previous MANIFEST or --base RECORDING...");
-            }
-            if !base.is_empty() {
-                for p in expand_paths(&base)? {
-                    old.push(Item::read(&p)?);
-                }
-            }
-            let mut new = Vec::new();
-            if !segments.is_empty() {
-                for p in expand_paths(&segments)? {
-                    new.push(Item::read(&p)?);
-                }
-            }
-            let examples = match full_windows {
-                Some(h) => Examples::FullWindows { horizon: h },
-                None => Examples::EveryStep,
-            };
-            let m = runtime::adapt::plan(round, &old, &new, lambda_mix, examples)?;
-            write_atomic(&out, &m.to_json())?;
-            tracing::info!(
-                "wrote {} (round {}): D(k) {} trajectories, {} examples, weight {:.6}; new {} segments, {} examples, weight {:.6}",
-                out.display(),
-                m.round,
-                m.previous.trajectories,
-                m.previous.examples,
-                m.previous.weight,
-                m.new.trajectories,
-                m.new.examples,
-                m.new.weight
-            );
+            evaluation::stages::plan_round(&evaluation::stages::RoundPlan {
+                out,
+                previous,
+                base,
+                segments,
+                lambda_mix,
+                examples: match full_windows {
+                    Some(h) => Examples::FullWindows { horizon: h },
+                    None => Examples::EveryStep,
+                },
+            })?;
             Ok(())
         }
     }
@@ -281,30 +247,19 @@ pub fn segments(cmd: SegmentsCmd) -> Result<()> {
             min_steps,
             recordings,
         } => {
-            let paths = expand_paths(&recordings)?;
             let mut stdout = std::io::stdout().lock();
-            let (mut written, mut steps) = (0usize, 0u64);
-            for path in &paths {
-                let rec = Recording::open(path)?;
-                match runtime::segments::extract(&rec, &out, &ExtractOptions { min_steps })? {
-                    Extraction::Skipped(why) => {
-                        tracing::info!("{}: no segments: {why}", path.display());
-                    }
-                    Extraction::Segments(segs) => {
-                        for s in segs {
-                            written += 1;
-                            steps += s.info.end_step - s.info.first_step;
-                            serde_json::to_writer(&mut stdout, &s)?;
-                            writeln!(stdout).context("cannot write to stdout")?;
-                        }
-                    }
-                }
-            }
-            tracing::info!(
-                "wrote {written} segments ({steps} steps) from {} recordings into {}",
-                paths.len(),
-                out.display()
-            );
+            evaluation::stages::extract_segments(
+                &evaluation::stages::SegmentCut {
+                    out,
+                    recordings,
+                    min_steps,
+                },
+                &mut |s| {
+                    serde_json::to_writer(&mut stdout, s)?;
+                    writeln!(stdout).context("cannot write to stdout")?;
+                    Ok(())
+                },
+            )?;
             Ok(())
         }
     }

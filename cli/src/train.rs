@@ -1,11 +1,9 @@
 //! `autointervene train`: one policy package from an `adapt plan` manifest (crate `training`).
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use std::io::IsTerminal;
 use std::path::PathBuf;
-use training::{Backbone, Event, HeadKind, TrainOptions};
+use training::{Backbone, HeadKind, TrainOptions};
 
 /// Arguments of `train`.
 #[derive(Debug, Args)]
@@ -166,90 +164,6 @@ pub fn run(a: TrainArgs) -> Result<()> {
     }
     o.force = a.force;
 
-    let bar = ProgressBar::new(o.steps as u64);
-    if !std::io::stderr().is_terminal() {
-        bar.set_draw_target(ProgressDrawTarget::hidden());
-    }
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({per_sec}, ETA {eta})",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    );
-    bar.set_prefix("loading");
-    let steps = o.steps;
-    // Off a terminal the bar is hidden: a line at most every 30 s says where the run is.
-    let quiet = !std::io::stderr().is_terminal();
-    let last_line = std::sync::Mutex::new(std::time::Instant::now());
-    let periodic = |text: String| {
-        let mut last = last_line.lock().unwrap_or_else(|e| e.into_inner());
-        if quiet && last.elapsed().as_secs() >= 30 {
-            *last = std::time::Instant::now();
-            tracing::info!("{text}");
-        }
-    };
-    let on_event = |e: &Event| match e {
-        Event::Loading { done, total } => {
-            bar.set_length(*total as u64);
-            bar.set_position(*done as u64);
-        }
-        Event::Features {
-            done,
-            total,
-            cached,
-        } => {
-            bar.set_prefix("features");
-            bar.set_length(*total as u64);
-            bar.set_position(*done as u64);
-            periodic(format!(
-                "backbone features: {done} of {total} rows ({cached} from the cache)"
-            ));
-            if done == total {
-                tracing::info!("backbone features of {total} rows ready ({cached} from the cache)");
-            }
-        }
-        Event::Warning(m) => tracing::warn!("{m}"),
-        Event::Started { parameters, .. } => {
-            bar.set_prefix("training");
-            bar.set_length(steps as u64);
-            bar.reset();
-            tracing::info!("training {parameters} parameters for {steps} steps");
-        }
-        Event::Step {
-            step,
-            loss,
-            elapsed,
-            ..
-        } => {
-            bar.set_position(*step as u64);
-            bar.set_message(format!("loss {loss:.4}"));
-            let rate = *step as f64 / elapsed.max(1e-9);
-            periodic(format!(
-                "training step {step} of {steps}, loss {loss:.4}, {rate:.1} steps/s, ETA {:.0} s",
-                (steps - step) as f64 / rate.max(1e-9)
-            ));
-        }
-        Event::Exporting => bar.set_prefix("exporting"),
-        Event::Validating => bar.set_prefix("validating"),
-    };
-    let report = training::train(&o, &on_event).context("training failed")?;
-    bar.finish_and_clear();
-    tracing::info!(
-        "wrote {} ({} head, {} trajectories, {} examples; loss {:.4} -> {:.4}; \
-         proposals on training observations: MAE {:.4} vs {:.4} for the mean action; \
-         validated on {}; {:.0} s training, {:.0} s in all)",
-        report.package.display(),
-        report.head,
-        report.trajectories,
-        report.examples,
-        report.first_loss,
-        report.final_loss,
-        report.proposal_mae,
-        report.mean_action_mae,
-        report.runtimes.join(", "),
-        report.train_seconds,
-        report.total_seconds
-    );
+    evaluation::progress::train(&o)?;
     Ok(())
 }

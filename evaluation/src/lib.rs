@@ -8,9 +8,13 @@
 
 use std::path::Path;
 
+pub mod demo;
 pub mod demos;
+pub mod handoff;
 pub mod open;
+pub mod progress;
 pub mod rollouts;
+pub mod stages;
 
 use anyhow::{bail, Context as _, Result};
 use robot::operator::Outcome;

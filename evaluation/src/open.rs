@@ -91,6 +91,41 @@ pub struct WorkerSpec {
     pub retrieval_threads: usize,
 }
 
+/// The Human baseline's default reaction, seconds from a failure becoming visible to the
+/// take-over (`--reaction-s`).
+pub const HUMAN_REACTION_S: f64 = 0.8;
+
+/// The Human baseline's default seconds from the recovery to the hand-back (`--handback-s`).
+pub const HUMAN_HANDBACK_S: f64 = 1.5;
+
+impl WorkerSpec {
+    /// `policy` under `monitor` with the command line's defaults: the full AutoIntervene, no
+    /// baseline file, the Human baseline's default timing, CPU retrieval on one thread per
+    /// core (or the worker's share).
+    pub fn new(
+        policy: PathBuf,
+        memory: PathBuf,
+        thresholds: PathBuf,
+        config: PathBuf,
+        monitor: MonitorKind,
+    ) -> WorkerSpec {
+        WorkerSpec {
+            policy,
+            memory,
+            thresholds,
+            config,
+            monitor,
+            ablation: "full".into(),
+            baseline: None,
+            dwell: None,
+            reaction_s: HUMAN_REACTION_S,
+            handback_s: HUMAN_HANDBACK_S,
+            backend: BackendChoice::Cpu,
+            retrieval_threads: 0,
+        }
+    }
+}
+
 /// A policy package and the monitor over a memory, opened and checked against each other.
 pub struct Opened {
     /// The policy package, reset.

@@ -903,11 +903,39 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
     let started: Vec<usize> = log
         .lines()
         .filter_map(|l| l.split("stage ").nth(1))
-        .filter(|l| l.contains(") autointervene "))
+        .filter(|l| l.contains("] (run time "))
         .filter_map(|l| l.split(' ').next()?.parse().ok())
         .collect();
     assert!(started.len() >= 10, "stages named: {started:?}\n{log}");
     assert_eq!(started, (1..=started.len()).collect::<Vec<_>>(), "{log}");
+    // Each stage that ran left its completion record, in order, with its output (issue 30).
+    let records: Vec<serde_json::Value> = std::fs::read_to_string(out.join("stages.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(records.len(), started.len(), "{records:?}");
+    let kinds: Vec<&str> = records
+        .iter()
+        .map(|r| r["kind"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        &kinds[..7],
+        [
+            "demos",
+            "plan",
+            "train",
+            "memory",
+            "calibrate",
+            "eval",
+            "collect"
+        ]
+    );
+    for r in &records {
+        let output = out.join(r["output"].as_str().unwrap());
+        assert!(output.exists(), "{r}");
+        assert!(r["seconds"].as_f64().unwrap() >= 0.0);
+    }
     let results: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     let rows = results["rows"].as_array().unwrap();
@@ -1048,6 +1076,12 @@ fn the_quick_demo_runs_every_stage_and_resumes_from_its_folder() {
         serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     let before: serde_json::Value = serde_json::from_slice(&before).unwrap();
     assert_eq!(after["rows"], before["rows"]);
+    let again = std::fs::read_to_string(out.join("stages.jsonl")).unwrap();
+    assert_eq!(
+        again.lines().count(),
+        records.len(),
+        "a resumed run ran a stage again"
+    );
     // Other settings in the same folder are refused.
     let o = bin()
         .args(["sim", "demo", "--quick", "--episodes", "3", "--out"])

@@ -1,0 +1,178 @@
+//! What a long step shows while it runs: on a terminal a progress bar, elsewhere (a log file,
+//! a pipe) no bar but a log line at most every 30 s. The command line's `train`, `sim eval`
+//! and `sim demos` and `sim demo`'s stages show their steps through here.
+
+use std::io::IsTerminal as _;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context as _, Result};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use training::{Event, Report, TrainOptions};
+
+use crate::open::{open_worker, WorkerSpec};
+use crate::rollouts::{evaluate, Evaluation};
+use crate::EvalSummary;
+
+/// Whether the log goes to a terminal (stderr).
+pub fn on_terminal() -> bool {
+    std::io::stderr().is_terminal()
+}
+
+/// A bar of `len` units in `template` (indicatif's), drawn only on a terminal.
+pub fn bar(len: u64, template: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    if !on_terminal() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template(template)
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar
+}
+
+/// Calls `log` with a line at most every 30 s, off a terminal only (where the bar is hidden).
+pub struct Periodic {
+    quiet: bool,
+    last: Mutex<Instant>,
+}
+
+impl Periodic {
+    /// Starts the 30 s from now.
+    pub fn new() -> Periodic {
+        Periodic {
+            quiet: !on_terminal(),
+            last: Mutex::new(Instant::now()),
+        }
+    }
+
+    /// Logs `text()` at INFO when 30 s have passed since the last line.
+    pub fn line(&self, text: impl FnOnce() -> String) {
+        let mut last = self.last.lock().unwrap_or_else(|e| e.into_inner());
+        if self.quiet && last.elapsed().as_secs() >= 30 {
+            *last = Instant::now();
+            tracing::info!("{}", text());
+        }
+    }
+}
+
+impl Default for Periodic {
+    fn default() -> Periodic {
+        Periodic::new()
+    }
+}
+
+/// Trains `o` ([`training::train`]) with a bar and the periodic lines (steps/s, loss, ETA),
+/// and logs the report.
+pub fn train(o: &TrainOptions) -> Result<Report> {
+    let bar = bar(
+        o.steps as u64,
+        "{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({per_sec}, ETA {eta})",
+    );
+    bar.set_prefix("loading");
+    let steps = o.steps;
+    let periodic = Periodic::new();
+    let on_event = |e: &Event| match e {
+        Event::Loading { done, total } => {
+            bar.set_length(*total as u64);
+            bar.set_position(*done as u64);
+        }
+        Event::Features {
+            done,
+            total,
+            cached,
+        } => {
+            bar.set_prefix("features");
+            bar.set_length(*total as u64);
+            bar.set_position(*done as u64);
+            periodic.line(|| {
+                format!("backbone features: {done} of {total} rows ({cached} from the cache)")
+            });
+            if done == total {
+                tracing::info!("backbone features of {total} rows ready ({cached} from the cache)");
+            }
+        }
+        Event::Warning(m) => tracing::warn!("{m}"),
+        Event::Started { parameters, .. } => {
+            bar.set_prefix("training");
+            bar.set_length(steps as u64);
+            bar.reset();
+            tracing::info!("training {parameters} parameters for {steps} steps");
+        }
+        Event::Step {
+            step,
+            loss,
+            elapsed,
+            ..
+        } => {
+            bar.set_position(*step as u64);
+            bar.set_message(format!("loss {loss:.4}"));
+            let rate = *step as f64 / elapsed.max(1e-9);
+            periodic.line(|| {
+                format!(
+                    "training step {step} of {steps}, loss {loss:.4}, {rate:.1} steps/s, ETA {:.0} s",
+                    (steps - step) as f64 / rate.max(1e-9)
+                )
+            });
+        }
+        Event::Exporting => bar.set_prefix("exporting"),
+        Event::Validating => bar.set_prefix("validating"),
+    };
+    let report = training::train(o, &on_event).context("training failed")?;
+    bar.finish_and_clear();
+    tracing::info!(
+        "wrote {} ({} head, {} trajectories, {} examples; loss {:.4} -> {:.4}; \
+         proposals on training observations: MAE {:.4} vs {:.4} for the mean action; \
+         validated on {}; {:.0} s training, {:.0} s in all)",
+        report.package.display(),
+        report.head,
+        report.trajectories,
+        report.examples,
+        report.first_loss,
+        report.final_loss,
+        report.proposal_mae,
+        report.mean_action_mae,
+        report.runtimes.join(", "),
+        report.train_seconds,
+        report.total_seconds
+    );
+    Ok(report)
+}
+
+/// Runs the evaluation `ev` of what `spec` deploys ([`evaluate`]) with a bar of the episodes
+/// (successes so far) and the periodic lines, and logs its summary.
+pub fn evaluate_shown(ev: &Evaluation, spec: &WorkerSpec) -> Result<EvalSummary> {
+    let bar = bar(
+        ev.episodes,
+        "{prefix} [{bar:30}] {pos}/{len} {msg} (ETA {eta})",
+    );
+    bar.set_prefix(format!("{} {}", ev.identity.task, ev.identity.plan));
+    let periodic = Periodic::new();
+    let summary = evaluate(
+        ev,
+        &|threads| open_worker(spec, threads),
+        &mut |_, done, ok| {
+            bar.set_position(done as u64);
+            bar.set_message(format!("{ok}/{done} succeeded"));
+            periodic.line(|| {
+                format!(
+                    "{} {}: {done} of {} episodes, {ok} succeeded",
+                    ev.identity.task, ev.identity.plan, ev.episodes
+                )
+            });
+        },
+    )?;
+    bar.finish_and_clear();
+    tracing::info!(
+        "{} {} ({}): success {}, operator time {:.1}% ({:.1} s per episode)",
+        summary.task,
+        summary.plan,
+        summary.monitor,
+        summary.success,
+        100.0 * summary.operator_fraction,
+        summary.operator_s
+    );
+    Ok(summary)
+}

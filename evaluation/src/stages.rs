@@ -1,0 +1,494 @@
+//! The method's steps as typed functions: the expert demonstrations, the adaptation round's
+//! manifest, the intervention segments, the memory and the calibration through a policy
+//! package's encoder. The command line's `sim demos`, `adapt plan`, `segments extract`,
+//! `memory build` and `calibrate` parse their options into these structs and call these
+//! functions, and so do `sim demo`'s stages ([`crate::demo`]); training is
+//! [`training::train`] and an evaluation [`crate::rollouts::evaluate`].
+//!
+//! Every function checks its inputs before it writes, and writes its output whole or not at
+//! all.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context as _, Result};
+use engine::memory::{BuildOptions, Dtype, Memory, MemorySummary};
+use engine::monitor::{Mode, Monitor, Thresholds};
+use engine::retrieval::{open_backend, BackendChoice, CpuOptions};
+use engine::trajectory::{Role, Trajectory};
+use engine::Config;
+use runtime::adapt::{Examples, Item, Manifest};
+use runtime::config::DeployConfig;
+use runtime::recording::encode::Keep;
+use runtime::recording::{expand_paths, Recording};
+use runtime::segments::{ExtractOptions, Extracted, Extraction};
+use sim::SimConfig;
+
+use crate::demos::DemoSet;
+use crate::CALIBRATION_EPISODES;
+
+/// Writes `bytes` to `path` whole or not at all (`fileio`: a temporary beside it, then a
+/// rename; only a regular file is replaced).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    fileio::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Expert demonstrations (`sim demos`): a training set `out/train` (episodes `first`,
+/// `first + 1`, ...) and a calibration set `out/calibration` (episodes from
+/// [`CALIBRATION_EPISODES`]: other layouts).
+#[derive(Debug, Clone)]
+pub struct Demonstrations {
+    /// The scene (task, seed, camera size; its perturbation applies to every episode).
+    pub scene: SimConfig,
+    /// Deployment config (`[runtime]` rates and time limit; `runtime.start` is forced to the
+    /// operator). `None`: the paper's values with the task's time limit.
+    pub config: Option<PathBuf>,
+    /// Successful training demonstrations to keep.
+    pub train: u64,
+    /// First episode index of the training set.
+    pub first_episode: u64,
+    /// Successful calibration demonstrations to keep.
+    pub calibration: u64,
+    /// Episodes per set to try at most (`None`: three times the number wanted).
+    pub max_attempts: Option<u64>,
+    /// Episodes recorded at once.
+    pub jobs: usize,
+    /// The output folder.
+    pub out: PathBuf,
+}
+
+/// One recorded set of [`Demonstrations`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordedSet {
+    /// `train` or `calibration`.
+    pub name: &'static str,
+    /// Its folder.
+    pub dir: PathBuf,
+    /// Demonstrations kept.
+    pub kept: u64,
+    /// Episodes tried.
+    pub tried: u64,
+}
+
+/// Records `d`'s sets; `progress(set, kept, wanted)` after each success. An error when a set
+/// has fewer successes than wanted within its attempts.
+pub fn record_demonstrations(
+    d: &Demonstrations,
+    progress: &(dyn Fn(&str, u64, u64) + Sync),
+) -> Result<Vec<RecordedSet>> {
+    if let sim::PerturbationPlan::Always(p) = d.scene.perturbation {
+        if !d.scene.task.perturbations().contains(&p) {
+            bail!(
+                "task {} has no perturbation {}",
+                d.scene.task.name(),
+                p.name()
+            );
+        }
+    }
+    let mut cfg = match &d.config {
+        Some(p) => DeployConfig::load(p)?,
+        None => {
+            let mut c = DeployConfig::parse("", "defaults")?;
+            c.runtime.time_limit_s = d.scene.task.time_limit_s();
+            c
+        }
+    };
+    cfg.runtime.start = runtime::config::Start::Operator;
+    let mut out = Vec::new();
+    for (name, wanted, first) in [
+        ("train", d.train, d.first_episode),
+        ("calibration", d.calibration, CALIBRATION_EPISODES),
+    ] {
+        if wanted == 0 {
+            continue;
+        }
+        let dir = d.out.join(name);
+        let set = DemoSet {
+            name,
+            dir: &dir,
+            wanted,
+            first,
+            attempts: d.max_attempts.unwrap_or(3 * wanted),
+        };
+        let (kept, tried) =
+            crate::demos::record(&d.scene, &cfg, &set, d.jobs, &|n| progress(name, n, wanted))?;
+        if kept < wanted {
+            bail!("{name}: only {kept} of {wanted} demonstrations succeeded in {tried} episodes");
+        }
+        out.push(RecordedSet {
+            name,
+            dir,
+            kept,
+            tried,
+        });
+    }
+    Ok(out)
+}
+
+/// The next adaptation round's manifest (`adapt plan`): D(k+1) = D(k) + the new segments,
+/// with the sampling weights of `runtime::adapt`.
+#[derive(Debug, Clone)]
+pub struct RoundPlan {
+    /// The manifest to write.
+    pub out: PathBuf,
+    /// The previous round's manifest (its trajectories are D(k)).
+    pub previous: Option<PathBuf>,
+    /// Recordings that form D(k) (with `previous`: added to it).
+    pub base: Vec<PathBuf>,
+    /// The new intervention segments.
+    pub segments: Vec<PathBuf>,
+    /// Sampling weight of D(k).
+    pub lambda_mix: f64,
+    /// What counts as an example.
+    pub examples: Examples,
+}
+
+impl RoundPlan {
+    /// A plan of the paper's weights (`lambda_mix` 2/3, every step an example).
+    pub fn new(out: PathBuf) -> RoundPlan {
+        RoundPlan {
+            out,
+            previous: None,
+            base: Vec::new(),
+            segments: Vec::new(),
+            lambda_mix: 2.0 / 3.0,
+            examples: Examples::EveryStep,
+        }
+    }
+}
+
+/// Writes `p.out` and returns it.
+pub fn plan_round(p: &RoundPlan) -> Result<Manifest> {
+    let (round, mut old) = match &p.previous {
+        Some(prev) => {
+            let m = Manifest::load(prev)?;
+            (m.round + 1, m.items())
+        }
+        None => (1, Vec::new()),
+    };
+    if p.previous.is_none() && p.base.is_empty() {
+        bail!("D(k) is empty: give a previous manifest or base recordings");
+    }
+    if !p.base.is_empty() {
+        for path in expand_paths(&p.base)? {
+            old.push(Item::read(&path)?);
+        }
+    }
+    let mut new = Vec::new();
+    if !p.segments.is_empty() {
+        for path in expand_paths(&p.segments)? {
+            new.push(Item::read(&path)?);
+        }
+    }
+    let m = runtime::adapt::plan(round, &old, &new, p.lambda_mix, p.examples)?;
+    write_atomic(&p.out, &m.to_json())?;
+    tracing::info!(
+        "wrote {} (round {}): D(k) {} trajectories, {} examples, weight {:.6}; new {} segments, {} examples, weight {:.6}",
+        p.out.display(),
+        m.round,
+        m.previous.trajectories,
+        m.previous.examples,
+        m.previous.weight,
+        m.new.trajectories,
+        m.new.examples,
+        m.new.weight
+    );
+    Ok(m)
+}
+
+/// The operator-controlled intervals of successful rollouts, cut into segment recordings
+/// (`segments extract`).
+#[derive(Debug, Clone)]
+pub struct SegmentCut {
+    /// The folder of the segment recordings (created if missing; files are never replaced).
+    pub out: PathBuf,
+    /// Rollout recordings (files or folders).
+    pub recordings: Vec<PathBuf>,
+    /// Intervals shorter than this many steps are left out.
+    pub min_steps: u64,
+}
+
+/// What [`extract_segments`] wrote.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SegmentTally {
+    /// Segments written.
+    pub segments: usize,
+    /// Their steps.
+    pub steps: u64,
+    /// Recordings read.
+    pub recordings: usize,
+}
+
+/// Cuts `c.recordings`' segments into `c.out`; `on_segment` for each one written.
+pub fn extract_segments(
+    c: &SegmentCut,
+    on_segment: &mut dyn FnMut(&Extracted) -> Result<()>,
+) -> Result<SegmentTally> {
+    let paths = expand_paths(&c.recordings)?;
+    let mut tally = SegmentTally {
+        segments: 0,
+        steps: 0,
+        recordings: paths.len(),
+    };
+    let options = ExtractOptions {
+        min_steps: c.min_steps,
+    };
+    for path in &paths {
+        let rec = Recording::open(path)?;
+        match runtime::segments::extract(&rec, &c.out, &options)? {
+            Extraction::Skipped(why) => {
+                tracing::info!("{}: no segments: {why}", path.display());
+            }
+            Extraction::Segments(segs) => {
+                for s in segs {
+                    tally.segments += 1;
+                    tally.steps += s.info.end_step - s.info.first_step;
+                    on_segment(&s)?;
+                }
+            }
+        }
+    }
+    tracing::info!(
+        "wrote {} segments ({} steps) from {} recordings into {}",
+        tally.segments,
+        tally.steps,
+        tally.recordings,
+        c.out.display()
+    );
+    Ok(tally)
+}
+
+/// Re-encodes recordings with a policy package (the memory's and the calibration's inputs):
+/// demonstrations and intervention segments only, successful ones only (the others are left
+/// out with a warning). `progress(done, total)` after each recording.
+pub fn encode_recordings(
+    package: &Path,
+    inputs: &[PathBuf],
+    keep: Keep,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Vec<Trajectory>> {
+    // Batch work, frame after frame: the runtime's workers may spin between frames.
+    let options = policy_adapters::LoadOptions {
+        spin: true,
+        ..Default::default()
+    };
+    let mut policy = policy_adapters::Policy::load(package, &options)
+        .with_context(|| format!("cannot load the policy package {}", package.display()))?;
+    let cameras = policy.config().cameras.clone();
+    // A frozen encoder embeds a frame alike in every package that shares it: reuse.
+    let cache_key = match keep {
+        Keep::Memory => training::run::encoder_key(package)?,
+        Keep::Proposals => None,
+    };
+    let paths = expand_paths(inputs)?;
+    let mut out = Vec::new();
+    for (i, p) in paths.iter().enumerate() {
+        let rec = Recording::open(p)?;
+        match rec.kind() {
+            runtime::recording::Kind::Rollout => bail!(
+                "{}: a rollout; only demonstrations and intervention segments (autointervene segments extract) are encoded",
+                p.display()
+            ),
+            _ if !rec.end.outcome.is_success() => {
+                tracing::warn!(
+                    "{}: ended {:?}, not in success: left out",
+                    p.display(),
+                    rec.end.outcome
+                );
+            }
+            _ => out.push(match &cache_key {
+                Some(k) => {
+                    runtime::recording::encode::encode_cached(&rec, &mut policy, &cameras, k)?
+                }
+                None => runtime::recording::encode::encode(&rec, &mut policy, &cameras, keep)?,
+            }),
+        }
+        progress(i + 1, paths.len());
+    }
+    if out.is_empty() {
+        bail!("no successful recording to encode");
+    }
+    Ok(out)
+}
+
+/// A memory of recordings re-encoded by a policy package (`memory build --policy`).
+#[derive(Debug, Clone)]
+pub struct PolicyMemory {
+    /// The engine's config (`monitor.views`, `monitor.chunk_steps`).
+    pub config: PathBuf,
+    /// The policy package whose encoder embeds the frames.
+    pub package: PathBuf,
+    /// Demonstrations and intervention segments (files or folders).
+    pub inputs: Vec<PathBuf>,
+    /// Embedding storage.
+    pub dtype: Dtype,
+    /// Entries per shard (`None`: the engine's default).
+    pub shard_entries: Option<u32>,
+    /// Also store the compact int8 tier.
+    pub compact: bool,
+    /// The memory file to write.
+    pub out: PathBuf,
+}
+
+/// Encodes `m.inputs` with `m.package` and writes the memory; `progress(done, total)` per
+/// recording encoded.
+pub fn build_policy_memory(
+    m: &PolicyMemory,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<MemorySummary> {
+    let config = Config::load(&m.config)?;
+    let encoded = encode_recordings(&m.package, &m.inputs, Keep::Memory, progress)?;
+    if let Some(t) = encoded.first() {
+        if t.views != config.monitor.views {
+            bail!(
+                "{}: the package gives C = {} views but monitor.views = {}; nothing written",
+                m.package.display(),
+                t.views,
+                config.monitor.views
+            );
+        }
+    }
+    let options = BuildOptions {
+        chunk_steps: config.monitor.chunk_steps,
+        dtype: m.dtype,
+        shard_entries: m.shard_entries,
+        compact: m.compact,
+    };
+    let memory = Memory::build(&encoded, options)?;
+    memory.save(&m.out)?;
+    let s = memory.summary();
+    tracing::info!(
+        "wrote {}: {} entries from {} recordings re-encoded by {} ({} bytes)",
+        m.out.display(),
+        s.entries,
+        encoded.len(),
+        m.package.display(),
+        s.bytes
+    );
+    Ok(s)
+}
+
+/// Where and how the retrieving steps search the memory.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Retrieval {
+    /// The backend.
+    pub backend: BackendChoice,
+    /// CPU worker threads (0: one per core).
+    pub threads: usize,
+    /// Only the entries of trajectories with this task label.
+    pub task: Option<String>,
+}
+
+/// Loads the config and the memory, checks them against each other and builds the monitor
+/// (`calibrate`, `replay`).
+pub fn open_monitor(
+    config: &Path,
+    memory: &Path,
+    retrieval: &Retrieval,
+    thresholds: Option<Thresholds>,
+    start: Mode,
+) -> Result<(Config, Arc<Memory>, Monitor)> {
+    let (config_path, memory_path) = (config, memory);
+    let config = Config::load(config_path)?;
+    let memory = Arc::new(Memory::open(memory_path)?);
+    config.check_memory(
+        &config_path.display().to_string(),
+        memory_path,
+        memory.views(),
+        memory.chunk_steps(),
+        memory.action_dim(),
+    )?;
+    let selected = open_backend(
+        retrieval.backend,
+        memory.clone(),
+        CpuOptions {
+            threads: retrieval.threads,
+            ..CpuOptions::default()
+        },
+    )?;
+    tracing::info!("retrieval: {}", selected.reason);
+    let mut monitor = Monitor::new(selected.backend, &config.monitor, thresholds, start)?;
+    if let Some(task) = &retrieval.task {
+        monitor.restrict_to_task(task)?;
+    }
+    Ok((config, memory, monitor))
+}
+
+/// Per-mode thresholds from held-out calibration trajectories (`calibrate`, SPEC section 7).
+#[derive(Debug, Clone)]
+pub struct Calibration {
+    /// The engine's config (monitor, schedule and calibration sections).
+    pub config: PathBuf,
+    /// The memory (the calibration trajectories must not be part of it).
+    pub memory: PathBuf,
+    /// Its search.
+    pub retrieval: Retrieval,
+    /// Recompute the proposals with this package: the inputs are then held-out demonstration
+    /// recordings, re-encoded and proposed on step by step.
+    pub policy: Option<PathBuf>,
+    /// Calibration trajectories with proposals (recordings with `policy`).
+    pub inputs: Vec<PathBuf>,
+    /// The thresholds JSON to write.
+    pub out: PathBuf,
+}
+
+/// Calibrates and writes `c.out`; `progress(done, total)` over both modes' passes.
+pub fn calibrate(c: &Calibration, progress: &mut dyn FnMut(usize, usize)) -> Result<Thresholds> {
+    let (config, memory, mut monitor) =
+        open_monitor(&c.config, &c.memory, &c.retrieval, None, Mode::Policy)?;
+    let trajectories = match &c.policy {
+        Some(package) => {
+            let ts = encode_recordings(package, &c.inputs, Keep::Proposals, &mut |_, _| {})?;
+            for t in &ts {
+                engine::replay::check_trajectory(t, &memory)?;
+            }
+            ts
+        }
+        None => load_queries(&engine::trajectory::expand_paths(&c.inputs)?, &memory)?,
+    };
+    for t in &trajectories {
+        if memory.trajectories().iter().any(|m| m.name == t.name) {
+            tracing::warn!(
+                "calibration trajectory {:?} has the name of a memory trajectory; calibration data must not be part of the memory",
+                t.name
+            );
+        }
+    }
+    let n = trajectories.len();
+    let thresholds =
+        engine::calibration::calibrate(&mut monitor, &config, &trajectories, &mut |mode, i| {
+            let done = match mode {
+                Mode::Policy => i,
+                Mode::Operator => n + i,
+            };
+            progress(done, 2 * n);
+        })?;
+    let mut json = serde_json::to_vec_pretty(&thresholds)?;
+    json.push(b'\n');
+    write_atomic(&c.out, &json)?;
+    tracing::info!(
+        "wrote {}: policy s >= {:.6}, r <= {:.6} ({} samples); operator s >= {:.6}, r <= {:.6} ({} samples)",
+        c.out.display(),
+        thresholds.policy.visual_support,
+        thresholds.policy.action_risk,
+        thresholds.policy.samples,
+        thresholds.operator.visual_support,
+        thresholds.operator.action_risk,
+        thresholds.operator.samples
+    );
+    Ok(thresholds)
+}
+
+/// Query trajectories (with proposals) checked against `memory`.
+pub fn load_queries(paths: &[PathBuf], memory: &Memory) -> Result<Vec<Trajectory>> {
+    let role = Role::Query {
+        chunk_steps: memory.chunk_steps(),
+    };
+    let mut out = Vec::with_capacity(paths.len());
+    for p in paths {
+        let t = Trajectory::load(p, role)?;
+        engine::replay::check_trajectory(&t, memory)?;
+        out.push(t);
+    }
+    Ok(out)
+}
