@@ -1,18 +1,12 @@
 //! `autointervene baseline fit`: the learned parts of the baseline handoff monitors
 //! (`engine::baselines`): LazyDAgger's safety classifier, RND-DAgger's predictor.
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use clap::{Args, Subcommand};
-use engine::baselines::{
-    Baseline, BaselineKind, LazyDaggerFit, LazyDaggerSettings, RndFit, RndSettings,
-};
-use engine::trajectory::{expand_paths, Role, Trajectory};
-use engine::Config;
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use runtime::recording::encode::Keep;
+use engine::baselines::{BaselineKind, LazyDaggerSettings, RndSettings};
+use evaluation::stages::{BaselineFit, BaselineSettings};
 
 /// `baseline` subcommands.
 #[derive(Debug, Subcommand)]
@@ -100,154 +94,59 @@ pub fn run(cmd: BaselineCmd) -> Result<()> {
     }
 }
 
-fn bar(len: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    if std::io::stderr().is_terminal() {
-        pb.set_style(
-            ProgressStyle::with_template(
-                "{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, ETA {eta})",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        pb.set_message(what.to_string());
-    } else {
-        pb.set_draw_target(ProgressDrawTarget::hidden());
-    }
-    pb
-}
-
 fn fit(a: FitArgs) -> Result<()> {
-    let config = Config::load(&a.config)?;
-    let role = match a.kind {
-        // Only the first proposed action is compared.
-        BaselineKind::LazyDagger => Role::Query { chunk_steps: 1 },
-        BaselineKind::Rnd => Role::Memory,
-    };
-    let loaded = match &a.policy {
-        Some(package) => {
-            let keep = match a.kind {
-                BaselineKind::LazyDagger => Keep::Proposals,
-                BaselineKind::Rnd => Keep::Memory,
-            };
-            let progress = bar(0, "encoding");
-            let t = evaluation::stages::encode_recordings(
-                package,
-                &a.trajectories,
-                keep,
-                &mut |done, total| {
-                    progress.set_length(total as u64);
-                    progress.set_position(done as u64);
-                },
-            )?;
-            progress.finish_and_clear();
-            t
-        }
-        None => {
-            let paths = expand_paths(&a.trajectories)?;
-            let mut out = Vec::with_capacity(paths.len());
-            for p in &paths {
-                out.push(Trajectory::load(p, role)?);
-            }
-            out
-        }
-    };
-    let mut trajectories = Vec::with_capacity(loaded.len());
-    for t in loaded {
-        let p = &t.path;
-        if t.views != config.monitor.views {
-            bail!(
-                "{}: C = {} views but {} sets monitor.views = {}",
-                p.display(),
-                t.views,
-                a.config.display(),
-                config.monitor.views
-            );
-        }
-        if a.kind == BaselineKind::LazyDagger {
-            config.check_action_dim(t.action_dim, &a.config.display().to_string())?;
-        }
-        trajectories.push(t);
-    }
-    let origin = || format!("fitting {} on {} trajectories", a.kind, trajectories.len());
-    let baseline = match a.kind {
+    let settings = match a.kind {
         BaselineKind::LazyDagger => {
-            let s = LazyDaggerSettings {
+            let d = LazyDaggerSettings::default();
+            BaselineSettings::LazyDagger(LazyDaggerSettings {
                 tau_sup: a.tau_sup,
                 tau_auto: a.tau_auto,
-                hidden: a
-                    .hidden
-                    .clone()
-                    .unwrap_or_else(|| LazyDaggerSettings::default().hidden),
-                steps: a.steps.unwrap_or(LazyDaggerSettings::default().steps),
+                hidden: a.hidden.clone().unwrap_or(d.hidden),
+                steps: a.steps.unwrap_or(d.steps),
                 batch: a.batch,
                 lr: a.lr,
                 seed: a.seed,
-                standardize: a
-                    .standardize
-                    .unwrap_or(LazyDaggerSettings::default().standardize),
+                standardize: a.standardize.unwrap_or(d.standardize),
                 max_action_lag: a.max_action_lag,
-            };
-            let pb = bar(s.steps as u64, "lazydagger classifier");
-            let f = LazyDaggerFit::fit_with_progress(&trajectories, &s, &mut |step, loss| {
-                if step % 25 == 0 {
-                    pb.set_position(step as u64);
-                    pb.set_message(format!("lazydagger classifier (BCE {loss:.4})"));
-                }
             })
-            .with_context(origin)?;
-            pb.finish_and_clear();
-            tracing::info!(
-                "lazydagger: {} steps, safety threshold {:.6} (tau_sup {} x sum of squared ranges), {:.1}% unsafe, training accuracy {:.1}%",
-                f.samples,
-                f.safety_threshold,
-                s.tau_sup,
-                100.0 * f.unsafe_fraction,
-                100.0 * f.train_accuracy
-            );
-            if f.unsafe_fraction == 0.0 || f.unsafe_fraction == 1.0 {
-                tracing::warn!(
-                    "every training step has the same label: the classifier cannot separate anything (use demonstrations the policy was not trained on, or another tau_sup)"
-                );
-            }
-            Baseline::LazyDagger(f)
         }
         BaselineKind::Rnd => {
-            let s = RndSettings {
-                hidden: a
-                    .hidden
-                    .clone()
-                    .unwrap_or_else(|| RndSettings::default().hidden),
+            let d = RndSettings::default();
+            BaselineSettings::Rnd(RndSettings {
+                hidden: a.hidden.clone().unwrap_or(d.hidden),
                 out_dim: a.out_dim,
-                steps: a.steps.unwrap_or(RndSettings::default().steps),
+                steps: a.steps.unwrap_or(d.steps),
                 batch: a.batch,
                 lr: a.lr,
                 seed: a.seed,
-                standardize: a.standardize.unwrap_or(RndSettings::default().standardize),
+                standardize: a.standardize.unwrap_or(d.standardize),
                 lambda_multiple: a.lambda_multiple,
                 dwell: a.dwell,
-            };
-            let pb = bar(s.steps as u64, "rnd predictor");
-            let f = RndFit::fit_with_progress(&trajectories, &s, &mut |step, loss| {
-                if step % 25 == 0 {
-                    pb.set_position(step as u64);
-                    pb.set_message(format!("rnd predictor (mean m {loss:.3e})"));
-                }
             })
-            .with_context(origin)?;
-            pb.finish_and_clear();
-            tracing::info!(
-                "rnd: {} steps, mean training score {:.6e}, lambda {:.6e} ({} x), W_rec {}",
-                f.samples,
-                f.mean_score,
-                f.lambda(),
-                s.lambda_multiple,
-                s.dwell
-            );
-            Baseline::Rnd(f)
         }
     };
-    baseline.save(&a.out)?;
-    tracing::info!("wrote {}", a.out.display());
+    let pb = evaluation::progress::bar(
+        0,
+        "{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, ETA {eta})",
+    );
+    let kind = a.kind;
+    evaluation::stages::fit_baseline(
+        &BaselineFit {
+            config: a.config,
+            inputs: a.trajectories,
+            policy: a.policy,
+            settings,
+            out: a.out,
+        },
+        &mut |step, steps, loss| {
+            pb.set_length(steps as u64);
+            pb.set_position(step as u64);
+            pb.set_message(match kind {
+                BaselineKind::LazyDagger => format!("lazydagger classifier (BCE {loss:.4})"),
+                BaselineKind::Rnd => format!("rnd predictor (mean m {loss:.3e})"),
+            });
+        },
+    )?;
+    pb.finish_and_clear();
     Ok(())
 }

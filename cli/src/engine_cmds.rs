@@ -4,12 +4,11 @@
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
 use engine::memory::{BuildOptions, Dtype, Memory};
-use engine::monitor::{HandoffMonitor as _, Mode, Monitor, Thresholds};
+use engine::monitor::Mode;
 use engine::retrieval::BackendChoice;
 use engine::trajectory::{expand_paths, Role, Trajectory};
 use engine::Config;
@@ -345,16 +344,6 @@ impl RetrievalArgs {
     }
 }
 
-fn open_monitor(
-    config: &Path,
-    memory: &Path,
-    retrieval: &RetrievalArgs,
-    thresholds: Option<Thresholds>,
-    start: Mode,
-) -> Result<(Config, Arc<Memory>, Monitor)> {
-    evaluation::stages::open_monitor(config, memory, &retrieval.retrieval(), thresholds, start)
-}
-
 pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     let progress = bar(0, "calibrating");
     evaluation::stages::calibrate(
@@ -375,109 +364,25 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     Ok(())
 }
 
-/// Whether `path` is an MCAP file (by its magic), i.e. a recording rather than a trajectory.
-fn is_recording(path: &Path) -> bool {
-    let mut magic = [0u8; 8];
-    fileio::open_input(path)
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
-        .is_ok()
-        && &magic == b"\x89MCAP0\r\n"
-}
-
-fn replay_recording(args: ReplayArgs) -> Result<()> {
-    let rec = runtime::recording::Recording::open(&args.trajectory)?;
-    let start = args.start.unwrap_or(match rec.start.start {
-        robot::rig::Authority::Policy => Mode::Policy,
-        robot::rig::Authority::Operator => Mode::Operator,
-    });
-    let thresholds = Thresholds::load(&args.thresholds)?;
-    let (_config, memory, mut monitor) = open_monitor(
-        &args.config,
-        &args.memory,
-        &args.retrieval,
-        Some(thresholds),
-        start,
-    )?;
-    monitor.set_switching(!args.forced);
-    let mut query = monitor.new_query();
-    let stdout = std::io::stdout().lock();
-    let mut out = std::io::BufWriter::new(stdout);
-    let mut write_error: Option<std::io::Error> = None;
-    runtime::recording::replay::replay(
-        &mut monitor,
-        &memory,
-        &rec,
-        start,
-        !args.free,
-        &mut query,
-        &mut |_, e| {
-            if write_error.is_none() {
-                let event = engine::replay::Event::new(e, &memory);
-                let line = serde_json::to_string(&event).expect("events serialise");
-                if let Err(err) = writeln!(out, "{line}") {
-                    write_error = Some(err);
-                }
-            }
-        },
-    )?;
-    if let Some(err) = write_error {
-        return Err(err).context("cannot write to stdout");
-    }
-    out.flush().context("cannot write to stdout")?;
-    Ok(())
-}
-
 pub fn replay(args: ReplayArgs) -> Result<()> {
-    if is_recording(&args.trajectory) {
-        return replay_recording(args);
-    }
-    let Some(start) = args.start else {
-        bail!(
-            "{}: --start policy|operator is required to replay a trajectory file",
-            args.trajectory.display()
-        );
-    };
-    if args.free {
-        bail!("--free applies to recordings only");
-    }
-    let thresholds = Thresholds::load(&args.thresholds)?;
-    let (config, memory, mut monitor) = open_monitor(
-        &args.config,
-        &args.memory,
-        &args.retrieval,
-        Some(thresholds),
-        start,
-    )?;
-    monitor.set_switching(!args.forced);
-    let trajectory =
-        evaluation::stages::load_queries(std::slice::from_ref(&args.trajectory), &memory)?
-            .remove(0);
-    let mut query = monitor.new_query();
-    let stdout = std::io::stdout().lock();
-    let mut out = std::io::BufWriter::new(stdout);
-    let mut write_error: Option<std::io::Error> = None;
-    engine::replay::replay(
-        &mut monitor,
-        &memory,
-        &trajectory,
-        &config.schedule,
-        start,
-        &mut query,
-        &mut |e| {
-            if write_error.is_none() {
-                let event = engine::replay::Event::new(e, &memory);
-                let line = serde_json::to_string(&event).expect("events serialise");
-                if let Err(err) = writeln!(out, "{line}") {
-                    write_error = Some(err);
-                }
-            }
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    evaluation::stages::replay(
+        &evaluation::stages::Replay {
+            config: args.config,
+            memory: args.memory,
+            thresholds: args.thresholds,
+            retrieval: args.retrieval.retrieval(),
+            start: args.start,
+            forced: args.forced,
+            free: args.free,
+            input: args.trajectory,
+        },
+        &mut |event| {
+            let line = serde_json::to_string(event).expect("events serialise");
+            writeln!(out, "{line}")
         },
     )?;
-    if let Some(err) = write_error {
-        return Err(err).context("cannot write to stdout");
-    }
     out.flush().context("cannot write to stdout")?;
-    debug_assert_eq!(monitor.authority(), monitor.last().authority);
     Ok(())
 }
 

@@ -562,6 +562,9 @@ struct Runner {
     start: std::time::Instant,
     progress: Progress,
     out: PathBuf,
+    /// The whole run's bar on a terminal: stages done of the plan's, the estimate of the time
+    /// left.
+    bar: indicatif::ProgressBar,
 }
 
 /// One finished stage, a line of `DIR/stages.jsonl`.
@@ -585,8 +588,12 @@ impl Runner {
         self.seen += 1;
         let (k, n) = (self.seen, self.planned.max(self.seen));
         let (cost, units) = work.cost();
+        self.bar.set_length(n as u64);
+        self.bar.set_position(k as u64 - 1);
+        self.bar.set_message(format!("[{name}]"));
         if done.exists() {
             self.progress.skipped[cost.index()] += units;
+            self.bar.set_position(k as u64);
             tracing::info!(
                 "stage {k} of {n}: [{name}] done earlier ({})",
                 done.display()
@@ -604,6 +611,8 @@ impl Runner {
         let seconds = t.elapsed().as_secs_f64();
         self.progress.ran[cost.index()] += units;
         self.progress.seconds[cost.index()] += seconds;
+        self.bar.set_position(k as u64);
+        self.bar.set_message(self.progress.eta());
         tracing::info!(
             "stage {k} of {n}: [{name}] finished in {} (run time {}, {})",
             minutes(t.elapsed()),
@@ -1046,6 +1055,10 @@ pub fn run(a: &DemoOptions) -> Result<Vec<Row>> {
         start: std::time::Instant::now(),
         progress: Progress::plan(&plan, a.tasks.len()),
         out: a.out.clone(),
+        bar: crate::progress::bar(
+            (planned_stages(&plan) * a.tasks.len()) as u64,
+            "sim demo [{bar:30}] {pos}/{len} stages, {elapsed} {msg}",
+        ),
     });
     let mut rows = Vec::new();
     for &task in &a.tasks {
@@ -1136,6 +1149,7 @@ pub fn run(a: &DemoOptions) -> Result<Vec<Row>> {
         rows.extend(t.run()?);
         write_results(a, &plan, &rows)?;
     }
+    runner.borrow().bar.finish_and_clear();
     Ok(rows)
 }
 

@@ -3,11 +3,11 @@
 //! and `sim demos` and `sim demo`'s stages show their steps through here.
 
 use std::io::IsTerminal as _;
-use std::sync::Mutex;
+use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 use anyhow::{Context as _, Result};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use training::{Event, Report, TrainOptions};
 
 use crate::open::{open_worker, WorkerSpec};
@@ -19,12 +19,23 @@ pub fn on_terminal() -> bool {
     std::io::stderr().is_terminal()
 }
 
-/// A bar of `len` units in `template` (indicatif's), drawn only on a terminal.
+/// The process's bars, drawn together on the terminal (a whole run's bar above the bar of
+/// the step it is in).
+fn multi() -> &'static MultiProgress {
+    static MULTI: OnceLock<MultiProgress> = OnceLock::new();
+    MULTI.get_or_init(MultiProgress::new)
+}
+
+/// A bar of `len` units in `template` (indicatif's), drawn only on a terminal, below the bars
+/// already shown.
 pub fn bar(len: u64, template: &str) -> ProgressBar {
-    let bar = ProgressBar::new(len);
-    if !on_terminal() {
+    let bar = if on_terminal() {
+        multi().add(ProgressBar::new(len))
+    } else {
+        let bar = ProgressBar::new(len);
         bar.set_draw_target(ProgressDrawTarget::hidden());
-    }
+        bar
+    };
     bar.set_style(
         ProgressStyle::with_template(template)
             .expect("valid template")

@@ -492,3 +492,221 @@ pub fn load_queries(paths: &[PathBuf], memory: &Memory) -> Result<Vec<Trajectory
     }
     Ok(out)
 }
+
+/// A baseline monitor's learned part to fit (`baseline fit`).
+#[derive(Debug, Clone)]
+pub enum BaselineSettings {
+    /// LazyDAgger's safety classifier.
+    LazyDagger(engine::baselines::LazyDaggerSettings),
+    /// RND-DAgger's predictor.
+    Rnd(engine::baselines::RndSettings),
+}
+
+/// `baseline fit`: a baseline's learned part, fitted on demonstrations.
+#[derive(Debug, Clone)]
+pub struct BaselineFit {
+    /// The engine's config (`monitor.views`, the action groups).
+    pub config: PathBuf,
+    /// Trajectories (with `policy`: recordings, re-encoded by its encoder).
+    pub inputs: Vec<PathBuf>,
+    /// The policy package whose proposals (LazyDAgger) or embeddings (RND) are fitted.
+    pub policy: Option<PathBuf>,
+    /// Which baseline and its settings.
+    pub settings: BaselineSettings,
+    /// The baseline file to write.
+    pub out: PathBuf,
+}
+
+/// Fits `f` and writes `f.out`; `progress(step, steps, loss)` every 25 optimiser steps.
+pub fn fit_baseline(
+    f: &BaselineFit,
+    progress: &mut dyn FnMut(usize, usize, f64),
+) -> Result<engine::baselines::Baseline> {
+    use engine::baselines::{Baseline, BaselineKind, LazyDaggerFit, RndFit};
+    let config = Config::load(&f.config)?;
+    let kind = match f.settings {
+        BaselineSettings::LazyDagger(_) => BaselineKind::LazyDagger,
+        BaselineSettings::Rnd(_) => BaselineKind::Rnd,
+    };
+    let loaded = match &f.policy {
+        Some(package) => {
+            let keep = match kind {
+                BaselineKind::LazyDagger => Keep::Proposals,
+                BaselineKind::Rnd => Keep::Memory,
+            };
+            encode_recordings(package, &f.inputs, keep, &mut |_, _| {})?
+        }
+        None => {
+            let role = match kind {
+                // Only the first proposed action is compared.
+                BaselineKind::LazyDagger => Role::Query { chunk_steps: 1 },
+                BaselineKind::Rnd => Role::Memory,
+            };
+            let paths = engine::trajectory::expand_paths(&f.inputs)?;
+            let mut out = Vec::with_capacity(paths.len());
+            for p in &paths {
+                out.push(Trajectory::load(p, role)?);
+            }
+            out
+        }
+    };
+    for t in &loaded {
+        if t.views != config.monitor.views {
+            bail!(
+                "{}: C = {} views but {} sets monitor.views = {}",
+                t.path.display(),
+                t.views,
+                f.config.display(),
+                config.monitor.views
+            );
+        }
+        if kind == BaselineKind::LazyDagger {
+            config.check_action_dim(t.action_dim, &f.config.display().to_string())?;
+        }
+    }
+    let origin = || format!("fitting {kind} on {} trajectories", loaded.len());
+    let baseline = match &f.settings {
+        BaselineSettings::LazyDagger(s) => {
+            let fit = LazyDaggerFit::fit_with_progress(&loaded, s, &mut |step, loss| {
+                if step % 25 == 0 {
+                    progress(step, s.steps, loss);
+                }
+            })
+            .with_context(origin)?;
+            tracing::info!(
+                "lazydagger: {} steps, safety threshold {:.6} (tau_sup {} x sum of squared ranges), {:.1}% unsafe, training accuracy {:.1}%",
+                fit.samples,
+                fit.safety_threshold,
+                s.tau_sup,
+                100.0 * fit.unsafe_fraction,
+                100.0 * fit.train_accuracy
+            );
+            if fit.unsafe_fraction == 0.0 || fit.unsafe_fraction == 1.0 {
+                tracing::warn!(
+                    "every training step has the same label: the classifier cannot separate anything (use demonstrations the policy was not trained on, or another tau_sup)"
+                );
+            }
+            Baseline::LazyDagger(fit)
+        }
+        BaselineSettings::Rnd(s) => {
+            let fit = RndFit::fit_with_progress(&loaded, s, &mut |step, loss| {
+                if step % 25 == 0 {
+                    progress(step, s.steps, loss);
+                }
+            })
+            .with_context(origin)?;
+            tracing::info!(
+                "rnd: {} steps, mean training score {:.6e}, lambda {:.6e} ({} x), W_rec {}",
+                fit.samples,
+                fit.mean_score,
+                fit.lambda(),
+                s.lambda_multiple,
+                s.dwell
+            );
+            Baseline::Rnd(fit)
+        }
+    };
+    baseline.save(&f.out)?;
+    tracing::info!("wrote {}", f.out.display());
+    Ok(baseline)
+}
+
+/// `replay`: recorded proposals or a trajectory file through a fresh monitor.
+#[derive(Debug, Clone)]
+pub struct Replay {
+    /// The engine's config.
+    pub config: PathBuf,
+    /// The memory.
+    pub memory: PathBuf,
+    /// The calibrated thresholds.
+    pub thresholds: PathBuf,
+    /// Its search.
+    pub retrieval: Retrieval,
+    /// Who controls at the first step (required for a trajectory file; a recording's default
+    /// is the authority it started with).
+    pub start: Option<Mode>,
+    /// Switching off (the counters still count).
+    pub forced: bool,
+    /// Recordings only: the replayed decisions set the next evaluation's mode, instead of each
+    /// evaluation's recorded mode.
+    pub free: bool,
+    /// A trajectory file (replayed on the SPEC's schedule) or a recording (`.mcap`, whose
+    /// proposals are evaluated at its evaluation steps).
+    pub input: PathBuf,
+}
+
+/// Whether `path` is an MCAP file (by its magic), i.e. a recording rather than a trajectory.
+pub fn is_recording(path: &Path) -> bool {
+    let mut magic = [0u8; 8];
+    fileio::open_input(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
+        .is_ok()
+        && &magic == b"\x89MCAP0\r\n"
+}
+
+/// Replays `r`, one [`engine::replay::Event`] per evaluation to `on_event`; the first error
+/// `on_event` returns ends the replay's output (the replay itself runs to its end).
+pub fn replay(
+    r: &Replay,
+    on_event: &mut dyn FnMut(&engine::replay::Event) -> std::io::Result<()>,
+) -> Result<()> {
+    let recording = if is_recording(&r.input) {
+        Some(Recording::open(&r.input)?)
+    } else {
+        None
+    };
+    let start = match (&recording, r.start) {
+        (_, Some(s)) => s,
+        (Some(rec), None) => match rec.start.start {
+            robot::rig::Authority::Policy => Mode::Policy,
+            robot::rig::Authority::Operator => Mode::Operator,
+        },
+        (None, None) => bail!(
+            "{}: --start policy|operator is required to replay a trajectory file",
+            r.input.display()
+        ),
+    };
+    if r.free && recording.is_none() {
+        bail!("--free applies to recordings only");
+    }
+    let thresholds = Thresholds::load(&r.thresholds)?;
+    let (config, memory, mut monitor) =
+        open_monitor(&r.config, &r.memory, &r.retrieval, Some(thresholds), start)?;
+    monitor.set_switching(!r.forced);
+    let mut query = monitor.new_query();
+    let mut write_error: Option<std::io::Error> = None;
+    let mut emit = |e: &engine::monitor::Evaluation| {
+        if write_error.is_none() {
+            if let Err(err) = on_event(&engine::replay::Event::new(e, &memory)) {
+                write_error = Some(err);
+            }
+        }
+    };
+    match &recording {
+        Some(rec) => runtime::recording::replay::replay(
+            &mut monitor,
+            &memory,
+            rec,
+            start,
+            !r.free,
+            &mut query,
+            &mut |_, e| emit(e),
+        )?,
+        None => {
+            let trajectory = load_queries(std::slice::from_ref(&r.input), &memory)?.remove(0);
+            engine::replay::replay(
+                &mut monitor,
+                &memory,
+                &trajectory,
+                &config.schedule,
+                start,
+                &mut query,
+                &mut |e| emit(e),
+            )?;
+        }
+    }
+    if let Some(err) = write_error {
+        return Err(err).context("cannot write the replay's events");
+    }
+    Ok(())
+}
