@@ -3,7 +3,7 @@
 //! Parsing and wiring only: every computation is an `engine` (or `bench`) call.
 
 use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand};
@@ -12,7 +12,7 @@ use engine::monitor::Mode;
 use engine::retrieval::BackendChoice;
 use engine::trajectory::{expand_paths, Role, Trajectory};
 use engine::Config;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 
 /// `autointervene memory ...`
 #[derive(Debug, Subcommand)]
@@ -174,21 +174,11 @@ fn parse_mode(s: &str) -> Result<Mode, String> {
     s.parse()
 }
 
+/// A bar named `what` (drawn on a terminal only).
 fn bar(len: usize, what: &str) -> ProgressBar {
-    let b = ProgressBar::new(len as u64);
-    b.set_style(
-        ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} ({eta})")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
+    let b = evaluation::progress::bar(len as u64, "{msg:>12} [{bar:30}] {pos}/{len} ({eta})");
     b.set_message(what.to_string());
     b
-}
-
-/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
-/// Only a regular file is replaced; see `fileio`.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    fileio::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
 pub fn memory(cmd: MemoryCmd) -> Result<()> {
@@ -396,7 +386,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         if let Some(path) = &args.options.json {
             let mut json = serde_json::to_vec_pretty(&t)?;
             json.push(b'\n');
-            write_atomic(path, &json)?;
+            evaluation::stages::write_atomic(path, &json)?;
         }
         return Ok(());
     }
@@ -406,7 +396,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     if let Some(path) = &args.options.json {
         let mut json = serde_json::to_vec_pretty(&report)?;
         json.push(b'\n');
-        write_atomic(path, &json)?;
+        evaluation::stages::write_atomic(path, &json)?;
     }
     Ok(())
 }

@@ -393,12 +393,6 @@ fn eval(a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// Writes `bytes` to `path` whole or not at all (`fileio`: a temporary beside it, then a
-/// rename; only a regular file is replaced).
-fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
-    fileio::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
-}
-
 fn render(a: RenderArgs) -> Result<()> {
     a.scene.check()?;
     let names = sim::camera::CAMERA_NAMES;
@@ -439,7 +433,7 @@ fn render(a: RenderArgs) -> Result<()> {
         None => sim::snapshot::side_by_side(&frames)?,
     };
     let bytes = sim::snapshot::png(w, h, &rgb)?;
-    write_atomic(&a.out, &bytes)?;
+    evaluation::stages::write_atomic(&a.out, &bytes)?;
     tracing::info!(
         "{}: {} {w}x{h} at step {reached} of episode {} ({})",
         a.out.display(),

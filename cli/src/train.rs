@@ -122,11 +122,7 @@ fn parse_backbone(s: &str) -> Result<Backbone, String> {
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s
-        .split_once('x')
-        .ok_or_else(|| format!("`{s}` is not HxW"))?;
-    let p = |v: &str| v.parse::<usize>().map_err(|e| format!("`{s}`: {e}"));
-    Ok((p(h)?, p(w)?))
+    evaluation::demo::parse_image(s).map_err(|e| e.to_string())
 }
 
 /// Runs `train`.

@@ -997,8 +997,8 @@ impl Task<'_> {
     }
 }
 
-/// `HxW` as (height, width).
-fn parse_image(s: &str) -> Result<(usize, usize)> {
+/// `HxW` as (height, width) (`train --image`, `sim demo --image`).
+pub fn parse_image(s: &str) -> Result<(usize, usize)> {
     s.split_once('x')
         .and_then(|(h, w)| Some((h.parse().ok()?, w.parse().ok()?)))
         .filter(|&(h, w)| h > 0 && w > 0)
