@@ -18,7 +18,7 @@ fi
 have=$(.venv/bin/python -c 'import importlib.metadata as m; print("mujoco==" + m.version("mujoco"))' 2>/dev/null || true)
 if [ "$have" != "$want" ]; then
   echo "== pip install $want"
-  .venv/bin/python -m pip install -q "$want"
+  .venv/bin/python -m pip install -q --no-cache-dir "$want"
 fi
 _mj=$(ls .venv/lib/python3*/site-packages/mujoco/libmujoco.so.* 2>/dev/null | head -n 1)
 if [ -z "$_mj" ]; then

@@ -15,7 +15,7 @@ cd "$(dirname "$0")/.."
 echo "== python: maturin build ($(date +%T))"
 rm -rf target/wheels
 .venv/bin/maturin build --quiet --strip -m python/Cargo.toml -o target/wheels
-.venv/bin/python -m pip install -q --force-reinstall --no-deps target/wheels/autointervene-*.whl
+.venv/bin/python -m pip install -q --no-cache-dir --force-reinstall --no-deps target/wheels/autointervene-*.whl
 echo "== python: pytest ($(date +%T))"
 [ -x target/debug/autointervene ] || cargo build -q --bin autointervene
 AUTOINTERVENE_BIN="${AUTOINTERVENE_BIN:-$PWD/target/debug/autointervene}" \
