@@ -22,7 +22,7 @@ pub enum BaselineCmd {
 #[derive(Debug, Args)]
 pub struct FitArgs {
     /// lazydagger or rnd.
-    #[arg(long, value_parser = parse_kind)]
+    #[arg(long)]
     kind: BaselineKind,
     /// The engine configuration (its monitor.views and action groups are checked against the
     /// trajectories).
@@ -81,10 +81,6 @@ pub struct FitArgs {
     /// opened; the benchmark runs 5 and 30).
     #[arg(long, default_value_t = 5)]
     dwell: usize,
-}
-
-fn parse_kind(s: &str) -> Result<BaselineKind, String> {
-    s.parse()
 }
 
 /// Runs a `baseline` subcommand.

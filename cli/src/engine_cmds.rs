@@ -5,13 +5,11 @@
 use std::io::Write as _;
 use std::path::PathBuf;
 
-use anyhow::{bail, Context as _, Result};
+use anyhow::{Context as _, Result};
 use clap::{Args, Subcommand};
-use engine::memory::{BuildOptions, Dtype, Memory};
+use engine::memory::{Dtype, Memory};
 use engine::monitor::Mode;
 use engine::retrieval::BackendChoice;
-use engine::trajectory::{expand_paths, Role, Trajectory};
-use engine::Config;
 use indicatif::ProgressBar;
 
 /// `autointervene memory ...`
@@ -30,7 +28,7 @@ pub enum MemoryCmd {
         #[arg(long, value_name = "MEM")]
         out: PathBuf,
         /// Embedding storage: f32 (exact) or f16 (half the bytes, scores within 1e-3).
-        #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+        #[arg(long, default_value = "f32")]
         dtype: Dtype,
         /// Entries per shard (default 2^18, capped so a shard's view block stays under 1 GiB).
         #[arg(long, value_name = "N")]
@@ -77,7 +75,7 @@ pub enum MemoryCmd {
 #[derive(Debug, Args)]
 pub struct RetrievalArgs {
     /// Retrieval backend: `auto` (a hardware GPU when present, else the CPU), `gpu` or `cpu`.
-    #[arg(long, default_value = "auto", value_parser = parse_backend)]
+    #[arg(long, default_value = "auto")]
     pub backend: BackendChoice,
     /// CPU worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
@@ -128,7 +126,7 @@ pub struct ReplayArgs {
     pub thresholds: PathBuf,
     /// Who controls the robot at the first recorded step (required for a trajectory file; a
     /// recording's default is the authority it started with).
-    #[arg(long, value_parser = parse_mode)]
+    #[arg(long)]
     pub start: Option<Mode>,
     /// Disable authority switching (counters still count).
     #[arg(long)]
@@ -164,21 +162,19 @@ pub struct BenchArgs {
     pub loop_seconds: f64,
 }
 
-fn parse_dtype(s: &str) -> Result<Dtype, String> {
-    s.parse()
-}
-fn parse_backend(s: &str) -> Result<BackendChoice, String> {
-    s.parse()
-}
-fn parse_mode(s: &str) -> Result<Mode, String> {
-    s.parse()
-}
-
 /// A bar named `what` (drawn on a terminal only).
 fn bar(len: usize, what: &str) -> ProgressBar {
     let b = evaluation::progress::bar(len as u64, "{msg:>12} [{bar:30}] {pos}/{len} ({eta})");
     b.set_message(what.to_string());
     b
+}
+
+/// `progress(done, total)` drawn on `bar`.
+fn show(bar: &ProgressBar) -> impl FnMut(usize, usize) + '_ {
+    |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    }
 }
 
 pub fn memory(cmd: MemoryCmd) -> Result<()> {
@@ -188,76 +184,45 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             out,
             dtype,
             shard_entries,
-            compact_tier,
-            policy: Some(package),
-            trajectories,
+            compact_tier: compact,
+            policy,
+            trajectories: inputs,
         } => {
-            let progress = bar(0, "encoding");
-            evaluation::stages::build_policy_memory(
-                &evaluation::stages::PolicyMemory {
-                    config,
-                    package,
-                    inputs: trajectories,
-                    dtype,
-                    shard_entries,
-                    compact: compact_tier,
-                    out,
+            use evaluation::stages::{PolicyMemory, TrajectoryMemory};
+            let progress = bar(
+                0,
+                if policy.is_some() {
+                    "encoding"
+                } else {
+                    "building"
                 },
-                &mut |done, total| {
-                    progress.set_length(total as u64);
-                    progress.set_position(done as u64);
-                },
-            )?;
-            progress.finish_and_clear();
-            Ok(())
-        }
-        MemoryCmd::Build {
-            config,
-            out,
-            dtype,
-            shard_entries,
-            compact_tier,
-            policy: None,
-            trajectories,
-        } => {
-            let config_path = config;
-            let config = Config::load(&config_path)?;
-            let paths = expand_paths(&trajectories)?;
-            // Every file must agree with the first on C (the build checks that); the first
-            // must agree with the config, checked before anything is written.
-            let (shape, _) = Trajectory::inspect(&paths[0], Role::Memory)?;
-            if let Some(a) = shape.action_dim {
-                // Groups beyond A would only fail later, at calibrate or replay.
-                config.check_action_dim(a, &config_path.display().to_string())?;
-            }
-            if shape.views != config.monitor.views {
-                bail!(
-                    "{}: C = {} views but monitor.views = {}; nothing written",
-                    paths[0].display(),
-                    shape.views,
-                    config.monitor.views
-                );
-            }
-            let progress = bar(paths.len(), "building");
-            let summary = Memory::build_file(
-                &paths,
-                BuildOptions {
-                    chunk_steps: config.monitor.chunk_steps,
-                    dtype,
-                    shard_entries,
-                    compact: compact_tier,
-                },
-                &out,
-                &mut |n| progress.set_position(n as u64),
-            )?;
-            progress.finish_and_clear();
-            tracing::info!(
-                "wrote {}: {} entries from {} trajectories ({} bytes)",
-                out.display(),
-                summary.entries,
-                summary.trajectories,
-                summary.bytes
             );
+            match policy {
+                Some(package) => evaluation::stages::build_policy_memory(
+                    &PolicyMemory {
+                        config,
+                        package,
+                        inputs,
+                        dtype,
+                        shard_entries,
+                        compact,
+                        out,
+                    },
+                    &mut show(&progress),
+                )?,
+                None => evaluation::stages::build_memory(
+                    &TrajectoryMemory {
+                        config,
+                        inputs,
+                        dtype,
+                        shard_entries,
+                        compact,
+                        out,
+                    },
+                    &mut show(&progress),
+                )?,
+            };
+            progress.finish_and_clear();
             Ok(())
         }
         MemoryCmd::Append {
@@ -265,20 +230,14 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             out,
             trajectories,
         } => {
-            let base = Memory::open(&memory)?;
-            let paths = expand_paths(&trajectories)?;
-            let out = out.unwrap_or_else(|| memory.clone());
-            let progress = bar(paths.len(), "appending");
-            let summary =
-                base.append_file(&paths, &out, &mut |n| progress.set_position(n as u64))?;
+            let progress = bar(0, "appending");
+            evaluation::stages::append_memory(
+                &memory,
+                &trajectories,
+                out.as_deref(),
+                &mut show(&progress),
+            )?;
             progress.finish_and_clear();
-            tracing::info!(
-                "wrote {}: {} entries ({} new) from {} trajectories",
-                out.display(),
-                summary.entries,
-                summary.entries - base.len() as u64,
-                summary.trajectories
-            );
             Ok(())
         }
         MemoryCmd::Info { memory, json } => {
@@ -289,35 +248,7 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
                 serde_json::to_writer(&mut stdout, &s)?;
                 writeln!(stdout)?;
             } else {
-                writeln!(stdout, "file          {}", memory.display())?;
-                writeln!(stdout, "entries       {}", s.entries)?;
-                writeln!(stdout, "trajectories  {}", s.trajectories)?;
-                writeln!(stdout, "views (C)     {}", s.views)?;
-                writeln!(stdout, "dim (D)       {}", s.dim)?;
-                writeln!(stdout, "chunk (H_r)   {}", s.chunk_steps)?;
-                writeln!(stdout, "actions (A)   {}", s.action_dim)?;
-                writeln!(stdout, "dtype         {}", s.dtype)?;
-                writeln!(
-                    stdout,
-                    "compact tier  {}",
-                    if s.compact { "int8" } else { "none" }
-                )?;
-                writeln!(stdout, "bytes         {}", s.bytes)?;
-                writeln!(
-                    stdout,
-                    "shards        {} of {} entries",
-                    s.shards, s.shard_entries
-                )?;
-                for (task, n) in &s.tasks {
-                    writeln!(
-                        stdout,
-                        "task          {}: {} entries",
-                        task.as_deref().unwrap_or("<none>"),
-                        n
-                    )?;
-                }
-                let sigma: Vec<String> = s.sigma.iter().map(|x| format!("{x:.4}")).collect();
-                writeln!(stdout, "sigma         [{}]", sigma.join(", "))?;
+                write!(stdout, "{}", s.text(&memory))?;
             }
             Ok(())
         }
@@ -325,7 +256,7 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
 }
 
 impl RetrievalArgs {
-    fn retrieval(&self) -> evaluation::stages::Retrieval {
+    pub(crate) fn retrieval(&self) -> evaluation::stages::Retrieval {
         evaluation::stages::Retrieval {
             backend: self.backend,
             threads: self.threads,
@@ -345,10 +276,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             inputs: args.trajectories,
             out: args.out,
         },
-        &mut |done, total| {
-            progress.set_length(total as u64);
-            progress.set_position(done as u64);
-        },
+        &mut show(&progress),
     )?;
     progress.finish_and_clear();
     Ok(())
@@ -377,26 +305,20 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
-    if args.loop_timing {
+    let json = if args.loop_timing {
         let t = runtime::timing::loop_timing(
             std::time::Duration::from_millis(args.policy_latency_ms),
             args.loop_seconds,
         )?;
         println!("{}", t.table());
-        if let Some(path) = &args.options.json {
-            let mut json = serde_json::to_vec_pretty(&t)?;
-            json.push(b'\n');
-            evaluation::stages::write_atomic(path, &json)?;
-        }
-        return Ok(());
-    }
-    let report = bench::run(&args.options)?;
-    let mut stdout = std::io::stdout().lock();
-    writeln!(stdout, "{}", report.table())?;
+        serde_json::to_vec_pretty(&t)?
+    } else {
+        let report = bench::run(&args.options)?;
+        println!("{}", report.table());
+        serde_json::to_vec_pretty(&report)?
+    };
     if let Some(path) = &args.options.json {
-        let mut json = serde_json::to_vec_pretty(&report)?;
-        json.push(b'\n');
-        evaluation::stages::write_atomic(path, &json)?;
+        evaluation::stages::write_atomic(path, &[json.as_slice(), b"\n"].concat())?;
     }
     Ok(())
 }

@@ -108,55 +108,36 @@ pub fn run(cmd: PiperCmd) -> anyhow::Result<()> {
     }
 }
 
+/// The file at `path` (`None` or `-`: standard input) and the name its errors give it.
+fn input(path: Option<&PathBuf>) -> anyhow::Result<(Box<dyn BufRead>, String)> {
+    match path.filter(|p| p.as_os_str() != "-") {
+        Some(p) => {
+            let f = fileio::open_input(p).with_context(|| format!("opening {}", p.display()))?;
+            Ok((Box::new(BufReader::new(f)), p.display().to_string()))
+        }
+        None => Ok((Box::new(std::io::stdin().lock()), "standard input".into())),
+    }
+}
+
 fn decode(log: PathBuf, mit: MitFormat, iface: Option<String>) -> anyhow::Result<()> {
-    let reader: Box<dyn BufRead> = if log.as_os_str() == "-" {
-        Box::new(BufReader::new(std::io::stdin()))
-    } else {
-        let f = fileio::open_input(&log).with_context(|| format!("opening {}", log.display()))?;
-        Box::new(BufReader::new(f))
-    };
-    let out = std::io::stdout();
-    let mut out = BufWriter::new(out.lock());
-    let (ok, bad) = jsonl::decode_log(
-        reader,
-        &log.display().to_string(),
-        mit,
-        iface.as_deref(),
-        &mut out,
-    )?;
+    let (reader, name) = input(Some(&log))?;
+    let mut out = BufWriter::new(std::io::stdout().lock());
+    let (ok, bad) = jsonl::decode_log(reader, &name, mit, iface.as_deref(), &mut out)?;
     out.flush()?;
     tracing::info!("{ok} frames decoded, {bad} errors");
     Ok(())
 }
 
 fn encode(
-    input: Option<PathBuf>,
+    input_path: Option<PathBuf>,
     output: Option<PathBuf>,
     iface: &str,
     mit: MitFormat,
     step_us: u64,
 ) -> anyhow::Result<()> {
     robot::transport::candump::check_iface(iface).map_err(|e| anyhow::anyhow!("--iface: {e}"))?;
-    let reader: Box<dyn BufRead> = match &input {
-        Some(p) => Box::new(BufReader::new(
-            fileio::open_input(p).with_context(|| format!("opening {}", p.display()))?,
-        )),
-        None => Box::new(BufReader::new(std::io::stdin())),
-    };
-    let mut recs = Vec::new();
-    let mut n = 0u64;
-    for (i, line) in reader.lines().enumerate() {
-        let line = line.with_context(|| match &input {
-            Some(p) => format!("reading {}", p.display()),
-            None => "reading standard input".to_string(),
-        })?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let t = Duration::from_micros(n * step_us);
-        recs.push(jsonl::encode_line(i + 1, &line, iface, t, mit)?);
-        n += 1;
-    }
+    let (reader, name) = input(input_path.as_ref())?;
+    let recs = jsonl::encode_log(reader, &name, iface, step_us, mit)?;
     match output {
         Some(path) => {
             let mut w = CandumpWriter::create(&path)?;
@@ -166,8 +147,7 @@ fn encode(
             w.finish()?;
         }
         None => {
-            let out = std::io::stdout();
-            let mut out = BufWriter::new(out.lock());
+            let mut out = BufWriter::new(std::io::stdout().lock());
             for r in &recs {
                 writeln!(out, "{}", r.to_line())?;
             }
@@ -185,25 +165,14 @@ fn status(can: Option<String>, sim: bool, sim_firmware: &str, duration: f64) -> 
     let mut _sim_thread = None;
     let transport: Box<dyn CanTransport> = if sim {
         let fw = FirmwareVersion::parse(sim_firmware)?;
-        let bus = robot::transport::bus::VirtualBus::new(clock.clone());
-        let arm = robot::sim_arm::SimArm::new(
-            robot::sim_arm::SimArmConfig::follower("sim", fw),
-            bus.port("sim-arm"),
-        );
-        _sim_thread = Some(arm.spawn(clock.clone(), Duration::from_millis(1)));
-        Box::new(bus.port("sim"))
+        let (port, thread) = robot::sim_arm::SimArm::on_own_bus(fw, clock.clone());
+        _sim_thread = Some(thread);
+        Box::new(port)
     } else {
         open_socketcan(can.as_deref().unwrap_or("can0"), clock.clone())?
     };
     let mut driver = ArmDriver::new(transport, DriverConfig::single("arm"));
-    let end = clock.now() + Duration::from_secs_f64(duration);
-    let mut ticker = robot::clock::Ticker::new(Duration::from_millis(5));
-    while clock.now() < end {
-        driver.poll(clock.now());
-        ticker.wait();
-    }
-    let report = driver.status_report();
-    let faults = driver.take_faults();
+    let (report, faults) = driver.listen(clock.as_ref(), Duration::from_secs_f64(duration));
     let v = serde_json::json!({ "status": report, "faults": faults, "listened_s": duration });
     println!("{}", serde_json::to_string_pretty(&v)?);
     Ok(())
@@ -219,35 +188,4 @@ fn open_socketcan(iface: &str, clock: Arc<dyn Clock>) -> anyhow::Result<Box<dyn 
 #[cfg(not(target_os = "linux"))]
 fn open_socketcan(iface: &str, _clock: Arc<dyn Clock>) -> anyhow::Result<Box<dyn CanTransport>> {
     bail!("SocketCAN ({iface}) is Linux only; use --sim")
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn decode_reads_the_robot_candump_fixture() {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../robot/tests/fixtures/piper_bus.log"
-        );
-        let f = BufReader::new(std::fs::File::open(path).unwrap());
-        let mut out = Vec::new();
-        let (ok, bad) = jsonl::decode_log(f, path, MitFormat::Legacy, None, &mut out).unwrap();
-        // The fixture's script put 378 frames in it, 5 of them bad (see its expectation file).
-        assert_eq!((ok, bad), (373, 5));
-        let text = String::from_utf8(out).unwrap();
-        let lines: Vec<serde_json::Value> = text
-            .lines()
-            .map(|l| serde_json::from_str(l).unwrap())
-            .collect();
-        assert_eq!(lines[0]["type"], "firmware_query");
-        assert_eq!(lines[374]["error"], "id 0x190 is not a PiPER message");
-        let mut right = Vec::new();
-        let f = BufReader::new(std::fs::File::open(path).unwrap());
-        assert_eq!(
-            jsonl::decode_log(f, path, MitFormat::Legacy, Some("can_right"), &mut right).unwrap(),
-            (1, 0)
-        );
-    }
 }

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use policy_adapters::bench::measure;
+use policy_adapters::bench::{measure, BenchRow};
 use policy_adapters::io::{read_observation, read_observations, write_proposal};
 use policy_adapters::{Device, LoadOptions, Policy, PolicyAdapter, RuntimeKind};
 
@@ -22,10 +22,10 @@ pub enum PolicyCmd {
 #[derive(Debug, Args)]
 pub struct RuntimeArgs {
     /// Runtime instead of the package's `runtime.kind`: `ort` or `tch`.
-    #[arg(long, value_parser = parse_runtime)]
+    #[arg(long)]
     runtime: Option<RuntimeKind>,
     /// Device instead of `runtime.device`: `cpu`, `cuda` or `cuda:N`.
-    #[arg(long, value_parser = parse_device)]
+    #[arg(long)]
     device: Option<Device>,
     /// Intra-op threads instead of `runtime.threads` (0: the runtime's default).
     #[arg(long)]
@@ -76,14 +76,6 @@ pub struct BenchArgs {
     runtime: RuntimeArgs,
 }
 
-pub(crate) fn parse_runtime(s: &str) -> Result<RuntimeKind, String> {
-    RuntimeKind::parse(s).ok_or_else(|| format!("`{s}` is not `ort` or `tch`"))
-}
-
-pub(crate) fn parse_device(s: &str) -> Result<Device, String> {
-    Device::parse(s).ok_or_else(|| format!("`{s}` is not `cpu`, `cuda` or `cuda:N`"))
-}
-
 impl RuntimeArgs {
     pub(crate) fn options(&self) -> LoadOptions {
         LoadOptions {
@@ -114,24 +106,15 @@ fn propose(args: ProposeArgs) -> anyhow::Result<()> {
     let observations = read_observations(&args.observation)?;
     let head = policy.describe();
     let runtime = policy.runtime().kind;
-    let (last, history) = observations.split_last().expect("at least one observation");
-    let n = observations.len();
     // Errors about an observation name its file (and which one of a sequence).
-    let which = |k: usize| {
-        if n == 1 {
-            args.observation.display().to_string()
-        } else {
-            format!(
-                "{}: observation {} of {n}",
-                args.observation.display(),
-                k + 1
-            )
-        }
-    };
-    for (k, obs) in history.iter().enumerate() {
-        policy.propose(&obs.view()).with_context(|| which(k))?;
-    }
-    let proposal = policy.propose(&last.view()).with_context(|| which(n - 1))?;
+    let n = observations.len();
+    let proposal = policy.propose_sequence(&observations).map_err(|(k, e)| {
+        let which = match n {
+            1 => String::new(),
+            _ => format!(": observation {} of {n}", k + 1),
+        };
+        anyhow::Error::new(e).context(format!("{}{which}", args.observation.display()))
+    })?;
     write_proposal(&args.out, proposal)?;
     tracing::info!(
         head = %head,
@@ -158,102 +141,16 @@ fn bench(args: BenchArgs) -> anyhow::Result<()> {
             None => "the package's synthetic observation".to_string(),
         },
     )?;
-    let rt = policy.runtime();
+    let row = BenchRow::new(
+        &args.policy,
+        &policy,
+        [obs.cameras, obs.height, obs.width],
+        &stats,
+    );
     if args.json {
-        let row = serde_json::json!({
-            "package": args.policy,
-            "head": policy.describe(),
-            "runtime": rt.kind.name(),
-            "device": rt.device.to_string(),
-            "threads": rt.threads,
-            "image": [obs.cameras, obs.height, obs.width],
-            "iterations": stats.iterations,
-            "median_ms": stats.median_ms,
-            "p99_ms": stats.p99_ms,
-            "mean_ms": stats.mean_ms,
-            "min_ms": stats.min_ms,
-            "max_ms": stats.max_ms,
-        });
-        println!("{row}");
+        println!("{}", serde_json::to_string(&row)?);
     } else {
-        println!(
-            "| head | runtime | device | images | iterations | median ms | p99 ms | mean ms | min ms | max ms |"
-        );
-        println!("|---|---|---|---|---|---|---|---|---|---|");
-        println!(
-            "| {} | {} | {} | {}x3x{}x{} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
-            policy.describe(),
-            rt.kind,
-            rt.device,
-            obs.cameras,
-            obs.height,
-            obs.width,
-            stats.iterations,
-            stats.median_ms,
-            stats.p99_ms,
-            stats.mean_ms,
-            stats.min_ms,
-            stats.max_ms
-        );
+        println!("{}", row.table());
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use clap::Parser;
-
-    use super::*;
-
-    #[derive(Debug, Parser)]
-    struct Top {
-        #[command(subcommand)]
-        cmd: PolicyCmd,
-    }
-
-    #[test]
-    fn parses_both_commands_and_rejects_bad_runtime_or_device() {
-        let t = Top::try_parse_from([
-            "policy",
-            "propose",
-            "--policy",
-            "pkg",
-            "--observation",
-            "obs.safetensors",
-            "--out",
-            "out.safetensors",
-            "--runtime",
-            "tch",
-            "--device",
-            "cuda:1",
-            "--seed",
-            "3",
-        ])
-        .unwrap();
-        match t.cmd {
-            PolicyCmd::Propose(a) => {
-                let o = a.runtime.options();
-                assert_eq!(o.runtime, Some(RuntimeKind::Tch));
-                assert_eq!(o.device, Some(Device::Cuda(1)));
-                assert_eq!(o.seed, Some(3));
-            }
-            other => panic!("{other:?}"),
-        }
-        let t = Top::try_parse_from(["policy", "bench", "--policy", "pkg", "--iterations", "7"])
-            .unwrap();
-        assert!(matches!(
-            t.cmd,
-            PolicyCmd::Bench(BenchArgs {
-                iterations: 7,
-                warmup: 5,
-                ..
-            })
-        ));
-        assert!(
-            Top::try_parse_from(["policy", "bench", "--policy", "p", "--runtime", "onnx"]).is_err()
-        );
-        assert!(
-            Top::try_parse_from(["policy", "bench", "--policy", "p", "--device", "gpu"]).is_err()
-        );
-    }
 }

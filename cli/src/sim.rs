@@ -3,17 +3,14 @@
 //! package under a monitor. Wiring only: the world, the tasks and the expert are `sim`, the loop
 //! and the recordings are `runtime`.
 
-use anyhow::{bail, Context as _, Result};
+use anyhow::Result;
 use clap::{Args, Subcommand};
 use engine::retrieval::BackendChoice;
 use evaluation::open::{open_worker, MonitorKind, WorkerSpec};
 use evaluation::rollouts::{run_rollouts, Evaluation, Flow};
-use evaluation::{EvalIdentity, EVAL_EPISODES};
-use robot::camera::Frame;
-use robot::environment::Environment as _;
-use sim::{ExpertMode, PerturbationKind, PerturbationPlan, SimConfig, TaskKind};
+use evaluation::EVAL_EPISODES;
+use sim::{PerturbationPlan, SimConfig, TaskKind};
 use std::path::PathBuf;
-use std::time::Duration;
 
 /// `autointervene sim ...`
 #[derive(Debug, Subcommand)]
@@ -66,8 +63,8 @@ pub struct RolloutArgs {
 pub struct EvalArgs {
     #[command(flatten)]
     pub scene: SceneArgs,
-    /// Episodes to run.
-    #[arg(long, default_value_t = 25)]
+    /// Episodes to run (at least 1).
+    #[arg(long, default_value_t = 25, value_parser = clap::value_parser!(u64).range(1..))]
     pub episodes: u64,
     /// First episode index (the default keeps clear of the demonstrations' layouts: training
     /// 0.., calibration 100000..).
@@ -116,7 +113,7 @@ pub struct PolicyArgs {
     /// --baseline), `rnd` (RND-DAgger: a fitted `baseline fit --kind rnd` file in --baseline;
     /// --dwell sets W_rec) or `human` (the paper's "Human" baseline: the monitor only scores;
     /// the observing expert switches).
-    #[arg(long, default_value = "autointervene", value_parser = parse_monitor)]
+    #[arg(long, default_value = "autointervene")]
     pub monitor: MonitorKind,
     /// AutoIntervene without one of its parts: full, no_visual_support, no_action_risk,
     /// no_window_updates (the paper's ablations).
@@ -137,55 +134,18 @@ pub struct PolicyArgs {
     #[arg(long, default_value_t = evaluation::open::HUMAN_HANDBACK_S)]
     pub handback_s: f64,
     /// Retrieval backend: `auto`, `gpu` or `cpu`.
-    #[arg(long, default_value = "cpu", value_parser = parse_backend)]
+    #[arg(long, default_value = "cpu")]
     pub backend: BackendChoice,
     /// CPU retrieval threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub retrieval_threads: usize,
 }
 
-fn parse_backend(s: &str) -> Result<BackendChoice, String> {
-    s.parse()
-}
-
-fn parse_task(s: &str) -> Result<TaskKind, String> {
-    TaskKind::from_name(s).ok_or_else(|| {
-        let names: Vec<&str> = TaskKind::ALL.iter().map(|t| t.name()).collect();
-        format!("unknown task {s:?} (one of {})", names.join(", "))
-    })
-}
-
-/// A perturbation plan, as the command line names it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct PerturbationArg(pub PerturbationPlan);
-
-impl PerturbationArg {
-    /// The plan's name: `none`, `random` or the perturbation's.
-    pub fn name(&self) -> &'static str {
-        self.0.name()
-    }
-}
-
-fn parse_perturbation(s: &str) -> Result<PerturbationArg, String> {
-    match s {
-        "none" => return Ok(PerturbationArg(PerturbationPlan::None)),
-        "random" => return Ok(PerturbationArg(PerturbationPlan::Random)),
-        _ => {}
-    }
-    PerturbationKind::from_name(s)
-        .map(|p| PerturbationArg(PerturbationPlan::Always(p)))
-        .ok_or_else(|| {
-            format!(
-                "unknown perturbation {s:?} (none, random, box_shift, lowered_object, knock_out)"
-            )
-        })
-}
-
 /// The scene: task, seeds, perturbation, camera size.
 #[derive(Debug, Clone, Args)]
 pub struct SceneArgs {
     /// Task: potato_transfer (transfer), plant_sorting, lidded_box_packing (lidded_box).
-    #[arg(long, value_parser = parse_task)]
+    #[arg(long)]
     pub task: TaskKind,
     /// Base seed (episode e of seed s lays out and perturbs the scene from a seed derived from
     /// both).
@@ -194,8 +154,8 @@ pub struct SceneArgs {
     /// Perturbation of every episode: none, box_shift, lowered_object, knock_out; or random
     /// (per episode, one of the task's perturbations or none, with equal probability, drawn
     /// from the episode's seed).
-    #[arg(long, value_parser = parse_perturbation, default_value = "none")]
-    pub perturbation: PerturbationArg,
+    #[arg(long, default_value = "none")]
+    pub perturbation: PerturbationPlan,
     /// Camera image width, pixels.
     #[arg(long, default_value_t = 320)]
     pub width: usize,
@@ -205,22 +165,14 @@ pub struct SceneArgs {
 }
 
 impl SceneArgs {
-    fn config(&self) -> SimConfig {
+    fn config(&self) -> Result<SimConfig> {
         let mut c = SimConfig::new(self.task);
         c.seed = self.seed;
-        c.perturbation = self.perturbation.0;
+        c.perturbation = self.perturbation;
         c.width = self.width;
         c.height = self.height;
-        c
-    }
-
-    fn check(&self) -> Result<()> {
-        if let PerturbationPlan::Always(p) = self.perturbation.0 {
-            if !self.task.perturbations().contains(&p) {
-                bail!("task {} has no perturbation {}", self.task.name(), p.name());
-            }
-        }
-        Ok(())
+        c.check().map_err(anyhow::Error::msg)?;
+        Ok(c)
     }
 }
 
@@ -290,13 +242,9 @@ pub fn run(cmd: SimCmd) -> Result<()> {
 }
 
 fn demos(a: DemosArgs) -> Result<()> {
-    // On a terminal, a bar of the demonstrations kept so far; elsewhere the log's line per
-    // episode.
-    let bar = evaluation::progress::bar(0, "{prefix} [{bar:30}] {pos}/{len} (ETA {eta})");
-    let task = a.scene.task.name();
-    let sets = evaluation::stages::record_demonstrations(
-        &evaluation::stages::Demonstrations {
-            scene: a.scene.config(),
+    let sets =
+        evaluation::progress::record_demonstrations_shown(&evaluation::stages::Demonstrations {
+            scene: a.scene.config()?,
             config: a.config,
             train: a.episodes,
             first_episode: a.first_episode,
@@ -304,14 +252,7 @@ fn demos(a: DemosArgs) -> Result<()> {
             max_attempts: a.max_attempts,
             jobs: a.jobs,
             out: a.out,
-        },
-        &|set, kept, wanted| {
-            bar.set_prefix(format!("{task} {set}"));
-            bar.set_length(wanted);
-            bar.set_position(kept);
-        },
-    )?;
-    bar.finish_and_clear();
+        })?;
     for s in sets {
         println!(
             "{}: {} demonstrations ({} episodes)",
@@ -343,21 +284,10 @@ impl PolicyArgs {
     }
 }
 
-fn monitor_name(m: MonitorKind) -> String {
-    m.name().to_string()
-}
-
-fn parse_monitor(s: &str) -> Result<MonitorKind, String> {
-    MonitorKind::from_name(s).ok_or_else(|| {
-        format!("unknown monitor {s:?} (none, autointervene, lazydagger, rnd, human)")
-    })
-}
-
 fn rollout(a: RolloutArgs) -> Result<()> {
-    a.scene.check()?;
     run_rollouts(
-        &a.scene.config(),
-        &monitor_name(a.deploy.monitor),
+        &a.scene.config()?,
+        a.deploy.monitor.name(),
         open_worker(&a.deploy.spec(), None)?,
         &a.deploy.out,
         [a.episode],
@@ -369,24 +299,17 @@ fn rollout(a: RolloutArgs) -> Result<()> {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
-    a.scene.check()?;
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
     let ev = Evaluation {
-        scene: a.scene.config(),
-        identity: EvalIdentity {
-            task: a.scene.task.name().to_string(),
-            plan: a.scene.perturbation.name().to_string(),
-            monitor: monitor_name(a.deploy.monitor),
-            policy: a.deploy.policy.display().to_string(),
-            seed: a.scene.seed,
-            first_episode: a.first_episode,
-        },
-        out: a.deploy.out.clone(),
-        episodes: a.episodes,
         until: a.until,
         jobs: a.jobs,
+        ..Evaluation::new(
+            a.scene.config()?,
+            a.deploy.monitor.name(),
+            &a.deploy.policy,
+            a.first_episode,
+            a.episodes,
+            a.deploy.out.clone(),
+        )
     };
     let summary = evaluation::progress::evaluate_shown(&ev, &a.deploy.spec())?;
     println!("{}", serde_json::to_string(&summary)?);
@@ -394,52 +317,18 @@ fn eval(a: EvalArgs) -> Result<()> {
 }
 
 fn render(a: RenderArgs) -> Result<()> {
-    a.scene.check()?;
-    let names = sim::camera::CAMERA_NAMES;
-    let pick = match &a.camera {
-        None => None,
-        Some(c) => Some(
-            names
-                .iter()
-                .position(|n| n == c)
-                .with_context(|| format!("unknown camera {c:?} (one of {})", names.join(", ")))?,
-        ),
-    };
-    let cfg = a.scene.config();
-    let (mut env, mut rig) = sim::build(&cfg).context("building the simulated rig")?;
-    let setup = env.reset(a.episode).context("laying out the episode")?;
-    let mut reached = 0;
-    if a.step > 0 {
-        let mut expert = env.expert(ExpertMode::Demo);
-        let limit = Duration::from_secs_f64(a.step as f64 / 30.0);
-        let r = sim::run::run_episode(&mut env, &mut rig, &mut expert, limit, false);
-        reached = r.trace.len() as u64;
-        if r.duration + Duration::from_millis(40) < limit {
-            tracing::warn!(
-                "the episode ended ({:?}) at step {reached}, before step {}",
-                r.outcome,
-                a.step
-            );
-        }
-    }
-    let mut frames = vec![Frame::default(); names.len()];
-    let now = env.clock().now();
-    env.cameras().capture(now, &mut frames)?;
-    let (w, h, rgb) = match pick {
-        Some(k) => {
-            let f = &frames[k];
-            (f.width, f.height, f.rgb.clone())
-        }
-        None => sim::snapshot::side_by_side(&frames)?,
-    };
-    let bytes = sim::snapshot::png(w, h, &rgb)?;
-    evaluation::stages::write_atomic(&a.out, &bytes)?;
+    let r =
+        sim::snapshot::render_episode(&a.scene.config()?, a.episode, a.step, a.camera.as_deref())?;
+    evaluation::stages::write_atomic(&a.out, &r.png)?;
     tracing::info!(
-        "{}: {} {w}x{h} at step {reached} of episode {} ({})",
+        "{}: {} {}x{} at step {} of episode {} ({})",
         a.out.display(),
-        pick.map_or("overhead | left_wrist | right_wrist", |k| names[k]),
+        r.shows,
+        r.width,
+        r.height,
+        r.step,
         a.episode,
-        setup.detail
+        r.detail
     );
     Ok(())
 }

@@ -1,7 +1,7 @@
 //! `autointervene sim demo`: the whole method on the simulated rig, one command
 //! ([`evaluation::demo`] runs it; the folder's layout is described there).
 
-use anyhow::{Context as _, Result};
+use anyhow::Result;
 use clap::Args;
 use sim::TaskKind;
 use std::path::PathBuf;
@@ -11,7 +11,7 @@ use std::path::PathBuf;
 pub struct DemoArgs {
     /// Task (default potato_transfer); see --all-tasks.
     #[arg(long, default_value = "potato_transfer")]
-    pub task: String,
+    pub task: TaskKind,
     /// Every task, one after the other (overrides --task).
     #[arg(long)]
     pub all_tasks: bool,
@@ -130,10 +130,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let tasks = if a.all_tasks {
         TaskKind::ALL.to_vec()
     } else {
-        vec![TaskKind::from_name(&a.task).with_context(|| {
-            let names: Vec<&str> = TaskKind::ALL.iter().map(|t| t.name()).collect();
-            format!("unknown task {:?} (one of {})", a.task, names.join(", "))
-        })?]
+        vec![a.task]
     };
     let rows = evaluation::demo::run(&evaluation::demo::DemoOptions {
         tasks,
@@ -166,7 +163,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         seed: a.seed,
         config: a.config,
         out: a.out,
-        command: crate::stage2::command_line(),
+        command: evaluation::progress::command_line(),
     })?;
     println!("{}", evaluation::demo::markdown(&rows));
     Ok(())

@@ -1,7 +1,7 @@
 //! `autointervene sim handoff`: the paper's controlled handoff protocol on the simulated rig
 //! ([`evaluation::handoff`] runs it).
 
-use anyhow::{Context as _, Result};
+use anyhow::Result;
 use clap::Args;
 use sim::{PerturbationKind, TaskKind};
 use std::path::PathBuf;
@@ -11,10 +11,10 @@ use std::path::PathBuf;
 pub struct HandoffArgs {
     /// Task.
     #[arg(long, default_value = "lidded_box_packing")]
-    pub task: String,
+    pub task: TaskKind,
     /// The perturbation of the perturbed rollouts.
     #[arg(long, default_value = "box_shift")]
-    pub perturbation: String,
+    pub perturbation: PerturbationKind,
     /// Rollouts per method and condition.
     #[arg(long, default_value_t = 10)]
     pub rollouts: u64,
@@ -69,19 +69,9 @@ pub struct HandoffArgs {
 
 /// Runs `sim handoff`.
 pub fn run(a: HandoffArgs) -> Result<()> {
-    let task = TaskKind::from_name(&a.task).with_context(|| {
-        let names: Vec<&str> = TaskKind::ALL.iter().map(|t| t.name()).collect();
-        format!("unknown task {:?} (one of {})", a.task, names.join(", "))
-    })?;
-    let perturbation = PerturbationKind::from_name(&a.perturbation).with_context(|| {
-        format!(
-            "unknown perturbation {:?} (box_shift, lowered_object, knock_out)",
-            a.perturbation
-        )
-    })?;
     let rows = evaluation::handoff::run(&evaluation::handoff::HandoffOptions {
-        task,
-        perturbation,
+        task: a.task,
+        perturbation: a.perturbation,
         rollouts: a.rollouts,
         seed: a.seed,
         first_episode: a.first_episode,
@@ -97,7 +87,7 @@ pub fn run(a: HandoffArgs) -> Result<()> {
         window_ablation: a.window_ablation,
         out: a.out,
         jobs: a.jobs,
-        command: crate::stage2::command_line(),
+        command: evaluation::progress::command_line(),
     })?;
     println!(
         "{}\n{}",

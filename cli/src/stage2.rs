@@ -11,86 +11,6 @@ use clap::Subcommand;
 use runtime::adapt::{Examples, Manifest};
 use runtime::recording::expand_paths;
 
-/// This process's command line as a reader would retype it, for the reports' "Command:" lines:
-/// the program's file name rather than the path it was started by (a build directory), then
-/// the arguments.
-pub(crate) fn command_line() -> String {
-    command_line_of(std::env::args())
-}
-
-/// [`command_line`] of `args` (the program first): arguments holding anything but letters,
-/// digits and `-_./:=,+@%` are single-quoted.
-fn command_line_of(args: impl IntoIterator<Item = String>) -> String {
-    let mut args = args.into_iter();
-    let program = args.next().map_or_else(
-        || "autointervene".to_string(),
-        |p| {
-            std::path::Path::new(&p)
-                .file_name()
-                .map_or(p.clone(), |f| f.to_string_lossy().into_owned())
-        },
-    );
-    let plain = |a: &str| {
-        !a.is_empty()
-            && a.chars()
-                .all(|c| c.is_ascii_alphanumeric() || "-_./:=,+@%".contains(c))
-    };
-    std::iter::once(program)
-        .chain(args.map(|a| {
-            if plain(&a) {
-                a
-            } else {
-                format!("'{}'", a.replace('\'', "'\\''"))
-            }
-        }))
-        .collect::<Vec<_>>()
-        .join(" ")
-}
-
-#[cfg(test)]
-mod command_line_tests {
-    #[test]
-    fn the_program_is_named_by_its_file_name_and_odd_arguments_are_quoted() {
-        let args = [
-            "/tmp/reltarget/release/autointervene",
-            "sim",
-            "demo",
-            "--out",
-            "/work/exp/a b",
-            "--rounds",
-            "3",
-            "it's",
-            "",
-        ];
-        assert_eq!(
-            super::command_line_of(args.iter().map(|s| s.to_string())),
-            "autointervene sim demo --out '/work/exp/a b' --rounds 3 'it'\\''s' ''"
-        );
-        assert_eq!(super::command_line_of(Vec::new()), "autointervene");
-    }
-}
-
-fn parse_fraction(s: &str) -> Result<f64, String> {
-    let v = match s.split_once('/') {
-        Some((a, b)) => {
-            let a: f64 = a
-                .trim()
-                .parse()
-                .map_err(|_| format!("{s:?} is not a fraction"))?;
-            let b: f64 = b
-                .trim()
-                .parse()
-                .map_err(|_| format!("{s:?} is not a fraction"))?;
-            a / b
-        }
-        None => s.parse().map_err(|_| format!("{s:?} is not a number"))?,
-    };
-    if !(0.0..=1.0).contains(&v) {
-        return Err(format!("{s} is outside [0, 1]"));
-    }
-    Ok(v)
-}
-
 /// `autointervene export ...`
 #[derive(Debug, Subcommand)]
 pub enum ExportCmd {
@@ -124,38 +44,15 @@ pub fn export(cmd: ExportCmd) -> Result<()> {
             robot_type,
             recordings,
         } => {
-            let inputs: Vec<ExportInput> = match &manifest {
-                Some(m) => Manifest::load(m)?
-                    .trajectories
-                    .iter()
-                    .map(|e| ExportInput {
-                        path: e.path.clone(),
-                        sample_weight: Some(e.sample_weight),
-                        valid_examples: Some(e.examples),
-                    })
-                    .collect(),
-                None => expand_paths(&recordings)?
-                    .into_iter()
-                    .map(|path| ExportInput {
-                        path,
-                        sample_weight: None,
-                        valid_examples: None,
-                    })
-                    .collect(),
+            let inputs = match &manifest {
+                Some(m) => ExportInput::of_manifest(&Manifest::load(m)?),
+                None => ExportInput::of_recordings(&expand_paths(&recordings)?),
             };
             let options = ExportOptions {
                 robot_type,
                 ..ExportOptions::default()
             };
-            let s = runtime::export::lerobot::export(&inputs, &out, &options)?;
-            tracing::info!(
-                "wrote {}: {} episodes, {} frames, {} tasks, {} data files",
-                out.display(),
-                s.episodes,
-                s.frames,
-                s.tasks,
-                s.data_files
-            );
+            runtime::export::lerobot::export(&inputs, &out, &options)?;
             Ok(())
         }
     }
@@ -183,7 +80,7 @@ pub enum AdaptCmd {
         #[arg(long, num_args = 1.., value_name = "SEGMENT")]
         segments: Vec<PathBuf>,
         /// Sampling weight of D(k), a number or a fraction such as 2/3.
-        #[arg(long, default_value = "2/3", value_parser = parse_fraction)]
+        #[arg(long, default_value = "2/3", value_parser = runtime::adapt::parse_fraction)]
         lambda_mix: f64,
         /// Count only full H-step chunks as examples (default: every step, chunks padded).
         #[arg(long, value_name = "H")]

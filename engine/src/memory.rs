@@ -513,6 +513,38 @@ pub struct MemorySummary {
     pub sigma: Vec<f64>,
 }
 
+impl MemorySummary {
+    /// The summary as `memory info` prints it: one `name  value` line each, `file` first.
+    pub fn text(&self, file: &Path) -> String {
+        use std::fmt::Write as _;
+        let mut t = String::new();
+        let mut line = |name: &str, value: &dyn std::fmt::Display| {
+            let _ = writeln!(t, "{name:<14}{value}");
+        };
+        line("file", &file.display());
+        line("entries", &self.entries);
+        line("trajectories", &self.trajectories);
+        line("views (C)", &self.views);
+        line("dim (D)", &self.dim);
+        line("chunk (H_r)", &self.chunk_steps);
+        line("actions (A)", &self.action_dim);
+        line("dtype", &self.dtype);
+        line("compact tier", &if self.compact { "int8" } else { "none" });
+        line("bytes", &self.bytes);
+        line(
+            "shards",
+            &format!("{} of {} entries", self.shards, self.shard_entries),
+        );
+        for (task, n) in &self.tasks {
+            let task = task.as_deref().unwrap_or("<none>");
+            line("task", &format!("{task}: {n} entries"));
+        }
+        let sigma: Vec<String> = self.sigma.iter().map(|x| format!("{x:.4}")).collect();
+        line("sigma", &format!("[{}]", sigma.join(", ")));
+        t
+    }
+}
+
 /// The visual-action memory `M`: immutable once built, memory-mapped when loaded from a file.
 ///
 /// ```

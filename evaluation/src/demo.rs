@@ -40,7 +40,7 @@ use training::{Backbone, HeadKind, NetworkSize, TrainOptions};
 use crate::open::{MonitorKind, WorkerSpec};
 use crate::rollouts::Evaluation;
 use crate::stages::{self, write_atomic};
-use crate::{EvalIdentity, EvalSummary};
+use crate::EvalSummary;
 
 /// What `sim demo` runs: the command line's options, unresolved (`None`: the default, which
 /// depends on `quick` and the backbone; [`Plan::new`] resolves them).
@@ -839,20 +839,18 @@ impl Task<'_> {
             None => (p.episodes, crate::EVAL_EPISODES),
         };
         let scene = self.scene(PerturbationPlan::Random);
+        debug_assert_eq!(scene.seed, p.seed);
         let ev = Evaluation {
-            identity: EvalIdentity {
-                task: self.task.name().to_string(),
-                plan: scene.perturbation.name().to_string(),
-                monitor: monitor.name().to_string(),
-                policy: policy.display().to_string(),
-                seed: p.seed,
-                first_episode,
-            },
-            scene,
-            out: out.clone(),
-            episodes,
             until,
             jobs: self.jobs,
+            ..Evaluation::new(
+                scene,
+                monitor.name(),
+                &policy,
+                first_episode,
+                episodes,
+                out.clone(),
+            )
         };
         // The evaluation resumes by itself; its summary marks it complete.
         self.stage(name, &out.join("summary.json"), Work::Eval(&ev, &spec))
@@ -1340,7 +1338,7 @@ mod tests {
         assert_eq!(Work::Train(&o).cost(), (Cost::TrainSteps, 8000.0));
         let mut ev = Evaluation {
             scene: SimConfig::new(TaskKind::Transfer),
-            identity: EvalIdentity {
+            identity: crate::EvalIdentity {
                 task: "potato_transfer".into(),
                 plan: "random".into(),
                 monitor: "none".into(),

@@ -18,7 +18,6 @@ use std::path::{Path, PathBuf};
 use crate::open::{MonitorKind, WorkerSpec};
 use crate::rollouts::Evaluation;
 use crate::stages::write_atomic;
-use crate::EvalIdentity;
 
 /// What `sim handoff` runs (the command line's options).
 #[derive(Debug, Clone)]
@@ -354,19 +353,15 @@ pub fn run(a: &HandoffOptions) -> Result<Vec<HandoffResult>> {
             spec.baseline = m.baseline.clone();
             spec.dwell = m.dwell;
             let ev = Evaluation {
-                identity: EvalIdentity {
-                    task: a.task.name().into(),
-                    plan: cond.name().into(),
-                    monitor: m.monitor.name().into(),
-                    policy: s(&a.policy),
-                    seed: a.seed,
-                    first_episode: a.first_episode,
-                },
-                scene,
-                out: dir.clone(),
-                episodes: a.rollouts,
-                until: None,
                 jobs,
+                ..Evaluation::new(
+                    scene,
+                    m.monitor.name(),
+                    &a.policy,
+                    a.first_episode,
+                    a.rollouts,
+                    dir.clone(),
+                )
             };
             if !dir.join("summary.json").exists() {
                 tracing::info!(

@@ -10,6 +10,7 @@ use std::path::Path;
 
 pub mod demo;
 pub mod demos;
+pub mod deploy;
 pub mod handoff;
 pub mod open;
 pub mod progress;

@@ -60,6 +60,16 @@ impl MonitorKind {
     }
 }
 
+impl std::str::FromStr for MonitorKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        MonitorKind::from_name(s).ok_or_else(|| {
+            format!("unknown monitor {s:?} (none, autointervene, lazydagger, rnd, human)")
+        })
+    }
+}
+
 /// What a worker of a simulated rollout or evaluation deploys (`sim rollout` / `sim eval`'s
 /// options of the same names).
 #[derive(Debug, Clone)]

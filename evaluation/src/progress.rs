@@ -152,6 +152,22 @@ pub fn train(o: &TrainOptions) -> Result<Report> {
     Ok(report)
 }
 
+/// Records the demonstrations `d` ([`crate::stages::record_demonstrations`]) with, on a
+/// terminal, a bar of those kept so far (elsewhere the log's line per episode).
+pub fn record_demonstrations_shown(
+    d: &crate::stages::Demonstrations,
+) -> Result<Vec<crate::stages::RecordedSet>> {
+    let bar = bar(0, "{prefix} [{bar:30}] {pos}/{len} (ETA {eta})");
+    let task = d.scene.task.name();
+    let sets = crate::stages::record_demonstrations(d, &|set, kept, wanted| {
+        bar.set_prefix(format!("{task} {set}"));
+        bar.set_length(wanted);
+        bar.set_position(kept);
+    })?;
+    bar.finish_and_clear();
+    Ok(sets)
+}
+
 /// Runs the evaluation `ev` of what `spec` deploys ([`evaluate`]) with a bar of the episodes
 /// (successes so far) and the periodic lines, and logs its summary.
 pub fn evaluate_shown(ev: &Evaluation, spec: &WorkerSpec) -> Result<EvalSummary> {
@@ -186,4 +202,63 @@ pub fn evaluate_shown(ev: &Evaluation, spec: &WorkerSpec) -> Result<EvalSummary>
         summary.operator_s
     );
     Ok(summary)
+}
+
+/// This process's command line as a reader would retype it, for the reports' "Command:" lines:
+/// the program's file name rather than the path it was started by (a build directory), then
+/// the arguments.
+pub fn command_line() -> String {
+    command_line_of(std::env::args())
+}
+
+/// [`command_line`] of `args` (the program first): arguments holding anything but letters,
+/// digits and `-_./:=,+@%` are single-quoted.
+pub fn command_line_of(args: impl IntoIterator<Item = String>) -> String {
+    let mut args = args.into_iter();
+    let program = args.next().map_or_else(
+        || "autointervene".to_string(),
+        |p| {
+            std::path::Path::new(&p)
+                .file_name()
+                .map_or(p.clone(), |f| f.to_string_lossy().into_owned())
+        },
+    );
+    let plain = |a: &str| {
+        !a.is_empty()
+            && a.chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_./:=,+@%".contains(c))
+    };
+    std::iter::once(program)
+        .chain(args.map(|a| {
+            if plain(&a) {
+                a
+            } else {
+                format!("'{}'", a.replace('\'', "'\\''"))
+            }
+        }))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+#[cfg(test)]
+mod command_line_tests {
+    #[test]
+    fn the_program_is_named_by_its_file_name_and_odd_arguments_are_quoted() {
+        let args = [
+            "/tmp/reltarget/release/autointervene",
+            "sim",
+            "demo",
+            "--out",
+            "/work/exp/a b",
+            "--rounds",
+            "3",
+            "it's",
+            "",
+        ];
+        assert_eq!(
+            super::command_line_of(args.iter().map(|s| s.to_string())),
+            "autointervene sim demo --out '/work/exp/a b' --rounds 3 'it'\\''s' ''"
+        );
+        assert_eq!(super::command_line_of(Vec::new()), "autointervene");
+    }
 }

@@ -120,6 +120,36 @@ pub struct Evaluation {
     pub jobs: usize,
 }
 
+impl Evaluation {
+    /// Episodes `first_episode .. first_episode + episodes` of `scene` for `policy` under
+    /// `monitor` (the identity named from them), recorded into `out`: all of them
+    /// (`until: None`), one at a time (`jobs: 1`).
+    pub fn new(
+        scene: SimConfig,
+        monitor: &str,
+        policy: &Path,
+        first_episode: u64,
+        episodes: u64,
+        out: PathBuf,
+    ) -> Evaluation {
+        Evaluation {
+            identity: crate::EvalIdentity {
+                task: scene.task.name().to_string(),
+                plan: scene.perturbation.name().to_string(),
+                monitor: monitor.to_string(),
+                policy: policy.display().to_string(),
+                seed: scene.seed,
+                first_episode,
+            },
+            scene,
+            out,
+            episodes,
+            until: None,
+            jobs: 1,
+        }
+    }
+}
+
 /// Opens the [`Worker`] of one parallel worker, given the inference (and CPU retrieval)
 /// threads it may use (`None`: a lone worker, the configuration's own).
 pub type Prepare<'a> = dyn Fn(Option<usize>) -> Result<Worker> + Sync + 'a;

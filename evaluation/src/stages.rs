@@ -76,15 +76,7 @@ pub fn record_demonstrations(
     d: &Demonstrations,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<Vec<RecordedSet>> {
-    if let sim::PerturbationPlan::Always(p) = d.scene.perturbation {
-        if !d.scene.task.perturbations().contains(&p) {
-            bail!(
-                "task {} has no perturbation {}",
-                d.scene.task.name(),
-                p.name()
-            );
-        }
-    }
+    d.scene.check().map_err(anyhow::Error::msg)?;
     let mut cfg = match &d.config {
         Some(p) => DeployConfig::load(p)?,
         None => {
@@ -364,6 +356,88 @@ pub fn build_policy_memory(
         encoded.len(),
         m.package.display(),
         s.bytes
+    );
+    Ok(s)
+}
+
+/// A memory of trajectory files (`memory build` without `--policy`: embeddings already in the
+/// files).
+#[derive(Debug, Clone)]
+pub struct TrajectoryMemory {
+    /// The engine's config (`monitor.views`, `monitor.chunk_steps`).
+    pub config: PathBuf,
+    /// `*.safetensors` trajectories or folders of them, in entry order.
+    pub inputs: Vec<PathBuf>,
+    /// Embedding storage.
+    pub dtype: Dtype,
+    /// Entries per shard (`None`: the engine's default).
+    pub shard_entries: Option<u32>,
+    /// Also store the compact int8 tier.
+    pub compact: bool,
+    /// The memory file to write.
+    pub out: PathBuf,
+}
+
+/// Builds the memory of `m.inputs`, checking the first file against the config before anything
+/// is written; `progress(done, total)` per file read.
+pub fn build_memory(
+    m: &TrajectoryMemory,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<MemorySummary> {
+    let config = Config::load(&m.config)?;
+    let paths = engine::trajectory::expand_paths(&m.inputs)?;
+    // Every file must agree with the first on C (the build checks that); the first must agree
+    // with the config.
+    let (shape, _) = Trajectory::inspect(&paths[0], Role::Memory)?;
+    if let Some(a) = shape.action_dim {
+        // Groups beyond A would only fail later, at calibrate or replay.
+        config.check_action_dim(a, &m.config.display().to_string())?;
+    }
+    if shape.views != config.monitor.views {
+        bail!(
+            "{}: C = {} views but monitor.views = {}; nothing written",
+            paths[0].display(),
+            shape.views,
+            config.monitor.views
+        );
+    }
+    let options = BuildOptions {
+        chunk_steps: config.monitor.chunk_steps,
+        dtype: m.dtype,
+        shard_entries: m.shard_entries,
+        compact: m.compact,
+    };
+    let total = paths.len();
+    let s = Memory::build_file(&paths, options, &m.out, &mut |n| progress(n, total))?;
+    tracing::info!(
+        "wrote {}: {} entries from {} trajectories ({} bytes)",
+        m.out.display(),
+        s.entries,
+        s.trajectories,
+        s.bytes
+    );
+    Ok(s)
+}
+
+/// Writes `memory` followed by the trajectory files `inputs` to `out` (`None`: replaces
+/// `memory` atomically); `progress(done, total)` per file read.
+pub fn append_memory(
+    memory: &Path,
+    inputs: &[PathBuf],
+    out: Option<&Path>,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<MemorySummary> {
+    let base = Memory::open(memory)?;
+    let paths = engine::trajectory::expand_paths(inputs)?;
+    let out = out.unwrap_or(memory);
+    let total = paths.len();
+    let s = base.append_file(&paths, out, &mut |n| progress(n, total))?;
+    tracing::info!(
+        "wrote {}: {} entries ({} new) from {} trajectories",
+        out.display(),
+        s.entries,
+        s.entries - base.len() as u64,
+        s.trajectories
     );
     Ok(s)
 }

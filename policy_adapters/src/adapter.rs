@@ -27,6 +27,23 @@ pub trait PolicyAdapter: Send {
         self.propose(observation).map(|p| p.embeddings())
     }
 
+    /// Proposes on each of `observations` in order (a package with `n_obs_steps > 1` sees
+    /// them as its history) and returns the last proposal; an error comes with the index of the
+    /// observation it was raised on (an empty sequence is index 0).
+    fn propose_sequence(
+        &mut self,
+        observations: &[ObservationBuf],
+    ) -> std::result::Result<&Proposal, (usize, PolicyError)> {
+        let Some((last, history)) = observations.split_last() else {
+            let reason = "an empty sequence of observations".to_string();
+            return Err((0, PolicyError::Observation { reason }));
+        };
+        for (k, obs) in history.iter().enumerate() {
+            self.propose(&obs.view()).map_err(|e| (k, e))?;
+        }
+        self.propose(&last.view()).map_err(|e| (history.len(), e))
+    }
+
     /// Forgets state carried between proposals (see [`Head::reset`]).
     fn reset(&mut self);
 

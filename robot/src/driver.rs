@@ -445,6 +445,23 @@ impl ArmDriver {
         }
     }
 
+    /// Polls for `duration` on `clock` every 5 ms, sending only what the connection sequence
+    /// sends (the firmware and limit queries; nothing is enabled or moved), then returns the
+    /// status and the faults seen: what `autointervene piper status` prints.
+    pub fn listen(
+        &mut self,
+        clock: &dyn crate::clock::Clock,
+        duration: Duration,
+    ) -> (StatusReport, Vec<Fault>) {
+        let end = clock.now() + duration;
+        let mut ticker = crate::clock::Ticker::new(Duration::from_millis(5));
+        while clock.now() < end {
+            self.poll(clock.now());
+            ticker.wait();
+        }
+        (self.status_report(), self.take_faults())
+    }
+
     /// Faults since the last call.
     pub fn take_faults(&mut self) -> Vec<Fault> {
         std::mem::take(&mut self.faults)

@@ -51,6 +51,14 @@ pub enum JsonlError {
         /// The text.
         text: String,
     },
+    /// The input could not be read.
+    #[error("reading {source_name}: {cause}")]
+    Read {
+        /// The input (a file, or "standard input").
+        source_name: String,
+        /// The OS error.
+        cause: std::io::Error,
+    },
 }
 
 fn time_text(t: Duration) -> String {
@@ -151,6 +159,32 @@ pub fn encode_line(
     Ok(LogRecord { time, iface, frame })
 }
 
+/// Every line of an `encode` input (`name` in errors) as log records, in order: blank lines are
+/// skipped, and the `n`-th line without `t` (from 0, counting the lines encoded) is stamped
+/// `n * step_us` microseconds. All or nothing: the
+/// first line that does not encode is the error.
+pub fn encode_log(
+    reader: impl std::io::BufRead,
+    name: &str,
+    default_iface: &str,
+    step_us: u64,
+    mit: MitFormat,
+) -> Result<Vec<LogRecord>, JsonlError> {
+    let mut records = Vec::new();
+    for (i, line) in reader.lines().enumerate() {
+        let line = line.map_err(|cause| JsonlError::Read {
+            source_name: name.to_string(),
+            cause,
+        })?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let t = Duration::from_micros((records.len() as u64).saturating_mul(step_us));
+        records.push(encode_line(i + 1, &line, default_iface, t, mit)?);
+    }
+    Ok(records)
+}
+
 /// Decodes every record of a `candump -L` log (`name` in errors) to one JSON line each on
 /// `out`, skipping records of interfaces other than `iface` when one is given; returns
 /// (decoded, errors). A bad line is an `error` line; a read error ends the decoding with that
@@ -206,6 +240,56 @@ mod tests {
                 encode_line(1, &v.to_string(), "x", Duration::ZERO, MitFormat::Legacy).unwrap();
             assert_eq!(back, rec);
         }
+    }
+
+    #[test]
+    fn encode_log_stamps_untimed_lines_by_step_and_names_the_bad_line() {
+        let msg = r#"{"type":"joint_targets","pair":"j1_j2","first_rad":0.1,"second_rad":0.2}"#;
+        let timed = r#"{"type":"joint_targets","pair":"j1_j2","first_rad":0.1,"second_rad":0.2,"t":"7.000001","iface":"can_x"}"#;
+        // Blank lines are skipped and do not count as steps: 0 ms, 7.000001 s (its own), 2 ms.
+        let text = format!("{msg}\n\n{timed}\n{msg}\n");
+        let recs = encode_log(text.as_bytes(), "in", "can0", 1000, MitFormat::Legacy).unwrap();
+        let times: Vec<Duration> = recs.iter().map(|r| r.time).collect();
+        assert_eq!(
+            times,
+            [
+                Duration::ZERO,
+                Duration::new(7, 1000),
+                Duration::from_millis(2)
+            ]
+        );
+        assert_eq!(
+            recs.iter().map(|r| r.iface.as_str()).collect::<Vec<_>>(),
+            ["can0", "can_x", "can0"]
+        );
+        let bad = format!("{msg}\n\nnot json\n");
+        let e = encode_log(bad.as_bytes(), "in", "can0", 1000, MitFormat::Legacy)
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("line 3: "), "{e}");
+    }
+
+    #[test]
+    fn decode_log_reads_the_candump_fixture() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/piper_bus.log");
+        let f = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+        let mut out = Vec::new();
+        let (ok, bad) = decode_log(f, path, MitFormat::Legacy, None, &mut out).unwrap();
+        // The fixture's script put 378 frames in it, 5 of them bad (see its expectation file).
+        assert_eq!((ok, bad), (373, 5));
+        let text = String::from_utf8(out).unwrap();
+        let lines: Vec<Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines[0]["type"], "firmware_query");
+        assert_eq!(lines[374]["error"], "id 0x190 is not a PiPER message");
+        let mut right = Vec::new();
+        let f = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+        assert_eq!(
+            decode_log(f, path, MitFormat::Legacy, Some("can_right"), &mut right).unwrap(),
+            (1, 0)
+        );
     }
 
     #[test]

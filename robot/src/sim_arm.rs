@@ -997,6 +997,19 @@ impl SimArm {
         }
     }
 
+    /// A follower arm of `firmware` on a fresh in-process bus, running on its own thread (1 ms
+    /// steps) until the returned handle is dropped, and a port of that bus to talk to it: what
+    /// `piper status --sim` connects to.
+    pub fn on_own_bus(
+        firmware: FirmwareVersion,
+        clock: Arc<dyn Clock>,
+    ) -> (crate::transport::bus::BusPort, SimArmThread) {
+        let bus = crate::transport::bus::VirtualBus::new(clock.clone());
+        let arm = SimArm::new(SimArmConfig::follower("sim", firmware), bus.port("sim-arm"));
+        let thread = arm.spawn(clock, Duration::from_millis(1));
+        (bus.port("sim"), thread)
+    }
+
     /// Run the arm on its own thread, stepping every `period` on `clock`, until the returned
     /// handle is dropped.
     pub fn spawn(mut self, clock: Arc<dyn Clock>, period: Duration) -> SimArmThread {

@@ -158,6 +158,28 @@ impl Item {
     }
 }
 
+/// A weight such as `--lambda-mix`'s: a number or a fraction `A/B`, within [0, 1].
+pub fn parse_fraction(s: &str) -> Result<f64, String> {
+    let v = match s.split_once('/') {
+        Some((a, b)) => {
+            let a: f64 = a
+                .trim()
+                .parse()
+                .map_err(|_| format!("{s:?} is not a fraction"))?;
+            let b: f64 = b
+                .trim()
+                .parse()
+                .map_err(|_| format!("{s:?} is not a fraction"))?;
+            a / b
+        }
+        None => s.parse().map_err(|_| format!("{s:?} is not a number"))?,
+    };
+    if !(0.0..=1.0).contains(&v) {
+        return Err(format!("{s} is outside [0, 1]"));
+    }
+    Ok(v)
+}
+
 impl Manifest {
     /// Reads a manifest written by [`Manifest::to_json`].
     pub fn load(path: &Path) -> Result<Manifest, AdaptError> {
@@ -279,4 +301,29 @@ pub fn plan(
         previous,
         new,
     })
+}
+
+#[cfg(test)]
+mod fraction_tests {
+    use super::parse_fraction;
+
+    #[test]
+    fn numbers_and_fractions_within_zero_and_one() {
+        assert_eq!(parse_fraction("2/3"), Ok(2.0 / 3.0));
+        assert_eq!(parse_fraction(" 1 / 4"), Ok(0.25));
+        assert_eq!(parse_fraction("0.5"), Ok(0.5));
+        assert_eq!(parse_fraction("1"), Ok(1.0));
+        assert_eq!(
+            parse_fraction("3/2"),
+            Err("3/2 is outside [0, 1]".to_string())
+        );
+        assert_eq!(
+            parse_fraction("a/3"),
+            Err("\"a/3\" is not a fraction".to_string())
+        );
+        assert_eq!(
+            parse_fraction("x"),
+            Err("\"x\" is not a number".to_string())
+        );
+    }
 }

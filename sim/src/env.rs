@@ -64,6 +64,40 @@ impl PerturbationPlan {
     }
 }
 
+impl SimConfig {
+    /// Whether the task has the plan's perturbation (`random` draws among the task's own).
+    pub fn check(&self) -> Result<(), String> {
+        match self.perturbation {
+            PerturbationPlan::Always(p) if !self.task.perturbations().contains(&p) => Err(format!(
+                "task {} has no perturbation {}",
+                self.task.name(),
+                p.name()
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl std::str::FromStr for PerturbationPlan {
+    type Err = String;
+
+    /// `none`, `random` or a perturbation's name.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "none" => Ok(PerturbationPlan::None),
+            "random" => Ok(PerturbationPlan::Random),
+            _ => PerturbationKind::from_name(s)
+                .map(PerturbationPlan::Always)
+                .ok_or_else(|| {
+                    format!(
+                        "unknown perturbation {s:?} (none, random, box_shift, lowered_object, \
+                         knock_out)"
+                    )
+                }),
+        }
+    }
+}
+
 /// How the simulated rig is set up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SimConfig {

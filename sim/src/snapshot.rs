@@ -11,6 +11,85 @@ pub enum SnapshotError {
     /// The PNG encoder failed.
     #[error("PNG encoder: {0}")]
     Png(#[from] png::EncodingError),
+    /// The scene could not be built, laid out or captured.
+    #[error("{0}")]
+    Scene(String),
+}
+
+/// A picture of one episode's scene (`autointervene sim render`).
+#[derive(Debug, Clone)]
+pub struct Render {
+    /// The PNG file's bytes.
+    pub png: Vec<u8>,
+    /// Its size, pixels.
+    pub width: usize,
+    /// Its size, pixels.
+    pub height: usize,
+    /// What it shows: one camera's name, or the three side by side.
+    pub shows: &'static str,
+    /// The step the expert had reached (short of the one asked for if the episode ended).
+    pub step: u64,
+    /// The episode's layout, as its setup describes it.
+    pub detail: serde_json::Value,
+}
+
+/// Episode `episode` of `cfg` at 30 Hz step `step` (the scripted expert, in Demo mode, runs
+/// the episode up to it; 0: the start), seen by `camera` (a name of
+/// [`crate::camera::CAMERA_NAMES`]) or by all three side by side.
+pub fn render_episode(
+    cfg: &crate::SimConfig,
+    episode: u64,
+    step: u64,
+    camera: Option<&str>,
+) -> Result<Render, SnapshotError> {
+    use robot::environment::Environment as _;
+    let names = crate::camera::CAMERA_NAMES;
+    let pick = match camera {
+        None => None,
+        Some(c) => Some(names.iter().position(|n| *n == c).ok_or_else(|| {
+            SnapshotError::Scene(format!(
+                "unknown camera {c:?} (one of {})",
+                names.join(", ")
+            ))
+        })?),
+    };
+    let scene =
+        |what: &str, e: &dyn std::fmt::Display| SnapshotError::Scene(format!("{what}: {e}"));
+    let (mut env, mut rig) =
+        crate::build(cfg).map_err(|e| scene("building the simulated rig", &e))?;
+    let setup = env
+        .reset(episode)
+        .map_err(|e| scene("laying out the episode", &e))?;
+    let mut reached = 0;
+    if step > 0 {
+        let mut expert = env.expert(crate::ExpertMode::Demo);
+        let limit = std::time::Duration::from_secs_f64(step as f64 / 30.0);
+        let r = crate::run::run_episode(&mut env, &mut rig, &mut expert, limit, false);
+        reached = r.trace.len() as u64;
+        if r.duration + std::time::Duration::from_millis(40) < limit {
+            tracing::warn!(
+                "the episode ended ({:?}) at step {reached}, before step {step}",
+                r.outcome
+            );
+        }
+    }
+    let mut frames = vec![Frame::default(); names.len()];
+    let now = env.clock().now();
+    env.cameras()
+        .capture(now, &mut frames)
+        .map_err(|e| scene("capturing the cameras", &e))?;
+    let (width, height, rgb) = match pick {
+        Some(k) => (frames[k].width, frames[k].height, frames[k].rgb.clone()),
+        None => side_by_side(&frames)?,
+    };
+    Ok(Render {
+        png: png(width, height, &rgb)?,
+        width,
+        height,
+        shows: pick.map_or("overhead | left_wrist | right_wrist", |k| names[k]),
+        step: reached,
+        detail: setup.detail,
+    })
 }
 
 /// The frames side by side (left to right, in camera order), top-aligned, as one RGB image:

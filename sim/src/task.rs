@@ -102,6 +102,18 @@ impl TaskKind {
     }
 }
 
+impl std::str::FromStr for TaskKind {
+    type Err = String;
+
+    /// [`TaskKind::from_name`], with an error that lists the names.
+    fn from_str(s: &str) -> Result<Self, String> {
+        TaskKind::from_name(s).ok_or_else(|| {
+            let names: Vec<&str> = TaskKind::ALL.iter().map(|t| t.name()).collect();
+            format!("unknown task {s:?} (one of {})", names.join(", "))
+        })
+    }
+}
+
 /// A perturbation of an episode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -136,6 +148,17 @@ impl PerturbationKind {
         ]
         .into_iter()
         .find(|p| p.name() == s)
+    }
+}
+
+impl std::str::FromStr for PerturbationKind {
+    type Err = String;
+
+    /// [`PerturbationKind::from_name`], with an error that lists the names.
+    fn from_str(s: &str) -> Result<Self, String> {
+        PerturbationKind::from_name(s).ok_or_else(|| {
+            format!("unknown perturbation {s:?} (box_shift, lowered_object, knock_out)")
+        })
     }
 }
 

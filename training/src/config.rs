@@ -46,6 +46,14 @@ impl HeadKind {
     }
 }
 
+impl std::str::FromStr for HeadKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        HeadKind::parse(s).ok_or_else(|| format!("`{s}` is not act, diffusion or flow_matching"))
+    }
+}
+
 impl std::fmt::Display for HeadKind {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
@@ -105,6 +113,14 @@ impl Backbone {
             Backbone::SmallCnn => ([0.5; 3], [0.5; 3]),
             Backbone::EfficientnetLite0 => ([0.485, 0.456, 0.406], [0.229, 0.224, 0.225]),
         }
+    }
+}
+
+impl std::str::FromStr for Backbone {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Backbone::parse(s).ok_or_else(|| format!("`{s}` is not efficientnet-lite0 or small-cnn"))
     }
 }
 

@@ -47,6 +47,30 @@ fn an_unloadable_onnx_runtime_is_one_clear_error_without_a_panic_message() {
     assert_eq!(lines.len(), 1, "one line: {stderr}");
 }
 
+/// A runtime or device the packages do not know is refused by name before anything is read
+/// (the package folder need not exist).
+#[test]
+fn an_unknown_runtime_or_device_is_refused_by_name() {
+    for (flag, value, says) in [
+        ("--runtime", "onnx", "`onnx` is not `ort` or `tch`"),
+        ("--device", "gpu", "`gpu` is not `cpu`, `cuda` or `cuda:N`"),
+    ] {
+        let out = bin()
+            .args([
+                "policy",
+                "bench",
+                "--policy",
+                "no-such-package",
+                flag,
+                value,
+            ])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains(says), "{stderr}");
+    }
+}
+
 /// An observation the package cannot take (two cameras for a three-camera policy) is refused
 /// with an error that names the observation's file, and no proposal is written.
 #[test]

@@ -143,6 +143,14 @@ impl Device {
     }
 }
 
+impl std::str::FromStr for Device {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Device::parse(s).ok_or_else(|| format!("`{s}` is not `cpu`, `cuda` or `cuda:N`"))
+    }
+}
+
 impl fmt::Display for Device {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
@@ -177,6 +185,14 @@ impl RuntimeKind {
             "tch" => Some(RuntimeKind::Tch),
             _ => None,
         }
+    }
+}
+
+impl std::str::FromStr for RuntimeKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        RuntimeKind::parse(s).ok_or_else(|| format!("`{s}` is not `ort` or `tch`"))
     }
 }
 
@@ -442,5 +458,27 @@ impl BoundNetwork {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod name_tests {
+    use super::{Device, RuntimeKind};
+
+    #[test]
+    fn devices_and_runtimes_parse_from_their_command_line_names() {
+        assert_eq!("cpu".parse::<Device>(), Ok(Device::Cpu));
+        assert_eq!("cuda".parse::<Device>(), Ok(Device::Cuda(0)));
+        assert_eq!("cuda:1".parse::<Device>(), Ok(Device::Cuda(1)));
+        assert_eq!(
+            "gpu".parse::<Device>(),
+            Err("`gpu` is not `cpu`, `cuda` or `cuda:N`".to_string())
+        );
+        assert_eq!("tch".parse::<RuntimeKind>(), Ok(RuntimeKind::Tch));
+        assert_eq!("ort".parse::<RuntimeKind>(), Ok(RuntimeKind::Ort));
+        assert_eq!(
+            "onnx".parse::<RuntimeKind>(),
+            Err("`onnx` is not `ort` or `tch`".to_string())
+        );
     }
 }

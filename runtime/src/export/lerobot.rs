@@ -64,6 +64,32 @@ pub struct ExportInput {
     pub valid_examples: Option<u64>,
 }
 
+impl ExportInput {
+    /// A manifest's trajectories, each with its sampling weight and its valid examples.
+    pub fn of_manifest(m: &crate::adapt::Manifest) -> Vec<ExportInput> {
+        m.trajectories
+            .iter()
+            .map(|e| ExportInput {
+                path: e.path.clone(),
+                sample_weight: Some(e.sample_weight),
+                valid_examples: Some(e.examples),
+            })
+            .collect()
+    }
+
+    /// Recordings without weights.
+    pub fn of_recordings(paths: &[PathBuf]) -> Vec<ExportInput> {
+        paths
+            .iter()
+            .map(|p| ExportInput {
+                path: p.clone(),
+                sample_weight: None,
+                valid_examples: None,
+            })
+            .collect()
+    }
+}
+
 /// What was written.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ExportSummary {
@@ -301,6 +327,14 @@ pub fn export(
         path: out.display().to_string(),
         reason: e.to_string(),
     })?;
+    tracing::info!(
+        "wrote {}: {} episodes, {} frames, {} tasks, {} data files",
+        out.display(),
+        summary.episodes,
+        summary.frames,
+        summary.tasks,
+        summary.data_files
+    );
     Ok(summary)
 }
 
