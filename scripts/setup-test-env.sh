@@ -11,7 +11,7 @@ if [ -n "$missing" ]; then
   echo "== apt-get install$missing"
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
   $SUDO apt-get update -qq
-  # chromium (the report test, runtime/tests/report.rs) without its recommends: they add 105
+  # chromium (the report test, evaluation/tests/report.rs) without its recommends: they add 105
   # packages (systemd, avahi, cups helpers, perl; ~30 MB) that headless use does not need.
   norec=""; rest=""
   for p in $missing; do case $p in chromium) norec="$norec $p" ;; *) rest="$rest $p" ;; esac; done

@@ -1158,7 +1158,7 @@ fn collection_rows(
     out: &Path,
     plan: &Plan,
     rows: &[Row],
-) -> Result<Vec<runtime::report::SuccessRow>> {
+) -> Result<Vec<crate::report::SuccessRow>> {
     let mut tasks: Vec<&str> = Vec::new();
     for r in rows {
         if !tasks.contains(&r.task.as_str()) {
@@ -1180,11 +1180,11 @@ fn collection_rows(
                 if !have {
                     continue;
                 }
-                let row = runtime::report::SuccessRow::from_recordings(
+                let row = crate::report::SuccessRow::from_recordings(
                     label,
                     &format!("R{k}"),
                     &plan.head,
-                    runtime::report::Condition::Mixed,
+                    crate::report::Condition::Mixed,
                     std::slice::from_ref(&dir),
                 )
                 .with_context(|| format!("the collection in {}", dir.display()))?;
@@ -1231,9 +1231,9 @@ fn write_results(a: &DemoOptions, plan: &Plan, rows: &[Row]) -> Result<()> {
     let rollout = if collections.is_empty() {
         None
     } else {
-        runtime::report::choose_rollout(&collections).unwrap_or(None)
+        crate::report::choose_rollout(&collections).unwrap_or(None)
     };
-    let report = runtime::report::Report {
+    let report = crate::report::Report {
         title: "AutoIntervene on the simulated rig".into(),
         command,
         seeds: vec![plan.seed],
@@ -1244,7 +1244,7 @@ fn write_results(a: &DemoOptions, plan: &Plan, rows: &[Row]) -> Result<()> {
         ],
         success: rows
             .iter()
-            .map(|r| runtime::report::SuccessRow {
+            .map(|r| crate::report::SuccessRow {
                 method: r.method.clone(),
                 round: if r.round == "-" {
                     "R0".into()
@@ -1253,7 +1253,7 @@ fn write_results(a: &DemoOptions, plan: &Plan, rows: &[Row]) -> Result<()> {
                 },
                 head: plan.head.clone(),
                 task: r.task.clone(),
-                condition: runtime::report::Condition::Mixed,
+                condition: crate::report::Condition::Mixed,
                 success: r.success,
                 operator_time_fraction: r.operator_fraction,
                 operator_time_s: r.operator_s,
@@ -1263,13 +1263,12 @@ fn write_results(a: &DemoOptions, plan: &Plan, rows: &[Row]) -> Result<()> {
             .collect(),
         collections: collection_rows(&a.out, plan, rows)?,
         rollouts: rollout
-            .map(|path| runtime::report::RolloutRef { path, label: None })
+            .map(|path| crate::report::RolloutRef { path, label: None })
             .into_iter()
             .collect(),
         ..Default::default()
     };
-    runtime::report::write_html(&report, &a.out.join("report.html"))
-        .context("writing the report")?;
+    crate::report::write_html(&report, &a.out.join("report.html")).context("writing the report")?;
     Ok(())
 }
 

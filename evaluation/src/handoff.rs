@@ -425,7 +425,7 @@ fn write(a: &HandoffOptions, rows: &[HandoffResult]) -> Result<()> {
         .map(|p| p.head)
         .with_context(|| format!("reading the policy package {}", a.policy.display()))?;
     write_atomic(&a.out.join("handoff.md"), md.as_bytes())?;
-    let report = runtime::report::Report {
+    let report = crate::report::Report {
         title: format!("Handoff benchmark: {}", a.task.name()),
         command,
         seeds: vec![a.seed],
@@ -433,15 +433,15 @@ fn write(a: &HandoffOptions, rows: &[HandoffResult]) -> Result<()> {
         success: rows
             .iter()
             .flat_map(|r| {
-                r.success.iter().map(|c| runtime::report::SuccessRow {
+                r.success.iter().map(|c| crate::report::SuccessRow {
                     method: r.method.clone(),
                     round: "R0".into(),
                     head: head.clone(),
                     task: a.task.name().into(),
                     condition: if c.condition == "nominal" {
-                        runtime::report::Condition::Nominal
+                        crate::report::Condition::Nominal
                     } else {
-                        runtime::report::Condition::Perturbed
+                        crate::report::Condition::Perturbed
                     },
                     success: c.success,
                     operator_time_fraction: c.operator_fraction,
@@ -453,7 +453,7 @@ fn write(a: &HandoffOptions, rows: &[HandoffResult]) -> Result<()> {
             .collect(),
         handoff: Some(
             rows.iter()
-                .map(|r| runtime::report::HandoffRow {
+                .map(|r| crate::report::HandoffRow {
                     method: r.method.clone(),
                     cut_in_recall: r.metrics.cut_in_recall,
                     cut_in_precision: r.metrics.cut_in_precision,
@@ -463,15 +463,14 @@ fn write(a: &HandoffOptions, rows: &[HandoffResult]) -> Result<()> {
                 })
                 .collect(),
         ),
-        rollouts: runtime::report::choose_rollout(&[a.out.join("autointervene-perturbed")])
+        rollouts: crate::report::choose_rollout(&[a.out.join("autointervene-perturbed")])
             .ok()
             .flatten()
-            .map(|path| runtime::report::RolloutRef { path, label: None })
+            .map(|path| crate::report::RolloutRef { path, label: None })
             .into_iter()
             .collect(),
         ..Default::default()
     };
-    runtime::report::write_html(&report, &a.out.join("report.html"))
-        .context("writing the report")?;
+    crate::report::write_html(&report, &a.out.join("report.html")).context("writing the report")?;
     Ok(())
 }

@@ -14,6 +14,7 @@ pub mod deploy;
 pub mod handoff;
 pub mod open;
 pub mod progress;
+pub mod report;
 pub mod rollouts;
 pub mod stages;
 

@@ -9,7 +9,6 @@
 //! * [`recorder`]: the recorder thread in front of a [`record::RecordSink`];
 //! * [`record`]: what the loop records;
 //! * [`recording`]: recordings as MCAP files (writer and reader);
-//! * [`report`]: the self-contained HTML report of an evaluation (tables, SVG plots, frames);
 //! * [`config`]: the `[runtime]` table beside the engine's;
 //! * [`status`]: the live status line;
 //! * [`testkit`]: a bench rig (simulated firmware arms, rendered cameras, a scripted policy) for
@@ -29,7 +28,6 @@ pub mod metrics;
 pub mod record;
 pub mod recorder;
 pub mod recording;
-pub mod report;
 pub mod segments;
 pub mod status;
 pub mod testkit;

@@ -965,12 +965,12 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
     let rec = runtime::recording::Recording::open(&path).unwrap();
     assert_eq!(rec.evaluations.len() as u64, stats.evaluations);
 
-    // The report's timeline (runtime::report) of the recording: the shading intervals (from the
+    // The report's timeline (evaluation::report) of the recording: the shading intervals (from the
     // /step rows) are the policy up to the cut-in at step 96 (the drift test's hand-worked
     // step), the operator up to the monitor's cut-out, then the policy again; they change where
     // the loop's authority records say, within the step it took effect in; the operator's
     // steps are the loop's own tally.
-    let tl = runtime::report::timeline(&rec).unwrap();
+    let tl = evaluation::report::timeline(&rec).unwrap();
     let switches: Vec<_> = tl
         .switches
         .iter()
@@ -1005,7 +1005,7 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
     // The report page of this rollout (tests/report.rs renders one in Chromium): both plots,
     // and the three cameras' frames at each of the two switches.
     let page = dir.path().join("report.html");
-    let report = runtime::report::Report {
+    let report = evaluation::report::Report {
         title: "drift".into(),
         command: "cargo test".into(),
         seeds: vec![],
@@ -1013,14 +1013,14 @@ fn the_recording_of_an_episode_reads_back_in_python_and_replays_to_the_same_deci
         success: vec![],
         collections: vec![],
         handoff: None,
-        rollouts: vec![runtime::report::RolloutRef {
+        rollouts: vec![evaluation::report::RolloutRef {
             path: path.clone(),
             label: None,
         }],
     };
-    runtime::report::write_html(&report, &page).unwrap();
+    evaluation::report::write_html(&report, &page).unwrap();
     let html = std::fs::read_to_string(&page).unwrap();
-    use runtime::report::ids;
+    use evaluation::report::ids;
     for id in [ids::timeline_plot(0), ids::references_plot(0)] {
         assert!(html.contains(&format!("<svg id=\"{id}\"")), "{id}");
     }

@@ -1,9 +1,9 @@
 use super::svg::ticks;
 use super::timeline::{shrink, AuthorityInterval, Switch};
 use super::*;
-use crate::record::RecordSink;
-use crate::recording::synthetic::SyntheticEpisode;
-use crate::recording::{McapSink, WriterOptions};
+use runtime::record::RecordSink;
+use runtime::recording::synthetic::SyntheticEpisode;
+use runtime::recording::{McapSink, WriterOptions};
 use std::time::Duration;
 
 /// The synthetic episode written to MCAP by the real writer.
@@ -184,7 +184,7 @@ fn frames_at_a_switch_are_the_recorded_images_of_that_step() {
         assert_eq!(im.camera, ep.cameras[c]);
         // 32x24 fits a thumbnail as it is.
         assert_eq!((im.width, im.height), (32, 24));
-        let (w, h, rgb) = crate::recording::decode_jpeg(&im.jpeg).unwrap();
+        let (w, h, rgb) = runtime::recording::decode_jpeg(&im.jpeg).unwrap();
         assert_eq!((w, h), (32, 24));
         let want = ep.frame(c, 10, Duration::ZERO).rgb;
         let err = rgb
@@ -219,7 +219,7 @@ fn frames_at_a_switch_are_the_recorded_images_of_that_step() {
     let f = frames_at(&rec, 10).unwrap().unwrap();
     for im in &f.images {
         assert_eq!((im.width, im.height), (133, 100));
-        let (w, h, _) = crate::recording::decode_jpeg(&im.jpeg).unwrap();
+        let (w, h, _) = runtime::recording::decode_jpeg(&im.jpeg).unwrap();
         assert_eq!((w, h), (133, 100));
         assert!(im.jpeg.len() < 20_000, "{} bytes", im.jpeg.len());
     }
@@ -538,7 +538,7 @@ fn the_json_example_of_the_module_docs_reads() {
 }
 
 /// The synthetic rollout with its records changed by `edit`, written by the real writer.
-fn recorded_with(dir: &Path, edit: impl FnOnce(&mut Vec<crate::record::Record>)) -> PathBuf {
+fn recorded_with(dir: &Path, edit: impl FnOnce(&mut Vec<runtime::record::Record>)) -> PathBuf {
     let ep = SyntheticEpisode::rollout();
     let (mut records, _) = ep.records();
     edit(&mut records);
@@ -552,7 +552,7 @@ fn recorded_with(dir: &Path, edit: impl FnOnce(&mut Vec<crate::record::Record>))
 
 #[test]
 fn evaluations_without_scores_break_the_lines() {
-    use crate::record::Record;
+    use runtime::record::Record;
     let dir = tempfile::tempdir().unwrap();
     // The evaluation of step 20 found no candidates (`empty`): no s, no r_bar.
     let path = recorded_with(dir.path(), |records| {
@@ -579,7 +579,7 @@ fn evaluations_without_scores_break_the_lines() {
 
 #[test]
 fn steps_out_of_order_are_refused_by_name() {
-    use crate::record::Record;
+    use runtime::record::Record;
     let dir = tempfile::tempdir().unwrap();
     let path = recorded_with(dir.path(), |records| {
         for r in records.iter_mut() {

@@ -3,10 +3,10 @@
 //! switches, the simulator's ground-truth world events and the camera frames at each switch.
 
 use super::ReportError;
-use crate::recording::Recording;
 use engine::monitor::Mode;
 use robot::operator::Outcome;
 use robot::rig::Authority;
+use runtime::recording::Recording;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -309,7 +309,7 @@ pub fn frames_at(rec: &Recording, step: u64) -> Result<Option<SwitchFrames>, Rep
     for (camera, frame) in rec.start.cameras.iter().zip(set.frames.iter()) {
         let (w, h, rgb) = shrink(&frame.rgb, frame.width, frame.height, THUMBNAIL_WIDTH);
         let mut jpeg = Vec::new();
-        crate::recording::encode_jpeg(&mut jpeg, &rgb, w, h, THUMBNAIL_QUALITY).map_err(
+        runtime::recording::encode_jpeg(&mut jpeg, &rgb, w, h, THUMBNAIL_QUALITY).map_err(
             |reason| ReportError::Recording {
                 path: path.clone(),
                 reason: format!("camera {camera} at step {at}: {reason}"),
@@ -360,8 +360,8 @@ pub fn frames_at_steps(
                 path: path.clone(),
                 reason: format!("camera {camera} at step {step}: {reason}"),
             };
-            let image = crate::recording::decode_compressed_image(message).map_err(bad)?;
-            let (w, h, rgb) = crate::recording::decode_jpeg(&image.data).map_err(bad)?;
+            let image = runtime::recording::decode_compressed_image(message).map_err(bad)?;
+            let (w, h, rgb) = runtime::recording::decode_jpeg(&image.data).map_err(bad)?;
             if (w, h) != (info.width, info.height) {
                 return Err(bad(format!(
                     "a {w}x{h} image where /frames says {}x{}",
@@ -370,7 +370,7 @@ pub fn frames_at_steps(
             }
             let (tw, th, small) = shrink(&rgb, w, h, THUMBNAIL_WIDTH);
             let mut jpeg = Vec::new();
-            crate::recording::encode_jpeg(&mut jpeg, &small, tw, th, THUMBNAIL_QUALITY)
+            runtime::recording::encode_jpeg(&mut jpeg, &small, tw, th, THUMBNAIL_QUALITY)
                 .map_err(bad)?;
             images.push(Thumbnail {
                 camera: camera.clone(),

@@ -7,12 +7,12 @@
 //! it instead (for machines without the package). `AUTOINTERVENE_CHROMIUM` names another
 //! binary (default: `chromium` on `PATH`).
 
+use evaluation::report::{ids, write_html, Condition, HandoffRow, Report, RolloutRef, SuccessRow};
 use robot::environment::WorldEvent;
 use runtime::metrics::Rate;
 use runtime::record::{Record, RecordSink};
 use runtime::recording::synthetic::SyntheticEpisode;
 use runtime::recording::{McapSink, WriterOptions};
-use runtime::report::{ids, write_html, Condition, HandoffRow, Report, RolloutRef, SuccessRow};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};

@@ -9,7 +9,7 @@
 //!
 //! ```no_run
 //! use runtime::metrics::Rate;
-//! use runtime::report::{write_html, Condition, Report, RolloutRef, SuccessRow};
+//! use evaluation::report::{write_html, Condition, Report, RolloutRef, SuccessRow};
 //! let report = Report {
 //!     title: "Lidded Box Packing, ACT".into(),
 //!     command: "autointervene sim demo --task lidded_box".into(),
@@ -60,9 +60,9 @@ pub mod timeline;
 #[cfg(test)]
 mod tests;
 
-use crate::metrics::Rate;
-use crate::recording::{Recording, RecordingError};
 use robot::rig::Authority;
+use runtime::metrics::Rate;
+use runtime::recording::{Recording, RecordingError};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -141,7 +141,7 @@ impl SuccessRow {
         condition: Condition,
         recordings: &[P],
     ) -> Result<SuccessRow, ReportError> {
-        let paths = crate::recording::expand_paths(recordings)?;
+        let paths = runtime::recording::expand_paths(recordings)?;
         let what = format!("{method} {round}");
         if paths.is_empty() {
             return Err(ReportError::Invalid {
@@ -568,7 +568,7 @@ fn relative_to(page: &str, dir: &Path) -> String {
 /// for no recordings.
 pub fn choose_rollout<P: AsRef<Path>>(recordings: &[P]) -> Result<Option<PathBuf>, ReportError> {
     let mut best: Option<(usize, PathBuf)> = None;
-    for path in crate::recording::expand_paths(recordings)? {
+    for path in runtime::recording::expand_paths(recordings)? {
         let tl = timeline(&Recording::open(&path)?)?;
         let by_monitor = |to: Authority| {
             tl.switches
@@ -802,7 +802,7 @@ fn rollout_section(h: &mut String, r: usize, rollout: &RolloutRef) -> Result<(),
         tl.switches.len() - cut_ins
     );
     // What was deployed, as the recording names it.
-    let id = |i: &Option<crate::record::Identity>| {
+    let id = |i: &Option<runtime::record::Identity>| {
         i.as_ref().map_or_else(
             || "none".to_string(),
             |i| format!("{} ({})", esc(&i.path), esc(&i.hash)),

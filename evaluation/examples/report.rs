@@ -1,12 +1,12 @@
-//! Renders a report description (JSON, `runtime::report::Report`) to a self-contained HTML
+//! Renders a report description (JSON, `evaluation::report::Report`) to a self-contained HTML
 //! page, or draws recordings alone:
 //!
 //! ```text
-//! cargo run -p runtime --example report -- REPORT.json OUT.html
-//! cargo run -p runtime --example report -- --recordings OUT.html A.mcap [B.mcap ...]
+//! cargo run -p evaluation --example report -- REPORT.json OUT.html
+//! cargo run -p evaluation --example report -- --recordings OUT.html A.mcap [B.mcap ...]
 //! ```
 
-use runtime::report::{write_html, Report, RolloutRef};
+use evaluation::report::{write_html, Report, RolloutRef};
 use std::path::PathBuf;
 
 fn main() {
