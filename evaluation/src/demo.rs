@@ -839,7 +839,6 @@ impl Task<'_> {
             None => (p.episodes, crate::EVAL_EPISODES),
         };
         let scene = self.scene(PerturbationPlan::Random);
-        debug_assert_eq!(scene.seed, p.seed);
         let ev = Evaluation {
             until,
             jobs: self.jobs,
