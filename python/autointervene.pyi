@@ -276,6 +276,29 @@ def replay(
 ) -> list[Evaluation]:
     """The evaluations ``autointervene replay`` prints, on its fixed schedule."""
 
+def evaluate(
+    task: str,
+    policy: PathLike,
+    memory: PathLike,
+    thresholds: PathLike,
+    config: PathLike,
+    out: PathLike,
+    *,
+    episodes: int = 25,
+    first_episode: int = 200000,
+    seed: int = 0,
+    perturbation: str = "none",
+    monitor: Literal["none", "autointervene", "lazydagger", "rnd", "human"] = "autointervene",
+    baseline: PathLike | None = None,
+    width: int = 320,
+    height: int = 240,
+    jobs: int = 1,
+) -> dict[str, Any]:
+    """Episodes of the simulated rig, as ``autointervene sim eval`` runs them (recordings,
+    ``episodes.jsonl`` and ``summary.json`` in ``out``; resumable), returning the summary. Only in
+    a wheel built with the cargo feature ``sim`` (``maturin build --features sim``), which needs
+    the ``mujoco`` wheel (``pip install autointervene[sim]``)."""
+
 class Policy:
     """A policy package (``policy_adapters/README.md``) run through ONNX Runtime.
 

@@ -2,7 +2,9 @@
 # The Python package's tests (called by scripts/test.sh after cargo test, in its environment):
 # builds the wheel with maturin, installs it into .venv, runs pytest on python/tests (which
 # compares the package with the command line binary target/debug/autointervene, built by
-# cargo test) and the LeRobot example.
+# cargo test) and the LeRobot example. With the cargo feature `sim` (`autointervene.evaluate`;
+# it links libmujoco, found through the extension's rpath into the `mujoco` wheel, which is
+# why auditwheel, which would copy it into the wheel, is skipped).
 #
 # The wheel is built with the dev profile (maturin's default; `target/debug`, where `cargo
 # test` left its units compiled with the same profile settings; those whose features differ
@@ -14,7 +16,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 echo "== python: maturin build ($(date +%T))"
 rm -rf target/wheels
-.venv/bin/maturin build --quiet --strip -m python/Cargo.toml -o target/wheels
+.venv/bin/maturin build --quiet --strip --auditwheel skip --features sim -m python/Cargo.toml -o target/wheels
 .venv/bin/python -m pip install -q --no-cache-dir --force-reinstall --no-deps target/wheels/autointervene-*.whl
 echo "== python: pytest ($(date +%T))"
 [ -x target/debug/autointervene ] || cargo build -q --bin autointervene

@@ -18,6 +18,8 @@ use numpy::{
 use pyo3::exceptions::{PyException, PyValueError};
 use pyo3::prelude::*;
 
+#[cfg(feature = "sim")]
+mod evaluate;
 mod memory;
 mod monitor;
 mod policy;
@@ -236,5 +238,7 @@ fn autointervene(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(monitor::calibrate, m)?)?;
     m.add_function(wrap_pyfunction!(monitor::replay, m)?)?;
     m.add_class::<policy::Policy>()?;
+    #[cfg(feature = "sim")]
+    m.add_function(wrap_pyfunction!(evaluate::evaluate, m)?)?;
     Ok(())
 }
