@@ -113,7 +113,7 @@ fn propose(args: ProposeArgs) -> anyhow::Result<()> {
             1 => String::new(),
             _ => format!(": observation {} of {n}", k + 1),
         };
-        anyhow::Error::new(e).context(format!("{}{which}", args.observation.display()))
+        anyhow::Error::new(*e).context(format!("{}{which}", args.observation.display()))
     })?;
     write_proposal(&args.out, proposal)?;
     tracing::info!(

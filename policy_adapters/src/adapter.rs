@@ -33,15 +33,16 @@ pub trait PolicyAdapter: Send {
     fn propose_sequence(
         &mut self,
         observations: &[ObservationBuf],
-    ) -> std::result::Result<&Proposal, (usize, PolicyError)> {
+    ) -> std::result::Result<&Proposal, (usize, Box<PolicyError>)> {
         let Some((last, history)) = observations.split_last() else {
             let reason = "an empty sequence of observations".to_string();
-            return Err((0, PolicyError::Observation { reason }));
+            return Err((0, Box::new(PolicyError::Observation { reason })));
         };
         for (k, obs) in history.iter().enumerate() {
-            self.propose(&obs.view()).map_err(|e| (k, e))?;
+            self.propose(&obs.view()).map_err(|e| (k, Box::new(e)))?;
         }
-        self.propose(&last.view()).map_err(|e| (history.len(), e))
+        self.propose(&last.view())
+            .map_err(|e| (history.len(), Box::new(e)))
     }
 
     /// Forgets state carried between proposals (see [`Head::reset`]).
