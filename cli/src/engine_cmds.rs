@@ -188,7 +188,6 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
             policy,
             trajectories: inputs,
         } => {
-            use evaluation::stages::{PolicyMemory, TrajectoryMemory};
             let progress = bar(
                 0,
                 if policy.is_some() {
@@ -197,31 +196,18 @@ pub fn memory(cmd: MemoryCmd) -> Result<()> {
                     "building"
                 },
             );
-            match policy {
-                Some(package) => evaluation::stages::build_policy_memory(
-                    &PolicyMemory {
-                        config,
-                        package,
-                        inputs,
-                        dtype,
-                        shard_entries,
-                        compact,
-                        out,
-                    },
-                    &mut show(&progress),
-                )?,
-                None => evaluation::stages::build_memory(
-                    &TrajectoryMemory {
-                        config,
-                        inputs,
-                        dtype,
-                        shard_entries,
-                        compact,
-                        out,
-                    },
-                    &mut show(&progress),
-                )?,
-            };
+            evaluation::stages::build_memory(
+                &evaluation::stages::MemoryBuild {
+                    config,
+                    package: policy,
+                    inputs,
+                    dtype,
+                    shard_entries,
+                    compact,
+                    out,
+                },
+                &mut show(&progress),
+            )?;
             progress.finish_and_clear();
             Ok(())
         }

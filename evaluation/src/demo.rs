@@ -445,7 +445,7 @@ pub enum Work<'a> {
     /// A training.
     Train(&'a TrainOptions),
     /// A memory through the new policy's encoder.
-    Memory(&'a stages::PolicyMemory),
+    Memory(&'a stages::MemoryBuild),
     /// Thresholds through the new policy's encoder.
     Calibrate(&'a stages::Calibration),
     /// An evaluation (or, with `until`, a collection) of what the spec deploys.
@@ -538,7 +538,7 @@ impl Work<'_> {
                 crate::progress::train(o)?;
             }
             Work::Memory(m) => {
-                stages::build_policy_memory(m, &mut |_, _| {})?;
+                stages::build_memory(m, &mut |_, _| {})?;
             }
             Work::Calibrate(c) => {
                 stages::calibrate(c, &mut |_, _| {})?;
@@ -774,9 +774,9 @@ impl Task<'_> {
         }
         self.stage(&format!("{name} train"), &pkg, Work::Train(&o))?;
         let mem = dir.join("memory.aimem");
-        let m = stages::PolicyMemory {
+        let m = stages::MemoryBuild {
             config: self.engine.clone(),
-            package: pkg.clone(),
+            package: Some(pkg.clone()),
             inputs: memory_inputs.to_vec(),
             dtype: engine::memory::Dtype::F32,
             shard_entries: None,

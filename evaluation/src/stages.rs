@@ -303,14 +303,17 @@ pub fn encode_recordings(
     Ok(out)
 }
 
-/// A memory of recordings re-encoded by a policy package (`memory build --policy`).
+/// A memory to build (`memory build`): from trajectory files, whose embeddings are stored in
+/// them, or from recordings re-encoded by a policy package's encoder (`--policy`).
 #[derive(Debug, Clone)]
-pub struct PolicyMemory {
+pub struct MemoryBuild {
     /// The engine's config (`monitor.views`, `monitor.chunk_steps`).
     pub config: PathBuf,
-    /// The policy package whose encoder embeds the frames.
-    pub package: PathBuf,
-    /// Demonstrations and intervention segments (files or folders).
+    /// The policy package whose encoder embeds the recordings' frames; `None`: the inputs are
+    /// `*.safetensors` trajectories.
+    pub package: Option<PathBuf>,
+    /// Recordings (demonstrations, intervention segments) or trajectories, files or folders,
+    /// in entry order.
     pub inputs: Vec<PathBuf>,
     /// Embedding storage.
     pub dtype: Dtype,
@@ -322,30 +325,58 @@ pub struct PolicyMemory {
     pub out: PathBuf,
 }
 
-/// Encodes `m.inputs` with `m.package` and writes the memory; `progress(done, total)` per
-/// recording encoded.
-pub fn build_policy_memory(
-    m: &PolicyMemory,
+/// Builds the memory `m` says, checking the inputs against the config before anything is
+/// written; `progress(done, total)` per input encoded or read.
+pub fn build_memory(
+    m: &MemoryBuild,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<MemorySummary> {
     let config = Config::load(&m.config)?;
-    let encoded = encode_recordings(&m.package, &m.inputs, Keep::Memory, progress)?;
-    if let Some(t) = encoded.first() {
-        if t.views != config.monitor.views {
-            bail!(
-                "{}: the package gives C = {} views but monitor.views = {}; nothing written",
-                m.package.display(),
-                t.views,
-                config.monitor.views
-            );
-        }
-    }
     let options = BuildOptions {
         chunk_steps: config.monitor.chunk_steps,
         dtype: m.dtype,
         shard_entries: m.shard_entries,
         compact: m.compact,
     };
+    let Some(package) = &m.package else {
+        let paths = engine::trajectory::expand_paths(&m.inputs)?;
+        // Every file must agree with the first on C (the build checks that); the first must
+        // agree with the config.
+        let (shape, _) = Trajectory::inspect(&paths[0], Role::Memory)?;
+        if let Some(a) = shape.action_dim {
+            // Groups beyond A would only fail later, at calibrate or replay.
+            config.check_action_dim(a, &m.config.display().to_string())?;
+        }
+        if shape.views != config.monitor.views {
+            bail!(
+                "{}: C = {} views but monitor.views = {}; nothing written",
+                paths[0].display(),
+                shape.views,
+                config.monitor.views
+            );
+        }
+        let total = paths.len();
+        let s = Memory::build_file(&paths, options, &m.out, &mut |n| progress(n, total))?;
+        tracing::info!(
+            "wrote {}: {} entries from {} trajectories ({} bytes)",
+            m.out.display(),
+            s.entries,
+            s.trajectories,
+            s.bytes
+        );
+        return Ok(s);
+    };
+    let encoded = encode_recordings(package, &m.inputs, Keep::Memory, progress)?;
+    if let Some(t) = encoded.first() {
+        if t.views != config.monitor.views {
+            bail!(
+                "{}: the package gives C = {} views but monitor.views = {}; nothing written",
+                package.display(),
+                t.views,
+                config.monitor.views
+            );
+        }
+    }
     let memory = Memory::build(&encoded, options)?;
     memory.save(&m.out)?;
     let s = memory.summary();
@@ -354,66 +385,7 @@ pub fn build_policy_memory(
         m.out.display(),
         s.entries,
         encoded.len(),
-        m.package.display(),
-        s.bytes
-    );
-    Ok(s)
-}
-
-/// A memory of trajectory files (`memory build` without `--policy`: embeddings already in the
-/// files).
-#[derive(Debug, Clone)]
-pub struct TrajectoryMemory {
-    /// The engine's config (`monitor.views`, `monitor.chunk_steps`).
-    pub config: PathBuf,
-    /// `*.safetensors` trajectories or folders of them, in entry order.
-    pub inputs: Vec<PathBuf>,
-    /// Embedding storage.
-    pub dtype: Dtype,
-    /// Entries per shard (`None`: the engine's default).
-    pub shard_entries: Option<u32>,
-    /// Also store the compact int8 tier.
-    pub compact: bool,
-    /// The memory file to write.
-    pub out: PathBuf,
-}
-
-/// Builds the memory of `m.inputs`, checking the first file against the config before anything
-/// is written; `progress(done, total)` per file read.
-pub fn build_memory(
-    m: &TrajectoryMemory,
-    progress: &mut dyn FnMut(usize, usize),
-) -> Result<MemorySummary> {
-    let config = Config::load(&m.config)?;
-    let paths = engine::trajectory::expand_paths(&m.inputs)?;
-    // Every file must agree with the first on C (the build checks that); the first must agree
-    // with the config.
-    let (shape, _) = Trajectory::inspect(&paths[0], Role::Memory)?;
-    if let Some(a) = shape.action_dim {
-        // Groups beyond A would only fail later, at calibrate or replay.
-        config.check_action_dim(a, &m.config.display().to_string())?;
-    }
-    if shape.views != config.monitor.views {
-        bail!(
-            "{}: C = {} views but monitor.views = {}; nothing written",
-            paths[0].display(),
-            shape.views,
-            config.monitor.views
-        );
-    }
-    let options = BuildOptions {
-        chunk_steps: config.monitor.chunk_steps,
-        dtype: m.dtype,
-        shard_entries: m.shard_entries,
-        compact: m.compact,
-    };
-    let total = paths.len();
-    let s = Memory::build_file(&paths, options, &m.out, &mut |n| progress(n, total))?;
-    tracing::info!(
-        "wrote {}: {} entries from {} trajectories ({} bytes)",
-        m.out.display(),
-        s.entries,
-        s.trajectories,
+        package.display(),
         s.bytes
     );
     Ok(s)
