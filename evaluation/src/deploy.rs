@@ -6,7 +6,6 @@
 
 use std::io::IsTerminal as _;
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use anyhow::{bail, Context as _, Result};
 use robot::environment::Environment;
@@ -146,6 +145,7 @@ fn piper(
 ) -> Result<()> {
     use robot::clock::{Clock, MonotonicClock};
     use robot::transport::socketcan::SocketCanTransport;
+    use std::sync::Arc;
     let clock = Arc::new(MonotonicClock::new());
     let dyn_clock: Arc<dyn Clock> = clock.clone();
     let cams = robot::camera::v4l2::V4l2Cameras::open(&list.camera, dyn_clock.clone())?;
